@@ -1,0 +1,1032 @@
+"""lffds: Learned Fourier Features + Deep Sets for automotive RL, with a compact SAC.
+
+A readable, fast re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases
+for Deep Set Feature Extractors in Automotive Reinforcement Learning" (ITSC 2023). Top to
+bottom this file holds: the configuration (every hyper-parameter, with the paper's defaults),
+the environments, the feature extractors (LFF layer eq. (4)-(5), Deep Sets eq. (3)), Soft
+Actor-Critic with Ornstein-Uhlenbeck exploration noise, the replay buffer, the training loop
+with evaluation and checkpoints, the benchmark, and the command line.
+
+    python lffds.py --env parking                 # train LFF-DS on Parking, the paper's settings
+    python lffds.py --env countryroad --extractor ds --steps 200000
+    python lffds.py --env parking --bench         # env steps/s, SAC updates/s, replay bytes
+    python lffds.py --eval runs/parking-lffds-s0/agent.pt
+    python lffds.py --help                        # every option with its default
+"""
+import argparse
+import copy
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+import types
+import typing
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ENVS = ("parking", "countryroad", "highway")
+EXTRACTORS = ("lffds", "ds", "flat", "cnn", "positional", "siren")
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration: one place for every setting; the command line is generated from it.
+# ---------------------------------------------------------------------------------------------
+
+def _opt(default, help):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class Config:
+    env: str = _opt("parking", "environment: " + ", ".join(ENVS))
+    extractor: str = _opt("lffds", "feature extractor: " + ", ".join(EXTRACTORS))
+    steps: int = _opt(1_000_000, "environment steps to train (one gradient step each)")
+    seed: int = _opt(0, "seed of the networks, the replay sampling and the training env")
+    b_cut: float | None = _opt(None, "LFF cut-off frequency of eq. (5); default 30, highway 3")
+    grid_cell: float | None = _opt(None, "CNN occupancy-grid cell in m; default 1, highway 3")
+    gamma: float = _opt(0.95, "discount factor")
+    lr: float = _opt(3e-4, "Adam learning rate of actor, critics and entropy coefficient")
+    batch_size: int = _opt(256, "transitions per gradient step")
+    buffer_size: int = _opt(1_000_000, "replay buffer capacity in transitions")
+    tau: float = _opt(0.005, "Polyak factor of the target critics")
+    learning_starts: int = _opt(100, "initial steps of uniform random actions, no updates")
+    hidden: tuple[int, ...] = _opt((256, 256), "hidden sizes of the actor and critic heads")
+    init_alpha: float = _opt(1.0, "initial entropy coefficient (tuned towards -dim(A))")
+    ou: bool | None = _opt(None, "Ornstein-Uhlenbeck action noise; default on for countryroad")
+    ou_sigma: float = _opt(0.2, "OU noise sigma")
+    ou_theta: float = _opt(0.15, "OU noise theta")
+    ou_dt: float = _opt(0.1, "OU noise time step")
+    eval_every: int = _opt(100_000, "environment steps between evaluations")
+    eval_episodes: int | None = _opt(None, "episodes per evaluation; default 100, highway 200")
+    final_eval_episodes: int | None = _opt(None, "episodes of the final one; highway 500")
+    eval_seed: int = _opt(1_000_000_000, "seed of the first evaluation episode (+1 each)")
+    checkpoint_every: int = _opt(10_000, "steps between checkpoints (taken at episode ends)")
+    save_buffer: bool = _opt(False, "store the replay buffer in checkpoints (large)")
+    device: str = _opt("auto", "auto (CUDA when present), cpu or cuda")
+    threads: int | None = _opt(None, "torch CPU threads; default: torch's choice")
+    out: str | None = _opt(None, "run folder; default runs/<env>-<extractor>-s<seed>")
+    env_kw: tuple[str, ...] = _opt((), "environment keyword override KEY=VALUE (repeatable)")
+
+    def resolved(self):
+        """The config with every per-env default filled in and every value checked."""
+        c = dataclasses.replace(self)
+        _check_choice("env", c.env, ENVS)
+        _check_choice("extractor", c.extractor, EXTRACTORS)
+        _check_choice("device", c.device, ("auto", "cpu", "cuda"))
+        highway = c.env == "highway"
+        if c.b_cut is None:
+            c.b_cut = 3.0 if highway else 30.0
+        if c.grid_cell is None:
+            c.grid_cell = 3.0 if highway else 1.0
+        if c.ou is None:
+            c.ou = c.env == "countryroad"
+        if c.eval_episodes is None:
+            c.eval_episodes = 200 if highway else 100
+        if c.final_eval_episodes is None:
+            c.final_eval_episodes = 500 if highway else c.eval_episodes
+        if c.out is None:
+            c.out = os.path.join("runs", f"{c.env}-{c.extractor}-s{c.seed}")
+        c.hidden = tuple(int(h) for h in c.hidden)
+        c.env_kw = tuple(c.env_kw)
+        for name in ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
+                     "final_eval_episodes", "checkpoint_every"):
+            _check(name, getattr(c, name), getattr(c, name) > 0, "a positive integer")
+        for name in ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"):
+            value = getattr(c, name)
+            _check(name, value, math.isfinite(value) and value > 0, "a positive number")
+        _check("gamma", c.gamma, 0 < c.gamma <= 1, "a number in (0, 1]")
+        _check("tau", c.tau, 0 < c.tau <= 1, "a number in (0, 1]")
+        _check("learning_starts", c.learning_starts, c.learning_starts >= 0, "an integer >= 0")
+        _check("hidden", c.hidden, len(c.hidden) > 0 and min(c.hidden) > 0, "positive sizes")
+        _check("threads", c.threads, c.threads is None or c.threads > 0, "a positive integer")
+        env_overrides(c)
+        return c
+
+
+def _check(name, value, ok, accepted):
+    if not ok:
+        raise ValueError(f"{name}={value!r} is not accepted: expected {accepted}")
+
+
+def _check_choice(name, value, choices):
+    _check(name, value, value in choices, "one of " + ", ".join(choices))
+
+
+def env_overrides(cfg):
+    """`--env-kw KEY=VALUE` strings to keyword arguments (values parsed as JSON when they can be)."""
+    overrides = {}
+    for item in cfg.env_kw:
+        key, sep, text = item.partition("=")
+        _check("env_kw", item, sep == "=" and key.isidentifier(), "KEY=VALUE")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[key] = text
+    return overrides
+
+
+# ---------------------------------------------------------------------------------------------
+# Environments
+# ---------------------------------------------------------------------------------------------
+
+def make_env(env_name, render_mode=None, **overrides):
+    """The paper's three tasks, each a gymnasium env with the observation of interfaces.md."""
+    _check_choice("env", env_name, ENVS)
+    if env_name == "parking":
+        from parking import ParkingEnv
+        return ParkingEnv(render_mode=render_mode, **overrides)
+    if env_name == "countryroad":
+        from countryroad import CountryRoadEnv
+        return CountryRoadEnv(render_mode=render_mode, **overrides)
+    return HighwayEnv(render_mode=render_mode, **overrides)
+
+
+# HIGHWAY-ADAPTER
+
+
+# ---------------------------------------------------------------------------------------------
+# Feature extractors
+# ---------------------------------------------------------------------------------------------
+
+ARCH = {  # Table III; "cones" is Country Road and Parking
+    "cones": dict(phi=(64, 32, 128), rho=(128, 128), flat=(512, 256), state_fc=None),
+    "highway": dict(phi=(128, 64, 256), rho=(256, 256), flat=(256, 256), state_fc=64),
+}
+
+SENSOR = {  # the object sensor's box in metres and the scales its positions are divided by
+    "parking": dict(x=(-30.0, 30.0), y=(-30.0, 30.0), scale=(30.0, 30.0)),
+    "countryroad": dict(x=(-15.0, 45.0), y=(-30.0, 30.0), scale=(45.0, 45.0)),
+    "highway": dict(x=(-80.0, 80.0), y=(-20.0, 20.0), scale=(80.0, 20.0)),
+}
+
+
+def arch_for(env_name):
+    return ARCH["highway" if env_name == "highway" else "cones"]
+
+
+def mlp(in_features, sizes):
+    """FC + ReLU layers of the given widths (Table III: every layer but LFF uses ReLU)."""
+    layers = []
+    for n in sizes:
+        layers += [nn.Linear(in_features, n), nn.ReLU()]
+        in_features = n
+    return nn.Sequential(*layers)
+
+
+class LFF(nn.Module):
+    """Learned Fourier features, eq. (4): LFF(x)_j = sin(pi sum_i W_ji x_i + pi b_j)."""
+
+    def __init__(self, in_features, out_features, b_cut):
+        super().__init__()
+        self.b_cut = b_cut
+        self.linear = nn.Linear(in_features, out_features)
+        # eq. (5) writes W ~ N(0, b_cut / d) as if b_cut / d were the variance; the original
+        # code (and so this one) uses it as the standard deviation.
+        nn.init.normal_(self.linear.weight, std=b_cut / in_features)
+        nn.init.uniform_(self.linear.bias, -1.0, 1.0)
+
+    def forward(self, x):
+        return torch.sin(math.pi * self.linear(x))
+
+
+class DeepSets(nn.Module):
+    """Deep Sets, eq. (3) and Fig. 2: z = concat(rho(sum over present objects of phi(x_i)), state').
+
+    phi sees each present object's features (not its presence flag); the sum runs over present
+    objects only, because zero padding is not neutral for LFF (sin(pi b) != 0 for a zero row).
+    """
+
+    def __init__(self, phi, phi_out, rho_sizes, state_dim, state_fc):
+        super().__init__()
+        self.phi = phi
+        self.rho = mlp(phi_out, rho_sizes)
+        self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
+        self.out_dim = rho_sizes[-1] + (state_fc or state_dim)
+
+    def forward(self, obs):
+        objects = obs["objects"]
+        present = objects[..., 0]
+        # No work on empty slots: cut the table after the last slot any sample uses. The envs
+        # put present rows first, so this drops all empty rows but those of the fullest sample.
+        slot = torch.arange(1, present.shape[1] + 1, device=present.device, dtype=present.dtype)
+        used = int((present * slot).amax().item()) if present.numel() else 0
+        objects, present = objects[:, :used], present[:, :used]
+        encoded = self.phi(objects[..., 1:])                       # (B, used, D)
+        pooled = torch.einsum("bn,bnd->bd", present, encoded)      # eq. (3): sum of present phi
+        return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
+
+
+def make_phi(name, in_features, sizes, b_cut):
+    """The item encoder phi of each Deep Sets variant: (module, output width)."""
+    if name == "lffds":  # LFF replaces phi's first FC layer, no activation after it
+        phi = nn.Sequential(LFF(in_features, sizes[0], b_cut), *mlp(sizes[0], sizes[1:]))
+    elif name == "ds":
+        phi = mlp(in_features, sizes)
+    elif name == "positional":
+        phi = nn.Sequential(PositionalEncoding(in_features, sizes[0]), *mlp(sizes[0], sizes[1:]))
+    elif name == "siren":
+        phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in
+                              enumerate(zip((in_features,) + tuple(sizes[:-1]), sizes))))
+    else:
+        raise ValueError(f"no Deep Sets item encoder named {name!r}")
+    return phi, sizes[-1]
+
+
+def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None):
+    """The feature extractor `name` for `env_name`'s observation space, Table III's sizes."""
+    _check_choice("extractor", name, EXTRACTORS)
+    _check_choice("env", env_name, ENVS)
+    arch = arch_for(env_name)
+    state_dim = observation_space["state"].shape[0]
+    n_features = observation_space["objects"].shape[1] - 1
+    if b_cut is None:
+        b_cut = 3.0 if env_name == "highway" else 30.0
+    if name in ("flat", "cnn"):
+        return make_baseline(name, observation_space, env_name, grid_cell)
+    phi, phi_out = make_phi(name, n_features, arch["phi"], b_cut)
+    return DeepSets(phi, phi_out, arch["rho"], state_dim, arch["state_fc"])
+
+
+def count_parameters(module):
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+# BASELINES
+
+
+# ---------------------------------------------------------------------------------------------
+# Soft Actor-Critic (Haarnoja et al. 2018), with the settings of Stable-Baselines3 that the
+# original used where the paper is silent.
+# ---------------------------------------------------------------------------------------------
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+class Actor(nn.Module):
+    """pi(a | s): a tanh-squashed Gaussian on an MLP head over its own feature extractor."""
+
+    def __init__(self, extractor, action_dim, hidden):
+        super().__init__()
+        self.extractor = extractor
+        self.trunk = mlp(extractor.out_dim, hidden)
+        self.mean = nn.Linear(hidden[-1], action_dim)
+        self.log_std = nn.Linear(hidden[-1], action_dim)
+
+    def forward(self, obs, deterministic=False):
+        """Action in [-1, 1]^A and its log-probability (None when deterministic: tanh(mean))."""
+        h = self.trunk(self.extractor(obs))
+        mean = self.mean(h)
+        if deterministic:
+            return torch.tanh(mean), None
+        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        eps = torch.randn_like(mean)
+        u = mean + log_std.exp() * eps
+        # log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2), the Jacobian of a = tanh(u),
+        # with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact and stable.
+        log_prob = (-0.5 * eps**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), log_prob
+
+
+class Critic(nn.Module):
+    """Twin soft Q-functions Q_1, Q_2 (s, a) on one feature extractor, as in SB3 (the original)."""
+
+    def __init__(self, extractor, action_dim, hidden):
+        super().__init__()
+        self.extractor = extractor
+        self.q = nn.ModuleList(
+            nn.Sequential(mlp(extractor.out_dim + action_dim, hidden), nn.Linear(hidden[-1], 1))
+            for _ in range(2))
+
+    def heads(self, features, action):
+        """(2, B): both Q values of the actions, from already extracted features."""
+        x = torch.cat([features, action], dim=-1)
+        return torch.stack([q(x).squeeze(-1) for q in self.q])
+
+    def forward(self, obs, action):
+        return self.heads(self.extractor(obs), action)
+
+
+class frozen:
+    """Context: build the graph without the module's parameters (no gradient reaches them)."""
+
+    def __init__(self, module):
+        self.params = [p for p in module.parameters() if p.requires_grad]
+
+    def __enter__(self):
+        for p in self.params:
+            p.requires_grad_(False)
+
+    def __exit__(self, *exc):
+        for p in self.params:
+            p.requires_grad_(True)
+
+
+class SAC(nn.Module):
+    """Actor, twin critics, target critics and the entropy coefficient, with one update rule."""
+
+    def __init__(self, cfg, observation_space, action_dim):
+        super().__init__()
+        def extractor():
+            return make_extractor(cfg.extractor, observation_space, cfg.env, cfg.b_cut,
+                                  cfg.grid_cell)
+        self.gamma, self.tau = cfg.gamma, cfg.tau
+        self.actor = Actor(extractor(), action_dim, cfg.hidden)
+        self.critic = Critic(extractor(), action_dim, cfg.hidden)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
+        self.target_entropy = -float(action_dim)
+        fused = {"fused": True} if torch.__version__ >= "2.4" else {}
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, **fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, **fused)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+
+    def optimizers(self):
+        return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
+
+    def critic_target_value(self, reward, next_obs, terminated, alpha):
+        """y = r + gamma (1 - terminated) (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi.
+
+        A time-limit truncation still bootstraps from s'; only termination (failure) stops it.
+        """
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor(next_obs)
+            next_q = self.critic_target(next_obs, next_action).amin(0)
+            return reward + self.gamma * (1.0 - terminated) * (next_q - alpha * next_log_prob)
+
+    def update(self, batch):
+        """One gradient step on a batch (obs, action, reward, next_obs, terminated); losses out."""
+        obs, action, reward, next_obs, terminated = batch
+        alpha = self.log_alpha.detach().exp()
+        target = self.critic_target_value(reward, next_obs, terminated, alpha)
+
+        # Critic: regress both Q heads on the soft Bellman target (SB3: 0.5 * sum of the MSEs).
+        features = self.critic.extractor(obs)
+        critic_loss = 0.5 * ((self.critic.heads(features, action) - target) ** 2).mean(1).sum()
+
+        # Actor: maximise min_j Q_j(s, a~pi) - alpha log pi, through the same critic features
+        # (computed once); the critic's parameters stay out of this graph.
+        new_action, log_prob = self.actor(obs)
+        with frozen(self.critic):
+            q_new = self.critic.heads(features.detach(), new_action).amin(0)
+        actor_loss = (alpha * log_prob - q_new).mean()
+
+        # Entropy coefficient: drive E[-log pi] towards the target entropy -dim(A).
+        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+
+        # The three losses touch disjoint parameters, so one backward pass serves them all, and
+        # every loss sees the parameters before this step (as rlkit's SAC does).
+        for opt in self.optimizers().values():
+            opt.zero_grad(set_to_none=True)
+        (critic_loss + actor_loss + alpha_loss).backward()
+        for opt in self.optimizers().values():
+            opt.step()
+        soft_update(self.critic_target, self.critic, self.tau)
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "alpha": alpha}
+
+    @torch.no_grad()
+    def act(self, obs, deterministic=False):
+        action, _ = self.actor(obs, deterministic)
+        return action
+
+
+@torch.no_grad()
+def soft_update(target, source, tau):
+    """Polyak averaging theta' <- (1 - tau) theta' + tau theta, all tensors in one fused call."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+class OUNoise:
+    """Ornstein-Uhlenbeck noise dx = theta (mu - x) dt + sigma dW, Euler-Maruyama, as SB3's.
+
+    Its stationary variance is sigma^2 / (2 theta) (exactly sigma^2 dt / (1 - (1 - theta dt)^2)
+    for the discrete recursion); reset to mu at every episode start.
+    """
+
+    def __init__(self, dim, rng, mu=0.0, sigma=0.2, theta=0.15, dt=0.1):
+        self.dim, self.rng = dim, rng
+        self.mu, self.sigma, self.theta, self.dt = mu, sigma, theta, dt
+        self.reset()
+
+    def reset(self):
+        self.x = np.full(self.dim, self.mu)
+
+    def __call__(self):
+        self.x = (self.x + self.theta * (self.mu - self.x) * self.dt
+                  + self.sigma * math.sqrt(self.dt) * self.rng.standard_normal(self.dim))
+        return self.x
+
+
+# ---------------------------------------------------------------------------------------------
+# Replay buffer: every observation stored once
+# ---------------------------------------------------------------------------------------------
+
+class ReplayBuffer:
+    """A ring of observation slots; transition i goes from slot i to slot i + 1.
+
+    The observation after a step is stored once, as the start of the next transition. Only an
+    episode's final observation needs a slot of its own (it starts no transition), so the ring
+    has 1 % more slots than transitions, plus two. valid[i] marks the slots that start one.
+    """
+
+    def __init__(self, capacity, observation_space, action_dim, seed=0):
+        self.slots = capacity + capacity // 100 + 2
+        self.capacity = capacity
+        self.keys = tuple(observation_space.spaces)
+        self.obs = {k: np.zeros((self.slots,) + observation_space[k].shape, np.float32)
+                    for k in self.keys}
+        self.action = np.zeros((self.slots, action_dim), np.float32)
+        self.reward = np.zeros(self.slots, np.float32)
+        self.terminated = np.zeros(self.slots, np.float32)
+        self.valid = np.zeros(self.slots, bool)
+        self.pos, self.filled, self.episode_start = 0, 0, True
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def nbytes(self):
+        arrays = list(self.obs.values()) + [self.action, self.reward, self.terminated, self.valid]
+        return sum(a.nbytes for a in arrays)
+
+    def __len__(self):
+        return int(self.valid.sum())
+
+    def _write_obs(self, slot, obs):
+        for k in self.keys:
+            self.obs[k][slot] = obs[k]
+        self.valid[slot] = False      # a fresh slot starts no transition until its action arrives
+
+    def add(self, obs, action, reward, terminated, next_obs, episode_end):
+        """Store one step; `episode_end` = terminated or truncated."""
+        if self.episode_start:
+            self._write_obs(self.pos, obs)
+        i = self.pos
+        self.action[i], self.reward[i], self.terminated[i] = action, reward, terminated
+        self.valid[i] = True
+        nxt = (i + 1) % self.slots
+        self._write_obs(nxt, next_obs)
+        # The final observation keeps its slot; the next episode starts in the slot after it.
+        self.pos = (nxt + 1) % self.slots if episode_end else nxt
+        self.episode_start = episode_end
+        self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
+
+    def sample_indices(self, n):
+        """n slot indices of stored transitions, uniformly, with replacement."""
+        if not self.valid.any():
+            raise ValueError("the replay buffer holds no transition yet")
+        idx = np.empty(0, np.int64)
+        while idx.size < n:
+            draw = self.rng.integers(0, self.filled, size=2 * n)
+            idx = np.concatenate([idx, draw[self.valid[draw]]])
+        return idx[:n]
+
+    def get(self, idx):
+        """(obs, action, reward, next_obs, terminated) of the transitions starting at idx."""
+        nxt = (idx + 1) % self.slots
+        obs = {k: self.obs[k][idx] for k in self.keys}
+        next_obs = {k: self.obs[k][nxt] for k in self.keys}
+        return obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
+
+    def sample(self, n, device):
+        obs, action, reward, next_obs, terminated = self.get(self.sample_indices(n))
+        return (to_torch(obs, device), to_torch(action, device), to_torch(reward, device),
+                to_torch(next_obs, device), to_torch(terminated, device))
+
+    def state_dict(self, with_data):
+        state = {"pos": self.pos, "filled": self.filled, "episode_start": self.episode_start,
+                 "slots": self.slots, "rng": rng_state(self.rng)}
+        if with_data:
+            state["data"] = {name: torch.from_numpy(array) for name, array in self._arrays()}
+        return state
+
+    def load_state_dict(self, state):
+        if state["slots"] != self.slots:
+            raise ValueError(f"checkpoint buffer has {state['slots']} slots, this one {self.slots}")
+        set_rng_state(self.rng, state["rng"])
+        if "data" in state:
+            for name, array in self._arrays():
+                array[...] = state["data"][name].numpy()
+            self.pos, self.filled = state["pos"], state["filled"]
+            self.episode_start = state["episode_start"]
+        # Without the data the buffer refills from an empty ring.
+
+    def _arrays(self):
+        yield from (("obs." + k, v) for k, v in self.obs.items())
+        yield from (("action", self.action), ("reward", self.reward),
+                    ("terminated", self.terminated), ("valid", self.valid))
+
+
+def to_torch(x, device):
+    if isinstance(x, dict):
+        return {k: to_torch(v, device) for k, v in x.items()}
+    return torch.as_tensor(x, dtype=torch.float32).to(device, non_blocking=True)
+
+
+def stack_obs(observations):
+    return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+
+
+def rng_state(rng):
+    """A numpy Generator's state in types that torch.load(weights_only=True) accepts."""
+    return json.dumps(rng.bit_generator.state)
+
+
+def set_rng_state(rng, state):
+    rng.bit_generator.state = json.loads(state)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training: evaluation, run folder, checkpoints, the loop
+# ---------------------------------------------------------------------------------------------
+
+EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean",
+               "dx", "dy", "dyaw", "r_pose", "returns")
+TRAIN_HEADER = ("step", "episode", "return", "length", "failure")
+EVAL_WAVE = 100          # evaluation episodes run in lockstep, one batched forward per step
+
+
+def pick_device(name):
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' is not accepted: torch sees no CUDA device here")
+    return torch.device(name)
+
+
+class Episode:
+    """What one episode returned: its return, length, failure, mean speed and final pose."""
+
+    def __init__(self):
+        self.ret, self.length, self.speed_sum, self.info = 0.0, 0, 0.0, {}
+
+    def add(self, reward, info):
+        self.ret += float(reward)
+        self.length += 1
+        self.speed_sum += float(info.get("speed", 0.0))
+        self.info = info
+
+
+def summarise(step, episodes):
+    """One evals.csv row: mean and per-episode returns, failure rate, mean speed, final pose."""
+    returns = np.array([e.ret for e in episodes])
+    last = [e.info for e in episodes]
+    row = {"step": step, "episodes": len(episodes), "return_mean": returns.mean(),
+           "return_std": returns.std(), "failure_rate": np.mean([bool(i.get("failure")) for i in last]),
+           "speed_mean": "", "dx": "", "dy": "", "dyaw": "", "r_pose": "",
+           "returns": " ".join(f"{r:.6g}" for r in returns)}
+    if "speed" in last[0]:
+        row["speed_mean"] = np.mean([e.speed_sum / e.length for e in episodes])
+    if "pose_error" in last[0]:  # Table IV: errors of the final pose, absolute, averaged
+        errors = np.abs(np.array([i["pose_error"] for i in last], dtype=float))
+        row["dx"], row["dy"], row["dyaw"] = errors.mean(0)
+        row["r_pose"] = np.mean([i["r_pose"] for i in last])
+    return row
+
+
+@torch.no_grad()
+def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
+    """n_episodes deterministic episodes (the mean action) on seeds first_seed, first_seed + 1, ...
+
+    Up to len(envs) episodes run in lockstep with one batched forward per step. With `frames`
+    (a list), the first env's rendered frames are appended to it.
+    """
+    agent.eval()
+    episodes = []
+    for first in range(0, n_episodes, len(envs)):
+        wave = envs[:min(len(envs), n_episodes - first)]
+        obs = [env.reset(seed=first_seed + first + i)[0] for i, env in enumerate(wave)]
+        stats = [Episode() for _ in wave]
+        alive = list(range(len(wave)))
+        while alive:
+            if frames is not None and first == 0 and 0 in alive:
+                frames.append(wave[0].render())
+            batch = to_torch(stack_obs([obs[i] for i in alive]), device)
+            actions = agent.act(batch, deterministic=True).cpu().numpy()
+            still = []
+            for i, action in zip(alive, actions):
+                obs[i], reward, terminated, truncated, info = wave[i].step(action)
+                stats[i].add(reward, info)
+                if not (terminated or truncated):
+                    still.append(i)
+            alive = still
+        episodes += stats
+    agent.train()
+    return summarise(step, episodes)
+
+
+class Run:
+    """The run folder: config.json, evals.csv, train.csv, checkpoint.pt, agent.pt."""
+
+    def __init__(self, folder):
+        self.folder = folder
+        self.config = os.path.join(folder, "config.json")
+        self.evals = os.path.join(folder, "evals.csv")
+        self.train = os.path.join(folder, "train.csv")
+        self.checkpoint = os.path.join(folder, "checkpoint.pt")
+        self.agent = os.path.join(folder, "agent.pt")
+
+    def start(self, cfg, resume_step=None):
+        os.makedirs(self.folder, exist_ok=True)
+        if resume_step is None:
+            if os.path.exists(self.checkpoint):
+                raise ValueError(f"{self.folder} already holds a run: add --resume to continue "
+                                 "it, or choose another --out")
+            with open(self.config, "w") as f:
+                json.dump(config_dict(cfg), f, indent=2)
+            for path, header in ((self.evals, EVAL_HEADER), (self.train, TRAIN_HEADER)):
+                with open(path, "w", newline="") as f:
+                    csv.writer(f).writerow(header)
+        else:  # rows written after the checkpoint (a killed run) would be written again
+            for path in (self.evals, self.train):
+                truncate_csv(path, resume_step)
+
+    def append(self, path, row):
+        with open(path, "a", newline="") as f:
+            csv.writer(f).writerow(row)
+
+
+def truncate_csv(path, last_step):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= last_step]
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows(keep)
+
+
+def config_dict(cfg):
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
+# Settings that may change when a run is resumed; every other one must match the checkpoint.
+RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")
+
+
+def check_same_run(saved, cfg, path):
+    current = config_dict(cfg)
+    differ = [f"{k}: checkpoint {saved.get(k)!r}, now {current[k]!r}" for k in current
+              if k not in RESUMABLE and saved.get(k) != current[k]]
+    if differ:
+        raise ValueError(f"{path} belongs to another configuration ({'; '.join(differ)})")
+
+
+def load_checkpoint(path):
+    if not os.path.exists(path):
+        raise ValueError(f"no checkpoint at {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)  # never runs code
+    if not isinstance(state, dict) or state.get("format") not in ("lffds-checkpoint", "lffds-agent"):
+        raise ValueError(f"{path} is not an lffds checkpoint or agent file")
+    return state
+
+
+def save_atomic(state, path):
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """SAC on one environment, written out in the order of the algorithm (see `train`)."""
+
+    def __init__(self, cfg, resume=False):
+        self.cfg = cfg = cfg.resolved()
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.device = pick_device(cfg.device)
+        overrides = env_overrides(cfg)
+        self.env = make_env(cfg.env, **overrides)
+        self.eval_envs = [make_env(cfg.env, **overrides)
+                          for _ in range(min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes)))]
+        space = self.env.observation_space
+        self.action_dim = self.env.action_space.shape[0]
+        torch.manual_seed(cfg.seed)
+        self.agent = SAC(cfg, space, self.action_dim).to(self.device)
+        self.buffer = ReplayBuffer(cfg.buffer_size, space, self.action_dim, seed=cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed + 1)  # random actions and OU noise
+        self.noise = (OUNoise(self.action_dim, self.rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt)
+                      if cfg.ou else None)
+        self.step, self.episodes, self.last_eval, self.last_checkpoint = 0, 0, None, 0
+        self.run = Run(cfg.out)
+        self.obs, self.mid_episode = None, False
+        if resume:
+            self.resume()
+        else:
+            self.run.start(cfg)
+            self.obs, _ = self.env.reset(seed=cfg.seed)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self, mid_episode):
+        rng = {"torch": torch.get_rng_state(), "numpy": rng_state(self.rng),
+               "env": rng_state(self.env.unwrapped.np_random)}
+        if torch.cuda.is_available():
+            rng["cuda"] = torch.cuda.get_rng_state_all()
+        return {"format": "lffds-checkpoint", "config": config_dict(self.cfg),
+                "step": self.step, "episodes": self.episodes, "mid_episode": mid_episode,
+                "last_eval": self.last_eval, "action_dim": self.action_dim,
+                "model": self.agent.state_dict(),
+                "optimizers": {k: o.state_dict() for k, o in self.agent.optimizers().items()},
+                "buffer": self.buffer.state_dict(self.cfg.save_buffer), "rng": rng}
+
+    def save(self, mid_episode=False):
+        save_atomic(self.state_dict(mid_episode), self.run.checkpoint)
+        self.last_checkpoint = self.step
+
+    def resume(self):
+        state = load_checkpoint(self.run.checkpoint)
+        if state["format"] != "lffds-checkpoint":
+            raise ValueError(f"{self.run.checkpoint} is a final agent file, not a checkpoint")
+        check_same_run(state["config"], self.cfg, self.run.checkpoint)
+        self.agent.load_state_dict(state["model"])
+        for name, opt in self.agent.optimizers().items():
+            opt.load_state_dict(state["optimizers"][name])
+        self.buffer.load_state_dict(state["buffer"])
+        self.step, self.episodes = state["step"], state["episodes"]
+        self.last_eval, self.last_checkpoint = state["last_eval"], state["step"]
+        torch.set_rng_state(state["rng"]["torch"])
+        if "cuda" in state["rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+        set_rng_state(self.rng, state["rng"]["numpy"])
+        # Saved at an episode end, the env RNG continues exactly; saved mid-episode (Ctrl-C),
+        # that episode is lost and a new one starts.
+        self.env.reset(seed=self.cfg.seed)
+        set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
+        self.obs, _ = self.env.reset()
+        if self.noise is not None:  # a new episode starts either way
+            self.noise.reset()
+        self.run.start(self.cfg, resume_step=self.step)
+
+    # -- the loop --------------------------------------------------------------------------------
+    def policy_action(self):
+        if self.step < self.cfg.learning_starts:
+            return self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
+        obs = {k: torch.as_tensor(v, device=self.device)[None] for k, v in self.obs.items()}
+        action = self.agent.act(obs)[0].cpu().numpy()
+        if self.noise is not None:  # OU noise on the sampled action, clipped to the box
+            action = np.clip(action + self.noise(), -1.0, 1.0).astype(np.float32)
+        return action
+
+    def train(self):
+        cfg, episode = self.cfg, Episode()
+        progress = Progress(cfg.steps, self.step)
+        try:
+            while self.step < cfg.steps:
+                # 1. act, 2. step the env, 3. store the transition
+                action = self.policy_action()
+                next_obs, reward, terminated, truncated, info = self.env.step(action)
+                self.buffer.add(self.obs, action, reward, terminated, next_obs,
+                                terminated or truncated)
+                episode.add(reward, info)
+                self.step += 1
+                # 4. one gradient step on a sampled batch
+                if self.step > cfg.learning_starts:
+                    self.agent.update(self.buffer.sample(cfg.batch_size, self.device))
+                if terminated or truncated:
+                    self.episodes += 1
+                    self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}",
+                                                     episode.length, int(bool(info.get("failure")))))
+                    episode = Episode()
+                    if self.step - self.last_checkpoint >= cfg.checkpoint_every:
+                        self.save()
+                    self.obs, _ = self.env.reset()
+                    if self.noise is not None:
+                        self.noise.reset()
+                else:
+                    self.obs = next_obs
+                self.mid_episode = not (terminated or truncated)
+                if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
+                    self.evaluate()
+                progress.show(self.step, self.last_eval, self.episodes)
+        except KeyboardInterrupt:
+            self.save(mid_episode=self.mid_episode)
+            progress.close()
+            print(f"interrupted at step {self.step}: saved {self.run.checkpoint}; "
+                  f"continue with --resume --out {cfg.out}", file=sys.stderr)
+            raise
+        progress.close()
+        self.save(mid_episode=self.mid_episode)
+        save_atomic({"format": "lffds-agent", "config": config_dict(cfg), "step": self.step,
+                     "action_dim": self.action_dim, "model": self.agent.state_dict()},
+                    self.run.agent)
+        return self.last_eval
+
+    def evaluate(self):
+        final = self.step == self.cfg.steps
+        n = self.cfg.final_eval_episodes if final else self.cfg.eval_episodes
+        row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
+        self.run.append(self.run.evals, [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}"
+                                         for k in EVAL_HEADER])
+        self.last_eval = float(row["return_mean"])
+
+
+class Progress:
+    """One live line: steps, steps/s, ETA, last evaluation return, episodes."""
+
+    def __init__(self, total, start):
+        self.total, self.start_step, self.t0, self.shown = total, start, time.time(), 0.0
+        self.tty = sys.stderr.isatty()
+
+    def show(self, step, last_eval, episodes, force=False):
+        now = time.time()
+        if not force and now - self.shown < (1.0 if self.tty else 60.0):
+            return
+        self.shown = now
+        rate = (step - self.start_step) / max(now - self.t0, 1e-9)
+        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        ev = "-" if last_eval is None else f"{last_eval:.2f}"
+        line = (f"step {step:,}/{self.total:,} | {rate:.1f} steps/s | ETA {format_time(eta)} | "
+                f"eval {ev} | episodes {episodes:,}")
+        print(("\r" + line + "   ") if self.tty else line, end="" if self.tty else "\n",
+              file=sys.stderr, flush=True)
+
+    def close(self):
+        if self.tty:
+            print(file=sys.stderr)
+
+
+def format_time(seconds):
+    if not math.isfinite(seconds):
+        return "?"
+    h, rest = divmod(int(seconds), 3600)
+    return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
+
+
+def load_agent(path, device="cpu"):
+    """The agent of a checkpoint or final agent file, with its config and env."""
+    state = load_checkpoint(path)
+    cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
+    env = make_env(cfg.env, **env_overrides(cfg))
+    agent = SAC(cfg, env.observation_space, state["action_dim"])
+    agent.load_state_dict(state["model"])
+    return agent.to(device), cfg, env
+
+
+# ---------------------------------------------------------------------------------------------
+# Benchmark
+# ---------------------------------------------------------------------------------------------
+
+def bench(cfg, seconds=10.0):
+    """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture
+    and batch on real observations of the env, and replay bytes per transition."""
+    cfg = cfg.resolved()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
+    env = make_env(cfg.env, **env_overrides(cfg))
+    action_dim = env.action_space.shape[0]
+    rng = np.random.default_rng(cfg.seed)
+    buffer = ReplayBuffer(20_000, env.observation_space, action_dim, seed=cfg.seed)
+    obs, _ = env.reset(seed=cfg.seed)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds / 2 or len(buffer) < 2 * cfg.batch_size:
+        action = rng.uniform(-1, 1, action_dim).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, terminated, next_obs, terminated or truncated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        n += 1
+    env_rate = n / (time.perf_counter() - t0)
+    print(f"env {cfg.env}: {env_rate:,.0f} steps/s (random actions, resets included)")
+
+    torch.manual_seed(cfg.seed)
+    agent = SAC(cfg, env.observation_space, action_dim).to(device)
+    for _ in range(3):  # warm-up
+        agent.update(buffer.sample(cfg.batch_size, device))
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds / 2:
+        agent.update(buffer.sample(cfg.batch_size, device))
+        n += 1
+    sync()
+    update_rate = n / (time.perf_counter() - t0)
+    print(f"SAC {cfg.extractor} on {device}, batch {cfg.batch_size}, "
+          f"{torch.get_num_threads()} threads: {update_rate:.1f} updates/s")
+    full = ReplayBuffer(1_000_000, env.observation_space, action_dim)  # pages stay untouched
+    per_transition = full.nbytes / full.capacity
+    print(f"replay: {per_transition:,.0f} bytes per transition, "
+          f"{full.nbytes / 1e9:.2f} GB for 1,000,000 transitions")
+    print(f"bench: env={cfg.env} updates_per_s={update_rate:.2f} env_steps_per_s={env_rate:.0f} "
+          f"buffer_bytes_per_transition={per_transition:.0f}")
+    return update_rate, env_rate, per_transition
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------
+
+def _field_type(f):
+    """The argparse type of a Config field: X for X, X | None and tuple[X, ...]."""
+    t = f.type
+    if isinstance(t, types.UnionType):
+        t = next(a for a in typing.get_args(t) if a is not type(None))
+    if typing.get_origin(t) is tuple:
+        return tuple, typing.get_args(t)[0]
+    return t, t
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except None ones (their help says what they fall back to)."""
+
+    def _get_help_string(self, action):
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
+CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": ("auto", "cpu", "cuda")}
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="lffds.py", description=__doc__.split("\n\n")[0], formatter_class=_Help)
+    settings = parser.add_argument_group("settings (paper defaults)")
+    for f in dataclasses.fields(Config):
+        flag = "--" + f.name.replace("_", "-")
+        kind, item = _field_type(f)
+        help = f.metadata["help"]
+        if kind is bool:
+            settings.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                                  help=help)
+        elif kind is tuple and item is str:
+            settings.add_argument(flag, action="append", default=None, metavar="KEY=VALUE",
+                                  help=help)
+        elif kind is tuple:
+            settings.add_argument(flag, nargs="+", type=item, default=f.default, help=help)
+        else:
+            settings.add_argument(flag, type=kind, default=f.default, help=help,
+                                  choices=CHOICES.get(f.name))
+    commands = parser.add_argument_group("commands (default: train)")
+    commands.add_argument("--resume", action="store_true",
+                          help="continue the run in --out from its checkpoint")
+    commands.add_argument("--eval", metavar="CHECKPOINT",
+                          help="evaluate a saved agent (checkpoint.pt or agent.pt)")
+    commands.add_argument("--bench", action="store_true",
+                          help="measure env steps/s, SAC updates/s, replay bytes per transition")
+    commands.add_argument("--bench-seconds", type=float, default=10.0,
+                          help="duration of --bench")
+    commands.add_argument("--list-extractors", action="store_true",
+                          help="print each extractor's parameter count per env")
+    return parser
+
+
+def config_from_args(args):
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    values["env_kw"] = tuple(values["env_kw"] or ())
+    values["hidden"] = tuple(values["hidden"])
+    return Config(**values)
+
+
+def list_extractors():
+    for env_name in ENVS:
+        env = make_env(env_name)
+        counts = ", ".join(f"{name} {count_parameters(make_extractor(name, env.observation_space, env_name)):,}"
+                           for name in EXTRACTORS)
+        print(f"{env_name}: {counts}")
+        env.close()
+
+
+def eval_command(args):
+    cfg = config_from_args(args).resolved()
+    device = pick_device(cfg.device)
+    agent, saved, env = load_agent(args.eval, device)
+    n = args.eval_episodes or saved.resolved().eval_episodes
+    row = evaluate(agent, [env], n, saved.eval_seed, device)
+    print(f"{args.eval}: {saved.env}/{saved.extractor}, {n} episodes: return "
+          f"{row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate {row['failure_rate']:.2f}"
+          + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
+          + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| "
+             f"{row['dyaw']:.2f} deg r_pose {row['r_pose']:.3f}" if row["dx"] != "" else ""))
+    return row
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args).resolved()
+        if args.list_extractors:
+            return list_extractors()
+        if args.bench:
+            return bench(cfg, args.bench_seconds)
+        if args.eval:
+            return eval_command(args)
+        trainer = Trainer(cfg, resume=args.resume)
+    except ValueError as e:
+        parser.error(str(e))
+    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}; "
+          f"run folder {cfg.out}", file=sys.stderr)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # a cluster's stop saves too
+    try:
+        trainer.train()
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()
