@@ -21,12 +21,15 @@ import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import time
 import types
 import typing
+import warnings
 from dataclasses import dataclass, field
 
+import gymnasium
 import numpy as np
 import torch
 import torch.nn as nn
@@ -84,8 +87,6 @@ class Config:
         highway = c.env == "highway"
         if c.b_cut is None:
             c.b_cut = 3.0 if highway else 30.0
-        if c.grid_cell is None:
-            c.grid_cell = 3.0 if highway else 1.0
         if c.ou is None:
             c.ou = c.env == "countryroad"
         if c.eval_episodes is None:
@@ -99,7 +100,11 @@ class Config:
         for name in ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
                      "final_eval_episodes", "checkpoint_every"):
             _check(name, getattr(c, name), getattr(c, name) > 0, "a positive integer")
-        for name in ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"):
+        if c.grid_cell is not None:
+            _check("grid_cell", c.grid_cell, c.extractor == "cnn", "only with --extractor cnn")
+            _check("grid_cell", c.grid_cell, math.isfinite(c.grid_cell) and c.grid_cell > 0,
+                   "a positive number of metres")
+        for name in ("b_cut", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"):
             value = getattr(c, name)
             _check(name, value, math.isfinite(value) and value > 0, "a positive number")
         _check("gamma", c.gamma, 0 < c.gamma <= 1, "a number in (0, 1]")
@@ -149,7 +154,292 @@ def make_env(env_name, render_mode=None, **overrides):
     return HighwayEnv(render_mode=render_mode, **overrides)
 
 
-# HIGHWAY-ADAPTER
+# Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented.
+# highway-env moves the traffic (IDM drivers with lane changes) and the ego (kinematic bicycle);
+# the adapter sets the original's configuration, maps the action, builds the paper's set
+# observation in numpy (highway-env's own Kinematics observation goes through pandas) and
+# computes eq. (6). highway_env is imported only when the env is made.
+
+HIGHWAY_CONFIG = {
+    "lanes_count": 4,
+    "vehicles_count": 50,
+    "vehicles_density": 3,
+    "simulation_frequency": 10,  # Hz
+    "policy_frequency": 10,  # Hz
+    "duration": 40,  # s
+    "offroad_terminal": True,
+    "action": {
+        "type": "ContinuousAction",
+        "longitudinal": True,
+        "lateral": True,
+        "acceleration_range": (-6.0, 6.0),  # m/s^2
+        "steering_range": (-math.pi / 20, math.pi / 20),  # rad
+    },
+    # The original's observation; HighwayEnv builds its own (same ranges) and replaces this one.
+    "observation": {
+        "type": "Kinematics",
+        "vehicles_count": 100,
+        "features": ["presence", "x", "y", "vx", "vy"],
+        "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]},
+    },
+}
+"""The original implementation's highway-env configuration (reference highway.md)."""
+
+# highway-env's cheapest observation: a dict of no attributes. We never read it.
+HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}
+
+# highway-env config keys that would do nothing here: we build the observation and eq. (6).
+HIGHWAY_OWN_KEYS = {"observation", "collision_reward", "right_lane_reward", "high_speed_reward",
+                    "lane_change_reward", "reward_speed_range", "normalize_reward"}
+
+
+class HighwayEnv(gymnasium.Env):
+    """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
+
+    A straight 4-lane highway (lanes along the world x axis, lane 0 at y = 0 m, lanes 4 m apart,
+    y growing towards the higher lane indices) with 50 IDM vehicles. The agent drives the ego
+    through traffic as fast as it can without crashing or leaving the road.
+
+    Why a `gymnasium.Env` holding the simulator (`self.sim`) rather than a `gymnasium.Wrapper`:
+    our observation space, action mapping, reward and termination all differ from the inner env's,
+    so a wrapper would override every method anyway, and its `unwrapped` would be an env with the
+    wrong spaces (gymnasium's env checker warns about exactly that). `self.sim` is highway-env's
+    env, `self.vehicle` the ego (highway-env `Vehicle`: `position` m, `heading` rad, `speed` m/s).
+
+    ## Observation: `Dict(state=Box(-inf, inf, (4,)), objects=Box(-inf, inf, (N, 5)))`, float32
+
+    Global (world) frame throughout, as in the paper. Ranges are the original's
+    `features_range`: x 80 m, y 20 m, v_x 30 m/s, v_y 15 m/s (`HIGHWAY_CONFIG["observation"]`).
+    Velocities are highway-env's: speed times the heading direction.
+
+    | `state` | meaning | normalised | typical range |
+    |---|---|---|---|
+    | 0 | ego x | clip(x / 80 m, -1, 1) | 1 (see below) |
+    | 1 | ego y | y / 20 m | [-0.1, 0.7] on the road |
+    | 2 | ego v_x | v_x / 30 m/s | [-1.33, 1.33] (speed limit 40 m/s) |
+    | 3 | ego v_y | v_y / 15 m/s | small, sign = moving to higher lanes |
+
+    State x is faithful to the original's absolute, clipped Kinematics ego row: the ego starts
+    about 180 m down the road, so it reads 1 throughout an episode. That is what it should carry:
+    the straight road is the same everywhere. Not clipped, x / 80 m would grow to about 17 and
+    swamp the other inputs. y and the velocities are not clipped (the original clipped them):
+    they are bounded by the road and the speed limit anyway, and eq. (6) keeps paying above
+    30 m/s, so the agent has to see speed above 30 m/s.
+
+    `objects`: one row per other vehicle with |dx| < 80 m, ahead or behind, presence flag first.
+
+    | column | meaning | normalised |
+    |---|---|---|
+    | 0 | presence | exactly 1.0 (vehicle) or 0.0 (empty slot) |
+    | 1 | dx = x - x_ego | / 80 m, in (-1, 1) |
+    | 2 | dy = y - y_ego | / 20 m, within [-0.8, 0.8] between lanes |
+    | 3 | dv_x = v_x - v_x,ego | / 30 m/s, not clipped |
+    | 4 | dv_y = v_y - v_y,ego | / 15 m/s, not clipped |
+
+    Present rows come first, sorted by Euclidean distance to the ego (ties keep the simulator's
+    vehicle order, so the order is stable; the Flat baseline relies on it), then all-zero rows.
+    N = vehicles_count + controlled_vehicles - 1 = 50 by default: one slot per other vehicle on
+    the road, so every vehicle within 80 m always fits (fewer than the original's 100 rows, which
+    are half empty at best). If more objects are ever visible (obstacles added to the road), the
+    nearest N are kept and a warning is given once.
+
+    Differences from the original: it kept Kinematics' default `see_behind=False`, so vehicles
+    more than 10 m (two car lengths) behind the ego were never observed; we observe vehicles
+    behind within 80 m too (a driver checks the mirror before changing lanes). It clipped every
+    feature to [-1, 1]; we clip only the ego's x (see above).
+
+    ## Action: `Box(-1, 1, (2,), float32)` = (accel, steer)
+
+    | index | meaning | mapping |
+    |---|---|---|
+    | 0 | longitudinal acceleration | a > 0: 0.5 a * 6 m/s^2 (half the positive range, as the original); a <= 0: a * 6 m/s^2 |
+    | 1 | steering angle, applied at once | s * pi/20 rad, positive turns towards higher y (higher lane index) |
+
+    Values outside [-1, 1] are clipped; a wrong shape or a non-finite value raises ValueError.
+
+    ## Reward, eq. (6)
+
+    r = -1 on the step that fails (collision with a vehicle, or leaving the road), else
+    r = 0.4 * v_x / v_max with v_max = 30 m/s and v_x the ego's velocity projected on the lane
+    direction at its position (m/s). No clipping: above 30 m/s r exceeds 0.4 (up to 0.53 at the
+    40 m/s limit), and r < 0 when the ego drives backwards or faces against the road.
+
+    ## Episode end
+
+    - terminated: collision (`vehicle.crashed`) or off the road (`not vehicle.on_road`: more than
+      half a lane width outside the outer lanes), the failure of eq. (6); `info["failure"]` True.
+      With `offroad_terminal=False` leaving the road is neither a failure nor an end.
+    - truncated: after `duration * policy_frequency` = 400 steps (40 s).
+
+    ## Starting state
+
+    highway-env's random traffic; the ego in a random lane, its speed then set to 15 m/s (the
+    default 25 m/s start tends to crash at once). `reset(seed=s)`: same seed, same traffic, and
+    the same episode bit for bit for the same actions.
+
+    ## step() info
+
+    `failure` (bool, see above), `speed` (v_x of eq. (6), m/s), `crashed`, `offroad` (bools).
+
+    ## Arguments
+
+    `HighwayEnv(render_mode=None, **config_overrides)`: `render_mode` is None, "rgb_array" or
+    "human" (highway-env's own renderer). Keywords override keys of highway-env's highway config
+    (`HIGHWAY_CONFIG` and highway-env's other defaults, e.g. `vehicles_count`, `duration`,
+    `screen_width`); an unknown key raises ValueError. `action` is merged into ours and must stay
+    a two-axis `ContinuousAction`; `observation` and highway-env's reward keys
+    (`collision_reward`, `reward_speed_range`, ...) would have no effect here and raise ValueError.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
+    INITIAL_SPEED = 15.0  # m/s, ego speed after reset
+    POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
+
+    def __init__(self, render_mode=None, **config_overrides):
+        from highway_env.envs.highway_env import HighwayEnv as HighwaySim
+
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}; accepted: None, 'rgb_array', 'human'")
+        self.render_mode = render_mode
+        self.config = highway_config(HighwaySim.default_config(), config_overrides)
+        sim_config = dict(self.config, observation=HIGHWAY_NULL_OBSERVATION)
+        self.sim = HighwaySim(config=sim_config, render_mode=render_mode)
+        self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
+
+        r = HIGHWAY_CONFIG["observation"]["features_range"]
+        self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
+        self.scale = 1.0 / self.feature_range
+        self.slots = max(1, self.config["vehicles_count"] + self.config["controlled_vehicles"] - 1)
+        self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
+        self.steps = 0
+        self.warned_overflow = False
+
+        self.observation_space = gymnasium.spaces.Dict({
+            "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
+            "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 5), np.float32),
+        })
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    @property
+    def np_random(self):
+        """The simulator's generator, which draws the traffic of every reset (seeded by reset)."""
+        return self.sim.np_random
+
+    @property
+    def vehicle(self):
+        """The ego vehicle (highway-env `Vehicle`)."""
+        return self.sim.vehicle
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if options:
+            raise ValueError(f"options={options!r}; HighwayEnv.reset accepts no options")
+        self.sim.reset(seed=seed)
+        self.sim.vehicle.speed = self.INITIAL_SPEED
+        self.steps = 0
+        return self.observe(), {"speed": self.forward_speed()}
+
+    def step(self, action):
+        accel, steer = highway_check_action(action)
+        if accel > 0.0:
+            accel *= self.POSITIVE_ACCEL_SCALE
+        self.sim.step(np.array([accel, steer]))
+        self.steps += 1
+
+        ego = self.sim.vehicle
+        offroad = not ego.on_road
+        failure = bool(ego.crashed or (self.config["offroad_terminal"] and offroad))
+        v_x = self.forward_speed()
+        reward = -1.0 if failure else 0.4 * v_x / self.V_MAX  # eq. (6)
+        truncated = self.steps >= self.max_steps
+        info = {"failure": failure, "speed": v_x, "crashed": bool(ego.crashed), "offroad": offroad}
+        return self.observe(), reward, failure, truncated, info
+
+    def forward_speed(self):
+        """The ego's velocity along the lane direction at its position, m/s (v_x of eq. (6))."""
+        ego = self.sim.vehicle
+        lane = ego.lane
+        lane_heading = lane.heading_at(lane.local_coordinates(ego.position)[0])  # rad
+        return float(ego.speed * math.cos(ego.heading - lane_heading))
+
+    def observe(self):
+        """The observation dict (see the class docstring), from the simulator's vehicles."""
+        ego = self.sim.vehicle
+        road = self.sim.road
+        ex, ey = ego.position
+        evx, evy = ego.speed * math.cos(ego.heading), ego.speed * math.sin(ego.heading)
+        state = np.array([min(1.0, max(-1.0, ex * self.scale[0])),
+                          ey * self.scale[1], evx * self.scale[2], evy * self.scale[3]], np.float32)
+
+        objects = np.zeros((self.slots, 5), np.float32)
+        others = [v for v in road.vehicles if v is not ego] + road.objects
+        if others:
+            kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in others])
+            rel = np.empty((len(others), 4))
+            rel[:, 0] = kin[:, 0] - ex
+            rel[:, 1] = kin[:, 1] - ey
+            rel[:, 2] = kin[:, 2] * np.cos(kin[:, 3]) - evx
+            rel[:, 3] = kin[:, 2] * np.sin(kin[:, 3]) - evy
+            rel = rel[np.abs(rel[:, 0]) < self.feature_range[0]]
+            order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")
+            if len(order) > self.slots:
+                if not self.warned_overflow:
+                    warnings.warn(f"{len(order)} vehicles within {self.feature_range[0]:g} m but only "
+                                  f"{self.slots} slots; keeping the nearest", stacklevel=2)
+                    self.warned_overflow = True
+                order = order[:self.slots]
+            objects[:len(order), 0] = 1.0
+            objects[:len(order), 1:] = rel[order] * self.scale
+        return {"state": state, "objects": objects}
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self.render_mode == "rgb_array" and self.sim.viewer is None:
+            from highway_env.envs.common.graphics import EnvViewer
+
+            self.sim.viewer = EnvViewer(self.sim)
+            # highway-env stops drawing under SDL's dummy video driver, which offscreen
+            # drawing does not need: without this, headless frames come back black.
+            self.sim.viewer.enabled = True
+        return self.sim.render()
+
+    def close(self):
+        self.sim.close()
+
+
+def highway_config(sim_defaults, overrides):
+    """HIGHWAY_CONFIG with `overrides` applied, validated against highway-env's config keys."""
+    config = copy.deepcopy(sim_defaults)
+    config.update(copy.deepcopy(HIGHWAY_CONFIG))
+    for key, value in overrides.items():
+        if key in HIGHWAY_OWN_KEYS:
+            raise ValueError(f"config key {key!r} cannot be overridden: HighwayEnv computes its "
+                             "own observation and the reward of eq. (6) (see its docstring)")
+        if key not in sim_defaults:
+            accepted = ", ".join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))
+            raise ValueError(f"unknown highway config key {key!r}; accepted: {accepted}")
+        if key == "action":
+            value = dict(config["action"], **value)
+            if (value.get("type") != "ContinuousAction" or not value.get("longitudinal", True)
+                    or not value.get("lateral", True)):
+                raise ValueError(f"action={value!r}; the action must stay a ContinuousAction "
+                                 "with longitudinal and lateral control")
+        config[key] = value
+    return config
+
+
+def highway_check_action(action):
+    """(accel, steer) as floats in [-1, 1]; ValueError on a wrong shape or a non-finite value."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (2,):
+        raise ValueError(f"action {action!r} has shape {a.shape}; expected (2,) = (accel, steer)")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action {action!r} is not finite; expected (accel, steer) in [-1, 1]")
+    a = np.clip(a, -1.0, 1.0)
+    return float(a[0]), float(a[1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,8 +458,32 @@ SENSOR = {  # the object sensor's box in metres and the scales its positions are
 }
 
 
+def arch_key(env_name):
+    """The column of Table III an env uses: "highway", or "cones" (Country Road and Parking)."""
+    return "highway" if env_name == "highway" else "cones"
+
+
 def arch_for(env_name):
-    return ARCH["highway" if env_name == "highway" else "cones"]
+    return ARCH[arch_key(env_name)]
+
+
+# Table III. Conv2D(out channels, kernel (rows, cols), stride (rows, cols)), each + ReLU, no
+# padding; then Flatten, FC(fc) + ReLU. Rows run along y, columns along x (see CNNExtractor), so
+# highway's 1 x 7 kernels slide along the road.
+CNN_ARCH = {
+    "cones": dict(conv=((32, (8, 8), (4, 4)), (64, (4, 4), (2, 2)), (64, (3, 3), (1, 1))), fc=256),
+    "highway": dict(conv=((32, (1, 7), (1, 3)), (16, (1, 7), (1, 3)), (16, (2, 3), (1, 2))), fc=256),
+}
+
+# Occupancy grid of each env (agent.md, "CNN"). cell in m. `max_cols`: object-table columns
+# whose per-cell maximum is a channel (occupancy: a cell holding a left and a right cone shows
+# both). `nearest_cols`: columns copied from the nearest object in the cell (signed features,
+# which neither a sum nor a maximum of two vehicles would describe).
+GRID = {
+    "parking": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),  # is_left, is_right
+    "countryroad": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),
+    "highway": dict(cell=3.0, max_cols=(0,), nearest_cols=(1, 2, 3, 4)),  # presence; dx, dy, dv_x, dv_y
+}
 
 
 def mlp(in_features, sizes):
@@ -195,6 +509,50 @@ class LFF(nn.Module):
 
     def forward(self, x):
         return torch.sin(math.pi * self.linear(x))
+
+
+class PositionalEncoding(nn.Module):
+    """Fixed axis-aligned sinusoidal encoding of each feature (NeRF), no trainable parameters.
+    Positional+DS of Table V replaces the LFF layer of LFF-DS's phi with it.
+
+    PE(x) = (sin(2^k pi x_i), cos(2^k pi x_i)) for k = 0, 1, ... and every feature i, ordered by
+    octave k, then sin before cos, then feature i. The first out_features of these are kept: when
+    out_features is not a multiple of 2 * in_features, the last octave is partial (its sin terms
+    for the first features, then its cos terms), so the width always equals the LFF layer's.
+    """
+
+    def __init__(self, in_features: int, out_features: int):
+        super().__init__()
+        if in_features < 1 or out_features < 1:
+            raise ValueError(f"in_features and out_features must be >= 1, got {in_features}, {out_features}")
+        self.in_features, self.out_features = in_features, out_features
+        n_octaves = math.ceil(out_features / (2 * in_features))
+        # Powers of two stay exact in any float dtype; pi is applied in forward at the input's precision.
+        self.register_buffer("octaves", 2.0 ** torch.arange(n_octaves, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        phase = math.pi * x.unsqueeze(-2) * self.octaves.to(x.dtype).unsqueeze(-1)  # (..., K, F) rad
+        return torch.cat([phase.sin(), phase.cos()], dim=-1).flatten(-2)[..., : self.out_features]
+
+
+class SirenLayer(nn.Module):
+    """Sine layer sin(omega_0 (W x + b)) with SIREN's initialisation (Sitzmann et al. 2020).
+    SIREN+DS of Table V builds all of phi from these, at LFF-DS's widths.
+
+    Init: first layer W ~ U(-1/in, 1/in); later layers W ~ U(-sqrt(6/in)/omega_0, +sqrt(6/in)/omega_0),
+    keeping pre-activations of unit order at every depth; b keeps nn.Linear's default, as SIREN's
+    reference code does.
+    """
+
+    def __init__(self, in_features: int, out_features: int, omega_0: float = 30.0, is_first: bool = False):
+        super().__init__()
+        self.omega_0 = omega_0
+        self.linear = nn.Linear(in_features, out_features)
+        bound = 1.0 / in_features if is_first else math.sqrt(6.0 / in_features) / omega_0
+        nn.init.uniform_(self.linear.weight, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sin(self.omega_0 * self.linear(x))
 
 
 class DeepSets(nn.Module):
@@ -224,20 +582,158 @@ class DeepSets(nn.Module):
         return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
 
 
-def make_phi(name, in_features, sizes, b_cut):
-    """The item encoder phi of each Deep Sets variant: (module, output width)."""
-    if name == "lffds":  # LFF replaces phi's first FC layer, no activation after it
-        phi = nn.Sequential(LFF(in_features, sizes[0], b_cut), *mlp(sizes[0], sizes[1:]))
+def make_phi(name: str, in_features: int, sizes, b_cut: float) -> tuple[nn.Module, int]:
+    """Item encoder phi of a Deep Sets variant and its output width (Tables III and V).
+
+    Every variant has the layer widths `sizes` and differs only in how the first layer lifts the
+    features: LFF (lffds, no activation after it), FC + ReLU (ds), fixed PositionalEncoding
+    (positional), or SIREN layers throughout (siren). b_cut is used by lffds only.
+    """
+    first, rest = sizes[0], tuple(sizes[1:])
+    if name == "lffds":
+        phi = nn.Sequential(LFF(in_features, first, b_cut), *mlp(first, rest))
     elif name == "ds":
         phi = mlp(in_features, sizes)
     elif name == "positional":
-        phi = nn.Sequential(PositionalEncoding(in_features, sizes[0]), *mlp(sizes[0], sizes[1:]))
+        phi = nn.Sequential(PositionalEncoding(in_features, first), *mlp(first, rest))
     elif name == "siren":
-        phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in
-                              enumerate(zip((in_features,) + tuple(sizes[:-1]), sizes))))
+        widths = (in_features, *sizes)
+        phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
     else:
         raise ValueError(f"no Deep Sets item encoder named {name!r}")
     return phi, sizes[-1]
+
+
+def _table_dims(observation_space) -> tuple[int, int, int]:
+    """(S, N, F) of a Dict space holding "state" (S,) and "objects" (N, 1 + F)."""
+    try:
+        state_shape, objects_shape = observation_space["state"].shape, observation_space["objects"].shape
+    except (KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"observation_space must be a Dict with Box 'state' and 'objects', got {observation_space!r}") from e
+    if len(state_shape) != 1 or len(objects_shape) != 2 or objects_shape[1] < 2:
+        raise ValueError(f"expected state (S,) and objects (N, 1 + F) with F >= 1, got {state_shape} and {objects_shape}")
+    return state_shape[0], objects_shape[0], objects_shape[1] - 1
+
+
+class FlatExtractor(nn.Module):
+    """MLP (FC + ReLU layers `sizes`) on the flattened object table, presence flags included,
+    concatenated with state'; the Flat row of Table II (Table III: FC(512), FC(256) / FC(256), FC(256)).
+
+    The object table enters in the environment's row order (nearest first), the fixed ordering
+    the paper says Flat depends on. state' is the state itself, or FC(state_fc) + ReLU of it
+    (highway: 64), exactly as in the Deep Sets extractor, so only the object encoder differs.
+    out_dim = sizes[-1] + (state_fc or S).
+    """
+
+    def __init__(self, observation_space, sizes, state_fc: int | None = None):
+        super().__init__()
+        state_dim, n_slots, n_features = _table_dims(observation_space)
+        self.net = mlp(n_slots * (1 + n_features), sizes)
+        self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
+        self.out_dim = sizes[-1] + (state_fc or state_dim)
+
+    def forward(self, obs: dict) -> torch.Tensor:
+        return torch.cat([self.net(obs["objects"].flatten(1)), self.state_net(obs["state"])], dim=-1)
+
+
+def _conv_out(size: int, kernel: int, stride: int) -> int:
+    return (size - kernel) // stride + 1
+
+
+def _smallest_input(conv, axis: int) -> int:
+    """Fewest cells along `axis` (0 rows, 1 columns) for which the no-padding stack yields >= 1."""
+    size = 1
+    for _, kernel, stride in reversed(conv):
+        size = (size - 1) * stride[axis] + kernel[axis]
+    return size
+
+
+class CNNExtractor(nn.Module):
+    """CNN (Table III convolutions, no padding, Flatten, FC(256) + ReLU) on an occupancy grid of
+    the objects, concatenated with state'; the CNN row of Table II.
+
+    Grid, built inside forward from the object table (grid()): the sensor box in metres
+    (SENSOR[env]) cut into square cells of `cell` m (default GRID[env]: 1 m on parking and
+    countryroad, 3 m on highway; `--grid-cell` overrides it). Axes: grid[b, c, i, j], row i
+    covers y in [y_lo + i cell, y_lo + (i + 1) cell), column j covers x in [x_lo + j cell, ...),
+    ego frame, so i grows to the car's left and j forward. H = ceil((y_hi - y_lo) / cell),
+    W = ceil((x_hi - x_lo) / cell); an object at exactly x_hi or y_hi falls in the last cell,
+    one outside the box is dropped. Channels: parking and countryroad one per cone colour
+    (is_left, is_right; 1 where a cone of that colour lies, 60 x 60 cells); highway presence
+    plus (dx, dy, dv_x, dv_y) of the nearest vehicle in the cell (14 x 54 cells). Any number of
+    objects may share a cell. state' as in FlatExtractor. out_dim = 256 + (state_fc or S).
+    """
+
+    def __init__(self, observation_space, env_name: str, cell: float | None = None):
+        super().__init__()
+        key = arch_key(env_name)
+        state_dim, _, n_features = _table_dims(observation_space)
+        grid = GRID[env_name]
+        self.max_cols, self.nearest_cols = grid["max_cols"], grid["nearest_cols"]
+        if max(self.max_cols + self.nearest_cols) > n_features:
+            raise ValueError(f"{env_name} CNN reads object columns {self.max_cols + self.nearest_cols}, "
+                             f"but the observation has only {1 + n_features} columns")
+        self.cell = grid["cell"] if cell is None else float(cell)  # m
+        if not (math.isfinite(self.cell) and self.cell > 0):
+            raise ValueError(f"grid cell must be a positive number of metres, got {cell!r}")
+        sensor = SENSOR[env_name]
+        self.x_lo, self.x_hi = sensor["x"]  # m
+        self.y_lo, self.y_hi = sensor["y"]  # m
+        self.scale_x, self.scale_y = sensor["scale"]  # m per normalised unit
+        # round() keeps e.g. 60 m / 1 m at 60 cells despite float error.
+        self.height = math.ceil(round((self.y_hi - self.y_lo) / self.cell, 9))
+        self.width = math.ceil(round((self.x_hi - self.x_lo) / self.cell, 9))
+
+        conv, layers = CNN_ARCH[key]["conv"], []
+        rows, cols, channels = self.height, self.width, len(self.max_cols) + len(self.nearest_cols)
+        min_rows, min_cols = _smallest_input(conv, 0), _smallest_input(conv, 1)
+        if rows < min_rows or cols < min_cols:
+            raise ValueError(
+                f"grid cell {self.cell} m gives a {rows} x {cols} (y x x) grid on {env_name}, but the "
+                f"Table III convolutions need at least {min_rows} x {min_cols} cells: use a cell of at most "
+                f"{min((self.y_hi - self.y_lo) / min_rows, (self.x_hi - self.x_lo) / min_cols):.4g} m")
+        for out_channels, kernel, stride in conv:
+            layers += [nn.Conv2d(channels, out_channels, kernel, stride), nn.ReLU()]
+            rows, cols, channels = _conv_out(rows, kernel[0], stride[0]), _conv_out(cols, kernel[1], stride[1]), out_channels
+        fc, state_fc = CNN_ARCH[key]["fc"], ARCH[key]["state_fc"]
+        self.net = nn.Sequential(*layers, nn.Flatten(), *mlp(channels * rows * cols, (fc,)))
+        self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
+        self.out_dim = fc + (state_fc or state_dim)
+
+    def grid(self, objects: torch.Tensor) -> torch.Tensor:
+        """Occupancy grid (B, C, H, W) of an object table (B, N, 1 + F), on its device and dtype."""
+        batch, n_slots, _ = objects.shape
+        cells = self.height * self.width
+        x = objects[..., 1] * self.scale_x  # m, ego frame
+        y = objects[..., 2] * self.scale_y  # m
+        inside = ((objects[..., 0] > 0.5) & (x >= self.x_lo) & (x <= self.x_hi)
+                  & (y >= self.y_lo) & (y <= self.y_hi))
+        col = ((x - self.x_lo) / self.cell).floor().clamp(0, self.width - 1).long()
+        row = ((y - self.y_lo) / self.cell).floor().clamp(0, self.height - 1).long()
+        batch_offset = torch.arange(batch, device=objects.device).unsqueeze(1) * cells
+        # Dropped objects go to one spare cell past the end, cut off below: no masking, no sync.
+        target = torch.where(inside, batch_offset + row * self.width + col, batch * cells)  # (B, N)
+
+        n_max = len(self.max_cols)
+        flat = objects.new_zeros(batch * cells + 1, n_max + len(self.nearest_cols))  # (B * H * W + 1, C)
+        if self.max_cols:
+            values = objects[..., list(self.max_cols)].reshape(batch * n_slots, n_max)
+            flat[:, :n_max].scatter_reduce_(0, target.reshape(-1, 1).expand_as(values), values, "amax")
+        if self.nearest_cols:
+            # The nearest object of each cell wins: rank objects by distance (unique ranks break
+            # ties), take each cell's lowest rank, write only the winners' features.
+            distance = torch.where(inside, torch.hypot(x, y), torch.inf)  # m
+            order = distance.argsort(dim=1)
+            rank = torch.empty_like(order).scatter_(1, order, torch.arange(n_slots, device=objects.device).expand(batch, -1))
+            best = torch.full((batch * cells + 1,), n_slots, dtype=rank.dtype, device=objects.device)
+            best.scatter_reduce_(0, target.reshape(-1), rank.reshape(-1), "amin")
+            winner = inside & (best.gather(0, target.reshape(-1)).view_as(rank) == rank)
+            values = objects[..., list(self.nearest_cols)].reshape(batch * n_slots, -1)
+            flat[:, n_max:].index_put_((torch.where(winner, target, batch * cells).reshape(-1),), values)
+        return flat[:-1].reshape(batch, self.height, self.width, -1).permute(0, 3, 1, 2)
+
+    def forward(self, obs: dict) -> torch.Tensor:
+        return torch.cat([self.net(self.grid(obs["objects"])), self.state_net(obs["state"])], dim=-1)
 
 
 def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None):
@@ -249,8 +745,10 @@ def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None
     n_features = observation_space["objects"].shape[1] - 1
     if b_cut is None:
         b_cut = 3.0 if env_name == "highway" else 30.0
-    if name in ("flat", "cnn"):
-        return make_baseline(name, observation_space, env_name, grid_cell)
+    if name == "flat":
+        return FlatExtractor(observation_space, arch["flat"], arch["state_fc"])
+    if name == "cnn":
+        return CNNExtractor(observation_space, env_name, grid_cell)
     phi, phi_out = make_phi(name, n_features, arch["phi"], b_cut)
     return DeepSets(phi, phi_out, arch["rho"], state_dim, arch["state_fc"])
 
@@ -259,7 +757,6 @@ def count_parameters(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
-# BASELINES
 
 
 # ---------------------------------------------------------------------------------------------
@@ -972,7 +1469,65 @@ def build_parser():
                           help="duration of --bench")
     commands.add_argument("--list-extractors", action="store_true",
                           help="print each extractor's parameter count per env")
+    commands.add_argument("--seeds", type=parse_seeds, metavar="LIST",
+                          help="train one run per seed, e.g. 0-9 or 0,3,5, each in its own folder "
+                               "<out or runs>/<env>-<extractor>-s<seed>")
+    commands.add_argument("--jobs", type=int, default=1,
+                          help="with --seeds: runs at a time, each its own process")
     return parser
+
+
+def parse_seeds(text):
+    """'0-9', '0,3,5' or '0-2,7' as a list of ints."""
+    seeds = []
+    for part in text.split(","):
+        lo, sep, hi = part.partition("-")
+        try:
+            seeds += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a seed list such as 0-9 or 0,3,5")
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{text!r} gives no seeds or repeats one")
+    return seeds
+
+
+def train_seeds(argv, args):
+    """One training per seed, `args.jobs` at a time, each a separate `lffds.py` process that
+    logs to <run folder>/log.txt. A cluster's job array runs the same per-seed commands."""
+    if args.jobs < 1:
+        raise ValueError(f"jobs={args.jobs} is not accepted: expected a positive integer")
+    parent = args.out or "runs"
+    drop = {"--seeds", "--jobs", "--out", "--seed"}
+    base, skip = [], False
+    for a in argv:  # the command line without the options set per run
+        if skip:
+            skip = False
+            continue
+        name = a.split("=")[0]
+        if name in drop:
+            skip = "=" not in a
+            continue
+        base.append(a)
+    pending, running, failed = list(args.seeds), [], []
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            seed = pending.pop(0)
+            out = os.path.join(parent, f"{args.env}-{args.extractor}-s{seed}")
+            os.makedirs(out, exist_ok=True)
+            cmd = [sys.executable, os.path.abspath(__file__), *base, "--seed", str(seed), "--out", out]
+            log = open(os.path.join(out, "log.txt"), "a")
+            print("started:", " ".join(cmd[1:]), file=sys.stderr)
+            running.append((seed, out, log, subprocess.Popen(cmd, stdout=log, stderr=log)))
+        time.sleep(1.0)
+        for job in [j for j in running if j[3].poll() is not None]:
+            running.remove(job)
+            seed, out, log, proc = job
+            log.close()
+            print(f"seed {seed} finished with exit code {proc.returncode} ({out})", file=sys.stderr)
+            if proc.returncode:
+                failed.append(seed)
+    if failed:
+        raise SystemExit(f"runs of seeds {failed} failed: see their log.txt")
 
 
 def config_from_args(args):
@@ -1007,9 +1562,12 @@ def eval_command(args):
 
 def main(argv=None):
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args).resolved()
+        if args.seeds:
+            return train_seeds(argv, args)
         if args.list_extractors:
             return list_extractors()
         if args.bench:
