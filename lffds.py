@@ -28,6 +28,7 @@ import types
 import typing
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -1354,11 +1355,11 @@ def format_time(seconds):
     return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
 
 
-def load_agent(path, device="cpu"):
+def load_agent(path, device="cpu", render_mode=None):
     """The agent of a checkpoint or final agent file, with its config and env."""
     state = load_checkpoint(path)
     cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
-    env = make_env(cfg.env, **env_overrides(cfg))
+    env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
     agent.load_state_dict(state["model"])
     return agent.to(device), cfg, env
@@ -1411,6 +1412,510 @@ def bench(cfg, seconds=10.0):
     print(f"bench: env={cfg.env} updates_per_s={update_rate:.2f} env_steps_per_s={env_rate:.0f} "
           f"buffer_bytes_per_transition={per_transition:.0f}")
     return update_rate, env_rate, per_transition
+
+
+# ---------------------------------------------------------------------------------------------
+# Experiments: IQM over runs with stratified-bootstrap CIs, Tables II, IV, V, Fig. 4-7
+# ---------------------------------------------------------------------------------------------
+
+REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}
+"""Environment name -> column title, in the column order of Table II."""
+REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS",
+                 "siren": "SIREN+DS", "lffds": "LFF-DS"}
+"""Extractor name -> row title, in the row order of the tables."""
+TABLE2_ROWS = ("cnn", "flat", "ds", "lffds")
+TABLE5_ROWS = ("ds", "positional", "siren", "lffds")
+TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2), ("dyaw", "Δyaw [deg] ↓", 2),
+                  ("r_pose", "r_pose ↑", 3))
+REQUIRED_EVAL_VALUES = ("step", "episodes", "return_mean", "failure_rate")
+"""evals.csv columns that may not be empty (the others are empty where an env lacks them)."""
+BOOT_CHUNK_ELEMENTS = 1 << 22
+"""Resampled scores drawn at once (32 MiB of float64): bounds memory for many runs."""
+
+
+# --- statistics: IQM and the stratified bootstrap (Agarwal et al. 2021) -----------------------------------------------------------------------------
+
+def iqm(scores, axis=-1):
+    """Interquartile mean along `axis`: rliable's 25 % trimmed mean, which cuts floor(0.25 n)
+    scores from each end (n = 10 keeps the middle 6; n < 4 trims nothing) and averages the rest.
+    Vectorised, so the bootstrap calls it once on a (resamples, n) array."""
+    x = np.moveaxis(np.asarray(scores, dtype=float), axis, -1)
+    n = x.shape[-1]
+    if n == 0:
+        raise ValueError(f"iqm needs at least one score along axis {axis}, got shape {x.shape}")
+    if np.isnan(x).any():
+        raise ValueError("iqm got NaN scores; drop missing values before aggregating")
+    k = n // 4  # floor(0.25 n) as scipy.stats.trim_mean, which rliable calls
+    if k:
+        x = np.partition(x, (k, n - k - 1), axis=-1)  # only the two cut points need ordering
+    return x[..., k:n - k].mean(axis=-1)
+
+
+def mean_task_iqm(scores_per_task):
+    """Aggregate over tasks: the mean of each task's IQM (with one task, that task's IQM).
+    Each entry has shape (..., n_task); the result has the shape of the leading dims."""
+    return np.mean([iqm(s) for s in scores_per_task], axis=0)
+
+
+def stratified_bootstrap_ci(scores_per_task, statistic=mean_task_iqm, n_boot=50_000, ci=0.95,
+                            seed=0):
+    """Point value and percentile confidence interval of an aggregate over tasks.
+
+    scores_per_task: one 1-D array of run scores per task (tasks may have different run counts).
+    statistic: maps a list of per-task arrays of shape (..., n_task) to an array of the leading
+    shape (e.g. `mean_task_iqm`; `lambda t: iqm(np.concatenate(t, -1))` pools the runs).
+    Each resample draws every task's runs with replacement from that task only (stratified),
+    all resamples at once; the interval is the central `ci` of the bootstrap distribution
+    (rliable's percentile interval). Returns (point, low, high) as floats.
+    """
+    tasks = [np.asarray(s, dtype=float) for s in scores_per_task]
+    if not tasks:
+        raise ValueError("stratified_bootstrap_ci needs at least one task, got none")
+    for i, t in enumerate(tasks):
+        if t.ndim != 1 or t.size == 0:
+            raise ValueError(f"task {i}: expected a non-empty 1-D array of run scores, got shape {t.shape}")
+        if not np.isfinite(t).all():
+            raise ValueError(f"task {i}: scores must be finite, got {t}")
+    if not 0.0 < ci < 1.0:
+        raise ValueError(f"ci must lie in (0, 1), got {ci}")
+    if int(n_boot) != n_boot or n_boot < 1:
+        raise ValueError(f"n_boot must be a positive integer, got {n_boot}")
+    n_boot = int(n_boot)
+    point = np.asarray(statistic(tasks))
+    if point.ndim != 0:
+        raise ValueError(f"statistic must map the per-task 1-D arrays to a scalar, got shape {point.shape}")
+    rng = np.random.default_rng(seed)
+    chunk = max(1, BOOT_CHUNK_ELEMENTS // sum(t.size for t in tasks))
+    boot = np.empty(n_boot)
+    for start in range(0, n_boot, chunk):
+        m = min(chunk, n_boot - start)
+        resampled = [t[rng.integers(0, t.size, size=(m, t.size))] for t in tasks]
+        values = np.asarray(statistic(resampled))
+        if values.shape != (m,):
+            raise ValueError(f"statistic must map per-task arrays of shape (resamples, n_task) to "
+                             f"shape (resamples,) = ({m},), got {values.shape}")
+        boot[start:start + m] = values
+    low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
+    return float(point), float(low), float(high)
+
+
+# --- run folders ----------------------------------------------------------------------------
+
+def load_runs(paths):
+    """Read run folders. `paths`: one path or a list; each is a run folder (holds config.json)
+    or a folder searched recursively for run folders. Returns one dict per run:
+    {"path", "config", "env", "extractor", "seed", "steps", "b_cut", "evals"}, where "evals"
+    maps each evals.csv column to an array over evaluations ("returns": a list of per-episode
+    return arrays; empty cells are NaN)."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    runs, seen = [], set()
+    for root in map(Path, paths):
+        if not root.is_dir():
+            raise FileNotFoundError(f"runs folder {root} does not exist or is not a folder")
+        if (root / "config.json").is_file():
+            configs = [root / "config.json"]
+        else:
+            configs = sorted(root.rglob("config.json"))
+        if not configs:
+            raise FileNotFoundError(f"no runs in {root}: no config.json in it or below it "
+                                    f"(expected a run folder or a folder of run folders)")
+        for config_path in configs:
+            run_dir = config_path.parent.resolve()
+            if run_dir not in seen:
+                seen.add(run_dir)
+                runs.append(_load_run(config_path.parent))
+    return runs
+
+
+def _load_run(run_dir):
+    config_path = run_dir / "config.json"
+    try:
+        config = json.loads(config_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{config_path}: not valid JSON ({err})") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{config_path}: expected a JSON object, got {type(config).__name__}")
+    missing = [k for k in ("env", "extractor", "seed", "steps", "b_cut") if k not in config]
+    if missing:
+        raise ValueError(f"{config_path}: missing keys {missing}")
+    if config["env"] not in REPORT_ENVS:
+        raise ValueError(f"{config_path}: env {config['env']!r} is not one of {list(REPORT_ENVS)}")
+    if config["extractor"] not in REPORT_AGENTS:
+        raise ValueError(f"{config_path}: extractor {config['extractor']!r} is not one of "
+                         f"{list(REPORT_AGENTS)}")
+    if not isinstance(config["seed"], int):
+        raise ValueError(f"{config_path}: seed must be an integer, got {config['seed']!r}")
+    if not isinstance(config["steps"], int) or config["steps"] < 1:
+        raise ValueError(f"{config_path}: steps must be a positive integer, got {config['steps']!r}")
+    b_cut = config["b_cut"]
+    if b_cut is not None and (not isinstance(b_cut, (int, float)) or not b_cut > 0):
+        raise ValueError(f"{config_path}: b_cut must be a positive number or null, got {b_cut!r}")
+    return {"path": run_dir, "config": config, "env": config["env"],
+            "extractor": config["extractor"], "seed": config["seed"], "steps": config["steps"],
+            "b_cut": None if b_cut is None else float(b_cut),
+            "evals": _load_evals(run_dir / "evals.csv")}
+
+
+def _load_evals(path):
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (every run folder needs evals.csv)")
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ValueError(f"{path}: empty file, expected the header {','.join(EVAL_HEADER)}")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in EVAL_HEADER if c not in header]
+    if missing:
+        raise ValueError(f"{path}: header lacks columns {missing}; expected {','.join(EVAL_HEADER)}")
+    col = {c: header.index(c) for c in EVAL_HEADER}
+    evals = {c: [] for c in EVAL_HEADER}
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{path} line {line}: {len(row)} fields, the header has {len(header)}")
+        try:
+            for c in EVAL_HEADER[:-1]:
+                text = row[col[c]].strip()
+                if not text and c in REQUIRED_EVAL_VALUES:
+                    raise ValueError(f"column {c} is empty")
+                value = float(text) if text else math.nan
+                if c in REQUIRED_EVAL_VALUES and not math.isfinite(value):
+                    raise ValueError(f"column {c} is {text!r}, expected a finite number")
+                evals[c].append(value)
+            returns = np.array(row[col["returns"]].split(), dtype=float)
+        except ValueError as err:
+            raise ValueError(f"{path} line {line}: {err}") from None
+        if returns.size != evals["episodes"][-1]:
+            raise ValueError(f"{path} line {line}: {returns.size} returns for "
+                             f"episodes={evals['episodes'][-1]:g}")
+        evals["returns"].append(returns)
+    for c in EVAL_HEADER[:-1]:
+        evals[c] = np.array(evals[c], dtype=float)
+    for c in ("step", "episodes"):
+        if (evals[c] != np.round(evals[c])).any():
+            raise ValueError(f"{path}: column {c} must hold integers, got {evals[c]}")
+        evals[c] = evals[c].astype(np.int64)
+    if (np.diff(evals["step"]) <= 0).any():
+        raise ValueError(f"{path}: steps must increase from row to row, got {evals['step']}")
+    return evals
+
+
+# --- aggregation ----------------------------------------------------------------------------
+
+def _group_runs(runs):
+    """Agents per env: one group per extractor, split by b_cut where its runs use several."""
+    by_pair = {}
+    for run in runs:
+        by_pair.setdefault((run["env"], run["extractor"]), []).append(run)
+    groups = []
+    for (env, extractor), pair_runs in by_pair.items():
+        b_cuts = sorted({r["b_cut"] for r in pair_runs}, key=lambda b: -math.inf if b is None else b)
+        split = len(b_cuts) > 1
+        for b_cut in b_cuts if split else [None]:
+            members = [r for r in pair_runs if not split or r["b_cut"] == b_cut]
+            label = REPORT_AGENTS[extractor]
+            if split:
+                label += " (b_cut=null)" if b_cut is None else f" (b_cut={b_cut:g})"
+            order = (list(REPORT_AGENTS).index(extractor), -math.inf if b_cut is None else b_cut)
+            groups.append({"env": env, "extractor": extractor, "b_cut": b_cut, "split": split,
+                           "label": label, "order": order, "runs": members})
+    groups.sort(key=lambda g: (list(REPORT_ENVS).index(g["env"]), g["order"]))
+    return groups
+
+
+def _cell(values, steps, n_boot, seed):
+    """IQM over runs with its CI, the run count and the evaluation steps behind it."""
+    point, low, high = stratified_bootstrap_ci([np.array(values)], mean_task_iqm, n_boot, seed=seed)
+    return {"point": point, "low": low, "high": high, "n": len(values),
+            "steps": (min(steps), max(steps))}
+
+
+def _final_cell(runs, metric, n_boot, seed):
+    """Each run's last evaluation (runs whose last value of `metric` is empty are left out)."""
+    values = [r["evals"][metric][-1] for r in runs if math.isfinite(r["evals"][metric][-1])]
+    steps = [r["evals"]["step"][-1] for r in runs if math.isfinite(r["evals"][metric][-1])]
+    return _cell(values, steps, n_boot, seed) if values else None
+
+
+def _early_cell(runs, metric, fraction, n_boot, seed):
+    """Each run's first evaluation at or after `fraction` of its planned steps (Fig. 6)."""
+    values, steps = [], []
+    for r in runs:
+        reached = np.flatnonzero(r["evals"]["step"] >= fraction * r["steps"])
+        if reached.size and math.isfinite(r["evals"][metric][reached[0]]):
+            values.append(r["evals"][metric][reached[0]])
+            steps.append(r["evals"]["step"][reached[0]])
+    return _cell(values, steps, n_boot, seed) if values else None
+
+
+def _curve(runs, metric, n_boot, seed):
+    """IQM and CI at each evaluation step over the runs that have that step."""
+    curve = []
+    for step in sorted({int(s) for r in runs for s in r["evals"]["step"]}):
+        values = []
+        for r in runs:
+            hit = np.flatnonzero(r["evals"]["step"] == step)
+            if hit.size and math.isfinite(r["evals"][metric][hit[0]]):
+                values.append(r["evals"][metric][hit[0]])
+        if values:
+            curve.append((step, _cell(values, [step] * len(values), n_boot, seed)))
+    return curve
+
+
+# --- text -----------------------------------------------------------------------------------
+
+def _steps_label(low, high=None):
+    """Environment steps as 100k, 1M, 1.5M; a range as 600k-1M."""
+    def one(s):
+        if s >= 1_000_000 and s % 100_000 == 0:
+            return f"{s / 1e6:g}M"
+        if s >= 1_000 and s % 100 == 0:
+            return f"{s / 1e3:g}k"
+        return str(s)
+    return one(low) if high is None or high == low else f"{one(low)}-{one(high)}"
+
+
+def _format(cell, decimals, with_steps=True):
+    if cell is None:
+        return "-"
+    d = decimals
+    where = f"n={cell['n']}, {_steps_label(*cell['steps'])}" if with_steps else f"n={cell['n']}"
+    return f"{cell['point']:.{d}f} [{cell['low']:.{d}f}, {cell['high']:.{d}f}] ({where})"
+
+
+def _markdown_table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _agent_table(groups, extractors, decimals):
+    """Rows: agents of `extractors` with data; columns: envs with data (Tables II and V)."""
+    chosen = [g for g in groups if g["extractor"] in extractors and g["final"]["return_mean"]]
+    envs = [e for e in REPORT_ENVS if any(g["env"] == e for g in chosen)]
+    labels = sorted({g["label"]: g["order"] for g in chosen}.items(), key=lambda kv: kv[1])
+    rows = []
+    for label, _ in labels:
+        row = [label]
+        for env in envs:
+            match = [g for g in chosen if g["env"] == env and g["label"] == label]
+            row.append(_format(match[0]["final"]["return_mean"], decimals) if match else "-")
+        rows.append(row)
+    return _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows) if rows else None
+
+
+def _curve_table(groups, metric, decimals):
+    """Rows: evaluation steps; columns: agents; cells: IQM [CI] (n) of `metric` at that step."""
+    steps = sorted({s for g in groups for s, _ in g["curve"][metric]})
+    rows = [[_steps_label(step)]
+            + [_format(dict(g["curve"][metric]).get(step), decimals, with_steps=False)
+               for g in groups] for step in steps]
+    return _markdown_table(["Step"] + [g["label"] for g in groups], rows)
+
+
+# --- report ---------------------------------------------------------------------------------
+
+def report(paths, out_dir, n_boot=50_000, seed=0):
+    """Aggregate the runs under `paths` into Tables II, IV, V and the data of Fig. 4-6, write
+    them to out_dir/report.md with the figures fig4_return.png, fig5_countryroad.png (with
+    Country Road runs) and fig6_bcut.png (with runs of one extractor at several b_cut), and
+    return the Markdown text. Cells: IQM over runs [95 % CI] (n runs, evaluation step(s));
+    n_boot and seed set the bootstrap of every cell."""
+    runs = load_runs(paths)
+    evaluated = [r for r in runs if r["evals"]["step"].size]
+    if not evaluated:
+        raise ValueError(f"none of the {len(runs)} runs in {paths} has an evaluation yet")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    groups = _group_runs(evaluated)
+    for g in groups:
+        metrics = ["return_mean"] + [m for m, _, _ in TABLE4_METRICS] * (g["env"] == "parking")
+        g["final"] = {m: _final_cell(g["runs"], m, n_boot, seed) for m in metrics}
+        metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] == "countryroad")
+        g["curve"] = {m: _curve(g["runs"], m, n_boot, seed) for m in metrics}
+    colours = {label: f"C{i % 10}" for i, label in
+               enumerate(dict.fromkeys(g["label"] for g in sorted(groups, key=lambda g: g["order"])))}
+
+    text = ["# Results", "",
+            f"{len(evaluated)} runs. Cells: IQM over runs [95 % percentile interval of a "
+            f"stratified bootstrap, {n_boot} resamples, seed {seed}] (n = runs, evaluation "
+            f"step(s) behind the cell; final = each run's last evaluation)."]
+    skipped = [r for r in runs if not r["evals"]["step"].size]
+    if skipped:
+        text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
+    table2 = _agent_table(groups, TABLE2_ROWS, 2)
+    if table2:
+        text += ["", "## Table II: final evaluation return", "", table2]
+    pose_agents = [g for g in groups if g["env"] == "parking"
+                   and any(g["final"][m] for m, _, _ in TABLE4_METRICS)]
+    if pose_agents:
+        rows = [[title] + [_format(g["final"][m], d) for g in pose_agents]
+                for m, title, d in TABLE4_METRICS]
+        text += ["", "## Table IV: final pose on Parking", "",
+                 _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
+    table5 = _agent_table(groups, TABLE5_ROWS, 2)
+    if table5:
+        text += ["", "## Table V: Fourier variants, final evaluation return", "", table5]
+
+    panels = []
+    for env in [e for e in REPORT_ENVS if any(g["env"] == e for g in groups)]:
+        env_groups = [g for g in groups if g["env"] == env]
+        text += ["", f"## Fig. 4 data: evaluation return over training, {REPORT_ENVS[env]}", "",
+                 _curve_table(env_groups, "return_mean", 2)]
+        panels.append((REPORT_ENVS[env], "evaluation return",
+                       [(g["label"], g["curve"]["return_mean"]) for g in env_groups]))
+    _plot_curve_panels(panels, colours, out_dir / "fig4_return.png")
+    figures = ["fig4_return.png"]
+
+    road = [g for g in groups if g["env"] == "countryroad"]
+    if road:
+        panels = []
+        for metric, title, d in (("failure_rate", "failure rate", 3),
+                                 ("speed_mean", "mean velocity [m/s]", 2)):
+            text += ["", f"## Fig. 5 data: {title} over training, Country Road", "",
+                     _curve_table(road, metric, d)]
+            panels.append(("Country Road", title, [(g["label"], g["curve"][metric]) for g in road]))
+        _plot_curve_panels(panels, colours, out_dir / "fig5_countryroad.png")
+        figures.append("fig5_countryroad.png")
+
+    sweeps = [g for g in groups if g["split"] and g["b_cut"] is not None]
+    if sweeps:
+        for g in sweeps:
+            g["early"] = _early_cell(g["runs"], "return_mean", 0.1, n_boot, seed)
+        rows = [[REPORT_ENVS[g["env"]], REPORT_AGENTS[g["extractor"]], f"{g['b_cut']:g}",
+                 _format(g["final"]["return_mean"], 2), _format(g["early"], 2)] for g in sweeps]
+        text += ["", "## Fig. 6 data: final return over b_cut", "",
+                 _markdown_table(["Env", "Agent", "b_cut", "final return",
+                                  "return after 10 % of the steps"], rows)]
+        _plot_bcut(sweeps, out_dir / "fig6_bcut.png")
+        figures.append("fig6_bcut.png")
+
+    text += ["", "Figures: " + ", ".join(figures), ""]
+    markdown = "\n".join(text)
+    (out_dir / "report.md").write_text(markdown, encoding="utf-8")
+    return markdown
+
+
+# --- figures --------------------------------------------------------------------------------
+
+def _plot_curve_panels(panels, colours, out_png):
+    """Side by side panels (title, ylabel, [(label, curve)]): IQM line with its CI band."""
+    from matplotlib.figure import Figure  # no pyplot: no global figure state, any backend
+    from matplotlib.ticker import FuncFormatter
+
+    fig = Figure(figsize=(4.5 * len(panels), 3.6), layout="constrained")
+    for ax, (title, ylabel, lines) in zip(np.atleast_1d(fig.subplots(1, len(panels))), panels):
+        for label, curve in lines:
+            steps = np.array([s for s, _ in curve])
+            cells = [c for _, c in curve]
+            ax.plot(steps, [c["point"] for c in cells], color=colours[label], label=label)
+            ax.fill_between(steps, [c["low"] for c in cells], [c["high"] for c in cells],
+                            color=colours[label], alpha=0.25, linewidth=0)
+        ax.set(title=title, xlabel="environment steps", ylabel=ylabel)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda s, _: _steps_label(int(s))))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.savefig(out_png, dpi=120)
+
+
+def _plot_bcut(sweeps, out_png):
+    """Fig. 6: IQM return over b_cut (log axis), final and after 10 % of the steps, per env."""
+    from matplotlib.figure import Figure
+
+    envs = [e for e in REPORT_ENVS if any(g["env"] == e for g in sweeps)]
+    fig = Figure(figsize=(4.5 * len(envs), 3.6), layout="constrained")
+    for ax, env in zip(np.atleast_1d(fig.subplots(1, len(envs))), envs):
+        for extractor in REPORT_AGENTS:
+            members = [g for g in sweeps if g["env"] == env and g["extractor"] == extractor]
+            for cells, style, when in (([g["final"]["return_mean"] for g in members], "o-", "final"),
+                                       ([g["early"] for g in members], "s--", "after 10 % of steps")):
+                points = [(g["b_cut"], c) for g, c in zip(members, cells) if c is not None]
+                if not points:
+                    continue
+                b = np.array([p for p, _ in points])
+                y = np.array([c["point"] for _, c in points])
+                err = np.array([[c["point"] - c["low"] for _, c in points],
+                                [c["high"] - c["point"] for _, c in points]])
+                ax.errorbar(b, y, yerr=err, fmt=style, capsize=3,
+                            label=f"{REPORT_AGENTS[extractor]}, {when}")
+        ax.set_xscale("log")
+        ax.set(title=REPORT_ENVS[env], xlabel="b_cut", ylabel="evaluation return (IQM)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.savefig(out_png, dpi=120)
+
+
+def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
+    """Fig. 7: the item encoder phi alone on a grid of single-object positions.
+
+    extent: (x_min, x_max, y_min, y_max) in metres, vehicle frame (x forward, y left).
+    features_fn: maps an (M, 2) array of (x, y) in metres to phi's (M, F) normalised input rows.
+    Returns (index, magnitude), both (resolution, resolution): row i is x = linspace(x_min,
+    x_max)[i], column j is y = linspace(y_min, y_max)[j]; index = which of phi's first
+    n_features outputs is largest there, magnitude = that output's value.
+    """
+    x_min, x_max, y_min, y_max = (float(v) for v in extent)
+    if not (x_min < x_max and y_min < y_max):
+        raise ValueError(f"extent must be (x_min, x_max, y_min, y_max) with min < max, got {extent}")
+    if int(resolution) != resolution or resolution < 2:
+        raise ValueError(f"resolution must be an integer >= 2, got {resolution}")
+    resolution = int(resolution)
+    gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution),
+                         np.linspace(y_min, y_max, resolution), indexing="ij")
+    xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    features = np.asarray(features_fn(xy), dtype=np.float32)
+    if features.ndim != 2 or features.shape[0] != xy.shape[0]:
+        raise ValueError(f"features_fn must map ({xy.shape[0]}, 2) positions to ({xy.shape[0]}, F) "
+                         f"rows, got shape {features.shape}")
+    param = next(phi.parameters(), None)
+    dtype, device = (torch.float32, "cpu") if param is None else (param.dtype, param.device)
+    with torch.no_grad():  # 2^16 rows at a time bounds the hidden activations' memory
+        out = torch.cat([phi(torch.as_tensor(chunk, dtype=dtype, device=device))
+                         for chunk in np.array_split(features, -(-len(features) // 65536))])
+    if out.ndim != 2 or out.shape[0] != xy.shape[0] or not 1 <= n_features <= out.shape[1]:
+        raise ValueError(f"phi must map (M, F) to (M, D) with D >= n_features = {n_features}, "
+                         f"got output shape {tuple(out.shape)}")
+    magnitude, index = out[:, :n_features].max(dim=1)
+    shape = (resolution, resolution)
+    return (index.cpu().numpy().astype(np.int64).reshape(shape),
+            magnitude.cpu().numpy().astype(float).reshape(shape))
+
+
+def plot_activations(grids, extent, out_png):
+    """Fig. 7: one panel per {label: (index, magnitude)} from activation_grid, side by side,
+    seen from above with x forward pointing up and y (left) pointing left; colour = feature
+    index, brightness = magnitude relative to the panel's largest. Returns the Figure."""
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import BoundaryNorm
+    from matplotlib.figure import Figure
+
+    if not grids:
+        raise ValueError("plot_activations needs at least one {label: (index, magnitude)} grid")
+    x_min, x_max, y_min, y_max = (float(v) for v in extent)
+    n_colours = max(int(index.max()) + 1 for index, _ in grids.values())
+    cmap = colormaps["tab20"] if n_colours <= 20 else colormaps["turbo"].resampled(n_colours)
+    fig = Figure(figsize=(4.2 * len(grids) + 1.0, 4.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(grids)))
+    arrow = 0.12 * min(x_max - x_min, y_max - y_min)  # m
+    for ax, (label, (index, magnitude)) in zip(axes, grids.items()):
+        peak = magnitude.max()
+        brightness = np.clip(magnitude / peak, 0.0, 1.0) if peak > 0 else np.zeros_like(magnitude)
+        rgb = cmap(index)[..., :3] * brightness[..., None]
+        # image columns run over y, rows over x; the y axis is then flipped so +y is left
+        ax.imshow(rgb, origin="lower", extent=(y_min, y_max, x_min, x_max), aspect="equal",
+                  interpolation="nearest")
+        ax.set_xlim(y_max, y_min)
+        ax.set_ylim(x_min, x_max)
+        for tip, colour in (((0.0, arrow), "red"), ((arrow, 0.0), "limegreen")):
+            ax.annotate("", xy=tip, xytext=(0.0, 0.0),
+                        arrowprops={"color": colour, "width": 2.0, "headwidth": 7.0})
+        ax.set(title=label, xlabel="y [m] (left)", ylabel="x [m] (forward)")
+    fig.colorbar(ScalarMappable(norm=BoundaryNorm(np.arange(n_colours + 1) - 0.5, n_colours),
+                                cmap=cmap), ax=list(axes), label="index of the strongest feature",
+                 ticks=range(0, n_colours, max(1, n_colours // 10)))
+    fig.savefig(out_png, dpi=120)
+    return fig
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1469,6 +1974,18 @@ def build_parser():
                           help="duration of --bench")
     commands.add_argument("--list-extractors", action="store_true",
                           help="print each extractor's parameter count per env")
+    commands.add_argument("--video", metavar="GIF",
+                          help="with --eval: record the first episode as an animated gif")
+    commands.add_argument("--render", action="store_true",
+                          help="with --eval: show the episodes in a window")
+    commands.add_argument("--report", nargs="+", metavar="RUNS_DIR",
+                          help="tables (report.md) and figures of the runs below these folders, "
+                               "written to --out (default: report)")
+    commands.add_argument("--n-boot", type=int, default=50_000,
+                          help="with --report: bootstrap resamples per cell")
+    commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT",
+                          help="Fig. 7: the item encoder phi of one or two agents on a grid of "
+                               "object positions, saved to --out (default: activations.png)")
     commands.add_argument("--seeds", type=parse_seeds, metavar="LIST",
                           help="train one run per seed, e.g. 0-9 or 0,3,5, each in its own folder "
                                "<out or runs>/<env>-<extractor>-s<seed>")
@@ -1549,15 +2066,54 @@ def list_extractors():
 def eval_command(args):
     cfg = config_from_args(args).resolved()
     device = pick_device(cfg.device)
-    agent, saved, env = load_agent(args.eval, device)
+    render_mode = "human" if args.render else "rgb_array" if args.video else None
+    agent, saved, env = load_agent(args.eval, device, render_mode)
     n = args.eval_episodes or saved.resolved().eval_episodes
-    row = evaluate(agent, [env], n, saved.eval_seed, device)
+    frames = [] if args.video else None
+    row = evaluate(agent, [env], n, saved.eval_seed, device, frames=frames)
+    if args.video:
+        save_gif(frames, args.video, fps=env.metadata.get("render_fps", 10))
+        print(f"{args.video}: {len(frames)} frames of the first episode")
     print(f"{args.eval}: {saved.env}/{saved.extractor}, {n} episodes: return "
           f"{row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate {row['failure_rate']:.2f}"
           + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
           + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| "
              f"{row['dyaw']:.2f} deg r_pose {row['r_pose']:.3f}" if row["dx"] != "" else ""))
     return row
+
+
+def save_gif(frames, path, fps):
+    from PIL import Image  # Pillow comes with matplotlib
+
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+
+
+def activations_command(paths, out):
+    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour)."""
+    grids, extent = {}, None
+    for path in paths:
+        agent, cfg, env = load_agent(path)
+        if not isinstance(agent.actor.extractor, DeepSets):
+            raise ValueError(f"{path}: extractor {cfg.extractor!r} has no item encoder phi")
+        sensor = SENSOR[cfg.env]
+        sx, sy = sensor["scale"]
+        box = sensor["x"] + sensor["y"]
+        if extent not in (None, box):
+            raise ValueError(f"{path}: agents of different envs cannot share one figure")
+        extent = box
+
+        def features(xy):  # a left-side cone (cone envs) or a vehicle at the ego's speed
+            rows = np.zeros((len(xy), env.observation_space["objects"].shape[1] - 1), np.float32)
+            rows[:, 0], rows[:, 1] = xy[:, 0] / sx, xy[:, 1] / sy
+            if cfg.env != "highway":
+                rows[:, 2] = 1.0
+            return rows
+
+        label = f"{REPORT_AGENTS[cfg.extractor]} (seed {cfg.seed})"
+        grids[label] = activation_grid(agent.actor.extractor.phi, features, extent)
+    plot_activations(grids, extent, out)
+    print(f"{out}: item-encoder activations of {', '.join(grids)}")
 
 
 def main(argv=None):
@@ -1574,6 +2130,12 @@ def main(argv=None):
             return bench(cfg, args.bench_seconds)
         if args.eval:
             return eval_command(args)
+        if args.report:
+            text = report(args.report, args.out or "report", n_boot=args.n_boot)
+            print(text)
+            return text
+        if args.activations:
+            return activations_command(args.activations, args.out or "activations.png")
         trainer = Trainer(cfg, resume=args.resume)
     except ValueError as e:
         parser.error(str(e))
