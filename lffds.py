@@ -491,7 +491,7 @@ def mlp(in_features, sizes):
     """FC + ReLU layers of the given widths (Table III: every layer but LFF uses ReLU)."""
     layers = []
     for n in sizes:
-        layers += [nn.Linear(in_features, n), nn.ReLU()]
+        layers += [nn.Linear(in_features, n), nn.ReLU(inplace=True)]  # in place: one copy less
         in_features = n
     return nn.Sequential(*layers)
 
@@ -579,7 +579,7 @@ class DeepSets(nn.Module):
         used = int((present * slot).amax().item()) if present.numel() else 0
         objects, present = objects[:, :used], present[:, :used]
         encoded = self.phi(objects[..., 1:])                       # (B, used, D)
-        pooled = torch.einsum("bn,bnd->bd", present, encoded)      # eq. (3): sum of present phi
+        pooled = (encoded * present.unsqueeze(-1)).sum(1)          # eq. (3): sum of present phi
         return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
 
 
@@ -1381,14 +1381,18 @@ def bench(cfg, seconds=10.0):
     rng = np.random.default_rng(cfg.seed)
     buffer = ReplayBuffer(20_000, env.observation_space, action_dim, seed=cfg.seed)
     obs, _ = env.reset(seed=cfg.seed)
-    n, t0 = 0, time.perf_counter()
+    n, env_time, t0 = 0, 0.0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2 or len(buffer) < 2 * cfg.batch_size:
         action = rng.uniform(-1, 1, action_dim).astype(np.float32)
+        t1 = time.perf_counter()  # the env alone is timed, not the buffer
         next_obs, reward, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            next_start = env.reset()[0]
+        env_time += time.perf_counter() - t1
         buffer.add(obs, action, reward, terminated, next_obs, terminated or truncated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
+        obs = next_start if terminated or truncated else next_obs
         n += 1
-    env_rate = n / (time.perf_counter() - t0)
+    env_rate = n / env_time
     print(f"env {cfg.env}: {env_rate:,.0f} steps/s (random actions, resets included)")
 
     torch.manual_seed(cfg.seed)

@@ -349,6 +349,19 @@ def test_train_resume_eval_end_to_end(tmp_path):
     _, stdout, _ = run_cli("--eval", os.path.join(out, "agent.pt"), "--eval-episodes", "2")
     assert "2 episodes" in stdout and "return" in stdout
 
+    # the experiment commands work on this run: report, Fig. 7, a video of an episode
+    report_dir = tmp_path / "report"
+    _, stdout, _ = run_cli("--report", out, "--out", report_dir, "--n-boot", "2000")
+    assert "Table II" in stdout and "Parking" in stdout and "(n=1, 450)" in stdout
+    assert (report_dir / "report.md").is_file() and (report_dir / "fig4_return.png").is_file()
+    run_cli("--activations", os.path.join(out, "agent.pt"), "--out", tmp_path / "act.png")
+    assert (tmp_path / "act.png").stat().st_size > 1000
+    gif = tmp_path / "episode.gif"
+    run_cli("--eval", os.path.join(out, "agent.pt"), "--eval-episodes", "1", "--video", gif)
+    from PIL import Image
+    with Image.open(gif) as image:
+        assert image.n_frames > 1 and image.size[0] > 100
+
     # another extractor (or env) cannot resume this run
     code, _, err = run_cli(*TINY, "--steps", "600", "--out", out, "--resume", "--extractor", "ds",
                            check=False)
@@ -373,6 +386,17 @@ def test_cli_rejects_bad_values_by_name():
                         (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE")):
         code, _, err = run_cli(*args, check=False)
         assert code == 2 and words in err, err
+
+
+def test_seed_lists_and_extractor_listing():
+    assert lffds.parse_seeds("0-3") == [0, 1, 2, 3] and lffds.parse_seeds("0-1,7") == [0, 1, 7]
+    for bad in ("a", "3,3", "2-1"):
+        with pytest.raises(lffds.argparse.ArgumentTypeError, match=repr(bad)):
+            lffds.parse_seeds(bad)
+    _, stdout, _ = run_cli("--list-extractors")
+    lines = stdout.strip().splitlines()
+    assert [line.split(":")[0] for line in lines] == list(lffds.ENVS)
+    assert all(name in line for line in lines for name in lffds.EXTRACTORS)
 
 
 def test_help_lists_every_config_option_with_its_default():
