@@ -2074,7 +2074,10 @@ def eval_command(args):
     agent, saved, env = load_agent(args.eval, device, render_mode)
     n = args.eval_episodes or saved.resolved().eval_episodes
     frames = [] if args.video else None
-    row = evaluate(agent, [env], n, saved.eval_seed, device, frames=frames)
+    envs = [env]
+    if render_mode is None:  # episodes in lockstep, as in training
+        envs += [make_env(saved.env, **env_overrides(saved)) for _ in range(min(n, EVAL_WAVE) - 1)]
+    row = evaluate(agent, envs, n, saved.eval_seed, device, frames=frames)
     if args.video:
         save_gif(frames, args.video, fps=env.metadata.get("render_fps", 10))
         print(f"{args.video}: {len(frames)} frames of the first episode")
@@ -2141,7 +2144,7 @@ def main(argv=None):
         if args.activations:
             return activations_command(args.activations, args.out or "activations.png")
         trainer = Trainer(cfg, resume=args.resume)
-    except ValueError as e:
+    except (ValueError, TypeError) as e:  # bad values, unknown env keywords
         parser.error(str(e))
     print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}; "
           f"run folder {cfg.out}", file=sys.stderr)

@@ -203,6 +203,15 @@ def test_critic_target_min_of_twins_minus_entropy_and_no_bootstrap_on_terminatio
     assert not torch.allclose(target[~done], reward[~done])           # truncation still bootstraps
 
 
+@pytest.mark.parametrize("extractor", lffds.EXTRACTORS)
+def test_one_sac_update_runs_with_each_extractor(extractor):
+    sac, _ = small_sac(extractor=extractor)
+    before = [p.clone() for p in sac.actor.extractor.parameters()]
+    losses = sac.update(random_batch(16))
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, sac.actor.extractor.parameters()))
+
+
 def test_soft_update_is_polyak_average():
     sac, _ = small_sac()
     with torch.no_grad():
