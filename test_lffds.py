@@ -380,6 +380,33 @@ def test_train_resume_eval_end_to_end(tmp_path):
     assert code == 2 and "--resume" in err
 
 
+def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    real_step, calls = parking.ParkingEnv.step, [0]
+
+    def step(self, action):  # the user presses Ctrl-C during the 120th env step
+        calls[0] += 1
+        if calls[0] == 120:
+            raise KeyboardInterrupt
+        return real_step(self, action)
+
+    monkeypatch.setattr(parking.ParkingEnv, "step", step)
+    code, _, err = run_cli(*TINY, "--steps", "1000", "--out", out, check=False)
+    assert code == 130 and "interrupted at step 119" in err and "--resume" in err
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 119 and state["mid_episode"]
+    run_cli(*TINY, "--steps", "200", "--out", out, "--resume")
+    assert [int(r["step"]) for r in read_csv(out / "evals.csv")] == [150, 200]
+
+
+def test_bench_prints_the_figures_last():
+    _, stdout, _ = run_cli("--env", "parking", "--bench", "--bench-seconds", "1", "--batch-size", "32",
+                           "--threads", "1")
+    last = stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"bench: env=parking updates_per_s=[0-9.]+ env_steps_per_s=[0-9]+ "
+                        r"buffer_bytes_per_transition=2045", last), last
+
+
 def test_seeded_runs_are_reproducible(tmp_path):
     rows = []
     for name in ("a", "b"):
