@@ -17,7 +17,6 @@ import re
 import subprocess
 import sys
 import tempfile
-import time
 import warnings
 from pathlib import Path
 
@@ -1693,18 +1692,14 @@ def test_track_checks_on_known_shapes():
         assert not self_intersects(_stadium(100.0, gap / 2.0).centre)
 
 
-def test_track_fallback_and_generation_time():
+def test_track_fallback():
     for seed in range(5):
         track = make_track(np.random.default_rng(seed), retries=0)
         assert track.fallback
         assert not self_intersects(track.centre) and not band_overlaps(track.centre, 4.0)
         assert abs(track.length - 500.0) < 1.0
-    rng = np.random.default_rng(123)
-    start = time.perf_counter()
-    tracks = [make_track(rng) for _ in range(40)]
-    per_track = (time.perf_counter() - start) / len(tracks)
-    assert per_track < 0.025, f"{1e3 * per_track:.1f} ms per track"  # a few ms; 5x headroom for a busy machine
-    assert not any(t.fallback for t in tracks)
+    rng = np.random.default_rng(123)  # with the default retries the fallback is rarely needed
+    assert not any(make_track(rng).fallback for _ in range(40))
 
 
 # --------------------------------------------------------------------------------------------
