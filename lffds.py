@@ -1327,7 +1327,8 @@ class Progress:
     """One live line: steps, steps/s, ETA, last evaluation return, episodes."""
 
     def __init__(self, total, start):
-        self.total, self.start_step, self.t0, self.shown = total, start, time.time(), 0.0
+        self.total, self.start_step = total, start
+        self.t0 = self.shown = time.time()  # the first line once a rate can be measured
         self.tty = sys.stderr.isatty()
 
     def show(self, step, last_eval, episodes, force=False):
