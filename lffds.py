@@ -38,6 +38,7 @@ import torch.nn.functional as F
 
 ENVS = ("parking", "countryroad", "highway")
 EXTRACTORS = ("lffds", "ds", "flat", "cnn", "positional", "siren")
+DEVICES = ("auto", "cpu", "cuda")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -84,10 +85,10 @@ class Config:
         c = dataclasses.replace(self)
         _check_choice("env", c.env, ENVS)
         _check_choice("extractor", c.extractor, EXTRACTORS)
-        _check_choice("device", c.device, ("auto", "cpu", "cuda"))
+        _check_choice("device", c.device, DEVICES)
         highway = c.env == "highway"
         if c.b_cut is None:
-            c.b_cut = 3.0 if highway else 30.0
+            c.b_cut = arch_for(c.env)["b_cut"]
         if c.ou is None:
             c.ou = c.env == "countryroad"
         if c.eval_episodes is None:
@@ -447,9 +448,9 @@ def highway_check_action(action):
 # Feature extractors
 # ---------------------------------------------------------------------------------------------
 
-ARCH = {  # Table III; "cones" is Country Road and Parking
-    "cones": dict(phi=(64, 32, 128), rho=(128, 128), flat=(512, 256), state_fc=None),
-    "highway": dict(phi=(128, 64, 256), rho=(256, 256), flat=(256, 256), state_fc=64),
+ARCH = {  # Table III (b_cut: Section V-A); "cones" is Country Road and Parking
+    "cones": dict(phi=(64, 32, 128), rho=(128, 128), flat=(512, 256), state_fc=None, b_cut=30.0),
+    "highway": dict(phi=(128, 64, 256), rho=(256, 256), flat=(256, 256), state_fc=64, b_cut=3.0),
 }
 
 SENSOR = {  # the object sensor's box in metres and the scales its positions are divided by
@@ -745,7 +746,7 @@ def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None
     state_dim = observation_space["state"].shape[0]
     n_features = observation_space["objects"].shape[1] - 1
     if b_cut is None:
-        b_cut = 3.0 if env_name == "highway" else 30.0
+        b_cut = arch["b_cut"]
     if name == "flat":
         return FlatExtractor(observation_space, arch["flat"], arch["state_fc"])
     if name == "cnn":
@@ -1946,7 +1947,7 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
-CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": ("auto", "cpu", "cuda")}
+CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": DEVICES}
 
 
 def build_parser():
