@@ -14,14 +14,16 @@ with evaluation and checkpoints, the benchmark, and the command line.
     python lffds.py --help                        # every option with its default
 """
 import argparse
+import contextlib
 import copy
 import csv
 import dataclasses
+import hashlib
+import io
 import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import time
 import types
@@ -72,7 +74,7 @@ class Config:
     eval_every: int = _opt(100_000, "environment steps between evaluations")
     eval_episodes: int | None = _opt(None, "episodes per evaluation; default 100, highway 200")
     final_eval_episodes: int | None = _opt(None, "episodes of the final one; highway 500")
-    eval_seed: int = _opt(1_000_000_000, "seed of the first evaluation episode (+1 each)")
+    eval_seed: int = _opt(0, "seed of the first evaluation episode (+1 each); 0 = the original's")
     checkpoint_every: int = _opt(10_000, "steps between checkpoints (taken at episode ends)")
     save_buffer: bool = _opt(False, "store the replay buffer in checkpoints (large)")
     device: str = _opt("auto", "auto (CUDA when present), cpu or cuda")
@@ -108,10 +110,11 @@ class Config:
                    "a positive number of metres")
         for name in ("b_cut", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"):
             value = getattr(c, name)
-            _check(name, value, math.isfinite(value) and value > 0, "a positive number")
+            _check(name, value, 0 < value < float(np.finfo(np.float32).max), "a positive float32 number")
         _check("gamma", c.gamma, 0 < c.gamma <= 1, "a number in (0, 1]")
         _check("tau", c.tau, 0 < c.tau <= 1, "a number in (0, 1]")
-        _check("learning_starts", c.learning_starts, c.learning_starts >= 0, "an integer >= 0")
+        for name in ("learning_starts", "seed", "eval_seed"):
+            _check(name, getattr(c, name), getattr(c, name) >= 0, "an integer >= 0")
         _check("hidden", c.hidden, len(c.hidden) > 0 and min(c.hidden) > 0, "positive sizes")
         _check("threads", c.threads, c.threads is None or c.threads > 0, "a positive integer")
         env_overrides(c)
@@ -190,107 +193,76 @@ HIGHWAY_CONFIG = {
 # highway-env's cheapest observation: a dict of no attributes. We never read it.
 HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}
 
-# highway-env config keys that would do nothing here: we build the observation and eq. (6).
-HIGHWAY_OWN_KEYS = {"observation", "collision_reward", "right_lane_reward", "high_speed_reward",
-                    "lane_change_reward", "reward_speed_range", "normalize_reward"}
+# highway-env's reward (`HighwaySim._reward`) with the original's settings: -1 per collision plus
+# 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s, 0, 1), times 0 off the road.
+HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2,
+                           "right_lane_reward": 0.0, "reward_speed_range": [5.0, 30.0],
+                           "normalize_reward": False}
+
+# highway-env config keys that would do nothing here, or change the original's reward.
+HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}
+HIGHWAY_REWARDS = ("original", "eq6")
 
 
 class HighwayEnv(gymnasium.Env):
     """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
 
-    A straight 4-lane highway (lanes along the world x axis, lane 0 at y = 0 m, lanes 4 m apart,
-    y growing towards the higher lane indices) with 50 IDM vehicles. The agent drives the ego
-    through traffic as fast as it can without crashing or leaving the road.
+    ## Description
+    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, lanes 4 m apart, y growing
+    towards higher lane indices) with 50 IDM vehicles; the agent drives the ego through traffic
+    as fast as it can without crashing or leaving the road. `self.sim` is highway-env's env and
+    `self.vehicle` the ego (`position` m, `heading` rad, `speed` m/s).
 
-    Why a `gymnasium.Env` holding the simulator (`self.sim`) rather than a `gymnasium.Wrapper`:
-    our observation space, action mapping, reward and termination all differ from the inner env's,
-    so a wrapper would override every method anyway, and its `unwrapped` would be an env with the
-    wrong spaces (gymnasium's env checker warns about exactly that). `self.sim` is highway-env's
-    env, `self.vehicle` the ego (highway-env `Vehicle`: `position` m, `heading` rad, `speed` m/s).
-
-    ## Observation: `Dict(state=Box(-inf, inf, (4,)), objects=Box(-inf, inf, (N, 5)))`, float32
-
-    Global (world) frame throughout, as in the paper. Ranges are the original's
-    `features_range`: x 80 m, y 20 m, v_x 30 m/s, v_y 15 m/s (`HIGHWAY_CONFIG["observation"]`).
-    Velocities are highway-env's: speed times the heading direction.
-
-    | `state` | meaning | normalised | typical range |
-    |---|---|---|---|
-    | 0 | ego x | clip(x / 80 m, -1, 1) | 1 (see below) |
-    | 1 | ego y | y / 20 m | [-0.1, 0.7] on the road |
-    | 2 | ego v_x | v_x / 30 m/s | [-1.33, 1.33] (speed limit 40 m/s) |
-    | 3 | ego v_y | v_y / 15 m/s | small, sign = moving to higher lanes |
-
-    State x is faithful to the original's absolute, clipped Kinematics ego row: the ego starts
-    about 180 m down the road, so it reads 1 throughout an episode. That is what it should carry:
-    the straight road is the same everywhere. Not clipped, x / 80 m would grow to about 17 and
-    swamp the other inputs. y and the velocities are not clipped (the original clipped them):
-    they are bounded by the road and the speed limit anyway, and eq. (6) keeps paying above
-    30 m/s, so the agent has to see speed above 30 m/s.
-
-    `objects`: one row per other vehicle with |dx| < 80 m, ahead or behind, presence flag first.
-
-    | column | meaning | normalised |
-    |---|---|---|
-    | 0 | presence | exactly 1.0 (vehicle) or 0.0 (empty slot) |
-    | 1 | dx = x - x_ego | / 80 m, in (-1, 1) |
-    | 2 | dy = y - y_ego | / 20 m, within [-0.8, 0.8] between lanes |
-    | 3 | dv_x = v_x - v_x,ego | / 30 m/s, not clipped |
-    | 4 | dv_y = v_y - v_y,ego | / 15 m/s, not clipped |
-
-    Present rows come first, sorted by Euclidean distance to the ego (ties keep the simulator's
-    vehicle order, so the order is stable; the Flat baseline relies on it), then all-zero rows.
-    N = vehicles_count + controlled_vehicles - 1 = 50 by default: one slot per other vehicle on
-    the road, so every vehicle within 80 m always fits (fewer than the original's 100 rows, which
-    are half empty at best). If more objects are ever visible (obstacles added to the road), the
-    nearest N are kept and a warning is given once.
-
-    Differences from the original: it kept Kinematics' default `see_behind=False`, so vehicles
-    more than 10 m (two car lengths) behind the ego were never observed; we observe vehicles
-    behind within 80 m too (a driver checks the mirror before changing lanes). It clipped every
-    feature to [-1, 1]; we clip only the ego's x (see above).
-
-    ## Action: `Box(-1, 1, (2,), float32)` = (accel, steer)
+    ## Action Space
+    `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong
+    shape or a non-finite value raises ValueError.
 
     | index | meaning | mapping |
     |---|---|---|
-    | 0 | longitudinal acceleration | a > 0: 0.5 a * 6 m/s^2 (half the positive range, as the original); a <= 0: a * 6 m/s^2 |
-    | 1 | steering angle, applied at once | s * pi/20 rad, positive turns towards higher y (higher lane index) |
+    | 0 | longitudinal acceleration | a > 0: 0.5 a 6 m/s^2 (half the positive range, as the original); a <= 0: 6 a m/s^2 |
+    | 1 | steering angle, applied at once | s pi/20 rad, positive towards higher y |
 
-    Values outside [-1, 1] are clipped; a wrong shape or a non-finite value raises ValueError.
+    ## Observation Space
+    `Dict(state=Box((4,)), objects=Box((N, 5)))`, float32, world frame, divided by the original's
+    ranges: x 80 m, y 20 m, v_x 30 m/s, v_y 15 m/s (velocity = speed times heading direction).
 
-    ## Reward, eq. (6)
+    | key | index | meaning |
+    |---|---|---|
+    | state | 0, 1 | ego x clipped to [-1, 1] (reads 1: the ego starts ~180 m down the road), ego y |
+    | state | 2, 3 | ego v_x, v_y (not clipped: the reward keeps paying above 30 m/s) |
+    | objects | i, 0 | presence, exactly 1.0 or 0.0 |
+    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego, not clipped |
 
-    r = -1 on the step that fails (collision with a vehicle, or leaving the road), else
-    r = 0.4 * v_x / v_max with v_max = 30 m/s and v_x the ego's velocity projected on the lane
-    direction at its position (m/s). No clipping: above 30 m/s r exceeds 0.4 (up to 0.53 at the
-    40 m/s limit), and r < 0 when the ego drives backwards or faces against the road.
+    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (the original's Kinematics
+    default), dx > -2 car lengths (-10 m); `see_behind=True` also shows the vehicles behind
+    within 80 m. Present rows first, nearest first (Euclidean; ties keep the simulator's order),
+    then zero rows. N = vehicles_count + controlled_vehicles - 1 = 50 (one slot per other
+    vehicle); if more objects are seen, the nearest N are kept and a warning is given once.
 
-    ## Episode end
+    ## Rewards
+    `reward="original"` (default, the code behind Table II): highway-env's reward with
+    collision -1, 0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, and 0 on
+    a step off the road. Not reproduced: the original wrapper's -0.2 on steps "dangerously close"
+    to another vehicle, whose definition is not known to us. `reward="eq6"` (the paper's text):
+    r = -1 on a failing step, else 0.4 v_x / 30 m/s with v_x the velocity along the lane (not
+    clipped, negative when driving backwards).
 
-    - terminated: collision (`vehicle.crashed`) or off the road (`not vehicle.on_road`: more than
-      half a lane width outside the outer lanes), the failure of eq. (6); `info["failure"]` True.
-      With `offroad_terminal=False` leaving the road is neither a failure nor an end.
-    - truncated: after `duration * policy_frequency` = 400 steps (40 s).
-
-    ## Starting state
-
+    ## Starting State
     highway-env's random traffic; the ego in a random lane, its speed then set to 15 m/s (the
-    default 25 m/s start tends to crash at once). `reset(seed=s)`: same seed, same traffic, and
-    the same episode bit for bit for the same actions.
+    default 25 m/s start tends to crash at once). Same seed, same episode, bit for bit.
 
-    ## step() info
-
-    `failure` (bool, see above), `speed` (v_x of eq. (6), m/s), `crashed`, `offroad` (bools).
+    ## Episode End
+    Terminated on a collision or off the road (more than half a lane outside the outer lanes;
+    with `offroad_terminal=False` leaving the road ends nothing): `info["failure"]` True.
+    Truncated after duration x policy_frequency = 400 steps (40 s). Info: `failure`, `speed`
+    (v_x along the lane, m/s), `crashed`, `offroad`.
 
     ## Arguments
-
-    `HighwayEnv(render_mode=None, **config_overrides)`: `render_mode` is None, "rgb_array" or
-    "human" (highway-env's own renderer). Keywords override keys of highway-env's highway config
-    (`HIGHWAY_CONFIG` and highway-env's other defaults, e.g. `vehicles_count`, `duration`,
-    `screen_width`); an unknown key raises ValueError. `action` is merged into ours and must stay
-    a two-axis `ContinuousAction`; `observation` and highway-env's reward keys
-    (`collision_reward`, `reward_speed_range`, ...) would have no effect here and raise ValueError.
+    `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`:
+    `render_mode` None, "rgb_array" or "human"; other keywords override highway-env's config
+    (HIGHWAY_CONFIG and its other defaults, e.g. `vehicles_count`, `duration`); an unknown key
+    raises ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the
+    reward keys would change what this env computes and raise ValueError.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -299,12 +271,16 @@ class HighwayEnv(gymnasium.Env):
     INITIAL_SPEED = 15.0  # m/s, ego speed after reset
     POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
 
-    def __init__(self, render_mode=None, **config_overrides):
+    def __init__(self, render_mode=None, reward="original", see_behind=False, **config_overrides):
         from highway_env.envs.highway_env import HighwayEnv as HighwaySim
 
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r}; accepted: None, 'rgb_array', 'human'")
-        self.render_mode = render_mode
+            raise ValueError(f"render_mode={render_mode!r}: expected None, 'rgb_array' or 'human'")
+        if reward not in HIGHWAY_REWARDS:
+            raise ValueError(f"reward={reward!r}: expected one of {', '.join(HIGHWAY_REWARDS)}")
+        if not isinstance(see_behind, bool):
+            raise ValueError(f"see_behind={see_behind!r}: expected true or false")
+        self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
         self.config = highway_config(HighwaySim.default_config(), config_overrides)
         sim_config = dict(self.config, observation=HIGHWAY_NULL_OBSERVATION)
         self.sim = HighwaySim(config=sim_config, render_mode=render_mode)
@@ -337,7 +313,7 @@ class HighwayEnv(gymnasium.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         if options:
-            raise ValueError(f"options={options!r}; HighwayEnv.reset accepts no options")
+            raise ValueError(f"options={options!r}: HighwayEnv.reset accepts no options")
         self.sim.reset(seed=seed)
         self.sim.vehicle.speed = self.INITIAL_SPEED
         self.steps = 0
@@ -347,14 +323,17 @@ class HighwayEnv(gymnasium.Env):
         accel, steer = highway_check_action(action)
         if accel > 0.0:
             accel *= self.POSITIVE_ACCEL_SCALE
-        self.sim.step(np.array([accel, steer]))
+        _, sim_reward, _, _, _ = self.sim.step(np.array([accel, steer]))
         self.steps += 1
 
         ego = self.sim.vehicle
         offroad = not ego.on_road
         failure = bool(ego.crashed or (self.config["offroad_terminal"] and offroad))
         v_x = self.forward_speed()
-        reward = -1.0 if failure else 0.4 * v_x / self.V_MAX  # eq. (6)
+        if self.reward == "eq6":
+            reward = -1.0 if failure else 0.4 * v_x / self.V_MAX  # eq. (6)
+        else:
+            reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
         truncated = self.steps >= self.max_steps
         info = {"failure": failure, "speed": v_x, "crashed": bool(ego.crashed), "offroad": offroad}
         return self.observe(), reward, failure, truncated, info
@@ -384,7 +363,10 @@ class HighwayEnv(gymnasium.Env):
             rel[:, 1] = kin[:, 1] - ey
             rel[:, 2] = kin[:, 2] * np.cos(kin[:, 3]) - evx
             rel[:, 3] = kin[:, 2] * np.sin(kin[:, 3]) - evy
-            rel = rel[np.abs(rel[:, 0]) < self.feature_range[0]]
+            seen = np.abs(rel[:, 0]) < self.feature_range[0]
+            if not self.see_behind:  # as Kinematics' see_behind=False (straight road: lane distance = dx)
+                seen &= rel[:, 0] > -2.0 * ego.LENGTH
+            rel = rel[seen]
             order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")
             if len(order) > self.slots:
                 if not self.warned_overflow:
@@ -415,11 +397,11 @@ class HighwayEnv(gymnasium.Env):
 def highway_config(sim_defaults, overrides):
     """HIGHWAY_CONFIG with `overrides` applied, validated against highway-env's config keys."""
     config = copy.deepcopy(sim_defaults)
-    config.update(copy.deepcopy(HIGHWAY_CONFIG))
+    config.update(copy.deepcopy(HIGHWAY_CONFIG), **copy.deepcopy(HIGHWAY_ORIGINAL_REWARD))
     for key, value in overrides.items():
         if key in HIGHWAY_OWN_KEYS:
             raise ValueError(f"config key {key!r} cannot be overridden: HighwayEnv computes its "
-                             "own observation and the reward of eq. (6) (see its docstring)")
+                             "own observation and the original's reward or eq. (6) (see its docstring)")
         if key not in sim_defaults:
             accepted = ", ".join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))
             raise ValueError(f"unknown highway config key {key!r}; accepted: {accepted}")
@@ -455,7 +437,7 @@ ARCH = {  # Table III (b_cut: Section V-A); "cones" is Country Road and Parking
 
 SENSOR = {  # the object sensor's box in metres and the scales its positions are divided by
     "parking": dict(x=(-30.0, 30.0), y=(-30.0, 30.0), scale=(30.0, 30.0)),
-    "countryroad": dict(x=(-15.0, 45.0), y=(-30.0, 30.0), scale=(45.0, 45.0)),
+    "countryroad": dict(x=(-15.0, 60.0), y=(-35.0, 35.0), scale=(60.0, 60.0)),
     "highway": dict(x=(-80.0, 80.0), y=(-20.0, 20.0), scale=(80.0, 20.0)),
 }
 
@@ -478,11 +460,13 @@ CNN_ARCH = {
 }
 
 # Occupancy grid of each env (agent.md, "CNN"). cell in m. `max_cols`: object-table columns
-# whose per-cell maximum is a channel (occupancy: a cell holding a left and a right cone shows
+# whose per-cell maximum is a channel (occupancy: a cell holding cones of both types shows
 # both). `nearest_cols`: columns copied from the nearest object in the cell (signed features,
-# which neither a sum nor a maximum of two vehicles would describe).
+# which neither a sum nor a maximum of two vehicles would describe). The cone envs give the
+# original's images: Parking (2, 60, 60) with every cone in channel 0, Country Road (2, 70, 75)
+# with one channel per cone type.
 GRID = {
-    "parking": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),  # is_left, is_right
+    "parking": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),  # cone type 1, type 2
     "countryroad": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),
     "highway": dict(cell=3.0, max_cols=(0,), nearest_cols=(1, 2, 3, 4)),  # presence; dx, dy, dv_x, dv_y
 }
@@ -514,26 +498,24 @@ class LFF(nn.Module):
 
 
 class PositionalEncoding(nn.Module):
-    """Fixed axis-aligned sinusoidal encoding of each feature (NeRF), no trainable parameters.
-    Positional+DS of Table V replaces the LFF layer of LFF-DS's phi with it.
+    """Fixed axis-aligned sinusoidal encoding of each feature, no trainable parameters (Tancik
+    et al. 2020, with sigma = b_cut). Positional+DS of Table V replaces LFF-DS's LFF layer by it.
 
-    PE(x) = (sin(2^k pi x_i), cos(2^k pi x_i)) for k = 0, 1, ... and every feature i, ordered by
-    octave k, then sin before cos, then feature i. The first out_features of these are kept: when
-    out_features is not a multiple of 2 * in_features, the last octave is partial (its sin terms
-    for the first features, then its cos terms), so the width always equals the LFF layer's.
+    PE(x) = (sin(pi f_k x_i), cos(pi f_k x_i)) with K frequencies f_k = b_cut^(k / (K - 1)),
+    log-spaced from 1 to b_cut: the band of LFF's initial spectrum (eq. (5)), in LFF's phase
+    convention. Ordered by frequency k, then sin before cos, then feature i; the first
+    out_features are kept (the last frequency may be partial), so the width equals LFF's.
     """
 
-    def __init__(self, in_features: int, out_features: int):
+    def __init__(self, in_features, out_features, b_cut):
         super().__init__()
-        if in_features < 1 or out_features < 1:
-            raise ValueError(f"in_features and out_features must be >= 1, got {in_features}, {out_features}")
         self.in_features, self.out_features = in_features, out_features
-        n_octaves = math.ceil(out_features / (2 * in_features))
-        # Powers of two stay exact in any float dtype; pi is applied in forward at the input's precision.
-        self.register_buffer("octaves", 2.0 ** torch.arange(n_octaves, dtype=torch.float32))
+        n_freq = math.ceil(out_features / (2 * in_features))
+        exponents = torch.arange(n_freq, dtype=torch.float64) / max(n_freq - 1, 1)
+        self.register_buffer("freqs", (b_cut ** exponents).float())
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        phase = math.pi * x.unsqueeze(-2) * self.octaves.to(x.dtype).unsqueeze(-1)  # (..., K, F) rad
+    def forward(self, x):
+        phase = math.pi * x.unsqueeze(-2) * self.freqs.to(x.dtype).unsqueeze(-1)  # (..., K, F) rad
         return torch.cat([phase.sin(), phase.cos()], dim=-1).flatten(-2)[..., : self.out_features]
 
 
@@ -570,18 +552,44 @@ class DeepSets(nn.Module):
         self.rho = mlp(phi_out, rho_sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
         self.out_dim = rho_sizes[-1] + (state_fc or state_dim)
+        self.fused = isinstance(phi[-1], nn.ReLU) and isinstance(phi[-2], nn.Linear)
 
     def forward(self, obs):
-        objects = obs["objects"]
-        present = objects[..., 0]
-        # No work on empty slots: cut the table after the last slot any sample uses. The envs
-        # put present rows first, so this drops all empty rows but those of the fullest sample.
-        slot = torch.arange(1, present.shape[1] + 1, device=present.device, dtype=present.dtype)
-        used = int((present * slot).amax().item()) if present.numel() else 0
-        objects, present = objects[:, :used], present[:, :used]
-        encoded = self.phi(objects[..., 1:])                       # (B, used, D)
-        pooled = (encoded * present.unsqueeze(-1)).sum(1)          # eq. (3): sum of present phi
+        objects = obs["objects"]                                         # (B, N, 1 + F)
+        batch, slots, width = objects.shape
+        present = objects[..., :1]
+        # phi runs on 2-D rows. Empty slots are zeroed, so each adds exactly phi(0) to the plain
+        # sum, and phi(0) is subtracted once per empty slot: no mask pass over phi's output.
+        rows = (objects[..., 1:] * present).reshape(batch * slots, width - 1)
+        if self.fused:  # phi's last FC + ReLU and the sum in one op (see SumOfReLU)
+            last = self.phi[-2]
+            pooled = SumOfReLU.apply(self.phi[:-2](rows), last.weight, last.bias, batch)
+        else:
+            pooled = self.phi(rows).view(batch, slots, -1).sum(1)
+        empty = slots - present.sum(1)                                   # (B, 1)
+        pooled = pooled - empty * self.phi(rows.new_zeros(1, width - 1))  # eq. (3)
         return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
+
+
+class SumOfReLU(torch.autograd.Function):
+    """s_b = sum_n relu(x_bn W^T + c) for x of shape (B * N, K): phi's last FC + ReLU and the
+    sum of eq. (3). The same numbers as autograd's, with one pass over the (B * N, D)
+    activations in the backward instead of four (sum's expand and copy, ReLU's mask, bias sum)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, batch):
+        h = torch.addmm(bias, x, weight.t()).clamp_min_(0.0)
+        ctx.save_for_backward(x, weight, h)
+        return h.view(batch, -1, h.shape[1]).sum(1)
+
+    @staticmethod
+    def backward(ctx, grad_sum):
+        x, weight, h = ctx.saved_tensors
+        h = h.view(grad_sum.shape[0], -1, h.shape[1])
+        # ReLU's own backward kernel, fed the per-sample gradient broadcast over the rows.
+        grad_h = torch.ops.aten.threshold_backward(grad_sum.unsqueeze(1).expand_as(h), h, 0.0)
+        grad_h = grad_h.view(-1, h.shape[2])
+        return grad_h @ weight, grad_h.t() @ x, grad_h.sum(0), None
 
 
 def make_phi(name: str, in_features: int, sizes, b_cut: float) -> tuple[nn.Module, int]:
@@ -589,7 +597,8 @@ def make_phi(name: str, in_features: int, sizes, b_cut: float) -> tuple[nn.Modul
 
     Every variant has the layer widths `sizes` and differs only in how the first layer lifts the
     features: LFF (lffds, no activation after it), FC + ReLU (ds), fixed PositionalEncoding
-    (positional), or SIREN layers throughout (siren). b_cut is used by lffds only.
+    (positional), or SIREN layers throughout (siren). b_cut sets the band of LFF's initial
+    spectrum (lffds) and of the positional encoding's frequencies (positional).
     """
     first, rest = sizes[0], tuple(sizes[1:])
     if name == "lffds":
@@ -597,7 +606,7 @@ def make_phi(name: str, in_features: int, sizes, b_cut: float) -> tuple[nn.Modul
     elif name == "ds":
         phi = mlp(in_features, sizes)
     elif name == "positional":
-        phi = nn.Sequential(PositionalEncoding(in_features, first), *mlp(first, rest))
+        phi = nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
     elif name == "siren":
         widths = (in_features, *sizes)
         phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
@@ -847,6 +856,7 @@ class SAC(nn.Module):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, **fused)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, **fused)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        self.trim = cfg.extractor != "flat"  # batches may drop trailing empty slots; Flat reads all
 
     def optimizers(self):
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
@@ -977,6 +987,12 @@ class ReplayBuffer:
         self.episode_start = episode_end
         self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
 
+    def end_episode(self):
+        """End the stored episode here (training stopped mid-episode): the next add starts a
+        new one, and the last observation keeps its slot as the end of the last transition."""
+        if not self.episode_start:
+            self.pos, self.episode_start = (self.pos + 1) % self.slots, True
+
     def sample_indices(self, n):
         """n slot indices of stored transitions, uniformly, with replacement."""
         if not self.valid.any():
@@ -994,8 +1010,11 @@ class ReplayBuffer:
         next_obs = {k: self.obs[k][nxt] for k in self.keys}
         return obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
 
-    def sample(self, n, device):
+    def sample(self, n, device, trim=False):
+        """A batch as tensors on `device`; `trim` cuts the object tables (see trim_objects)."""
         obs, action, reward, next_obs, terminated = self.get(self.sample_indices(n))
+        if trim:
+            obs, next_obs = trim_objects(obs), trim_objects(next_obs)
         return (to_torch(obs, device), to_torch(action, device), to_torch(reward, device),
                 to_torch(next_obs, device), to_torch(terminated, device))
 
@@ -1003,7 +1022,8 @@ class ReplayBuffer:
         state = {"pos": self.pos, "filled": self.filled, "episode_start": self.episode_start,
                  "slots": self.slots, "rng": rng_state(self.rng)}
         if with_data:
-            state["data"] = {name: torch.from_numpy(array) for name, array in self._arrays()}
+            state["data"] = {name: torch.from_numpy(array[:self.filled])  # the rest is zeros
+                             for name, array in self._arrays()}
         return state
 
     def load_state_dict(self, state):
@@ -1011,10 +1031,10 @@ class ReplayBuffer:
             raise ValueError(f"checkpoint buffer has {state['slots']} slots, this one {self.slots}")
         set_rng_state(self.rng, state["rng"])
         if "data" in state:
-            for name, array in self._arrays():
-                array[...] = state["data"][name].numpy()
             self.pos, self.filled = state["pos"], state["filled"]
             self.episode_start = state["episode_start"]
+            for name, array in self._arrays():
+                array[:self.filled] = state["data"][name].numpy()
         # Without the data the buffer refills from an empty ring.
 
     def _arrays(self):
@@ -1023,10 +1043,23 @@ class ReplayBuffer:
                     ("terminated", self.terminated), ("valid", self.valid))
 
 
+def trim_objects(obs):
+    """obs with its object table cut after the last slot that any observation of the batch uses.
+
+    Deep Sets gives the same result either way; the envs put present rows first, so this drops
+    nearly all empty rows before they reach phi, and the cut is made on the host (no device sync).
+    """
+    used = np.flatnonzero(obs["objects"][..., 0].any(0))
+    return dict(obs, objects=obs["objects"][:, :used[-1] + 1 if used.size else 0])
+
+
 def to_torch(x, device):
     if isinstance(x, dict):
         return {k: to_torch(v, device) for k, v in x.items()}
-    return torch.as_tensor(x, dtype=torch.float32).to(device, non_blocking=True)
+    tensor = torch.as_tensor(x, dtype=torch.float32)
+    if torch.device(device).type == "cuda":  # from pinned memory the copy does not stall the host
+        tensor = tensor.pin_memory()
+    return tensor.to(device, non_blocking=True)
 
 
 def stack_obs(observations):
@@ -1124,81 +1157,129 @@ def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
 class Run:
     """The run folder: config.json, evals.csv, train.csv, checkpoint.pt, agent.pt."""
 
+    FILES = ("config.json", "evals.csv", "train.csv", "checkpoint.pt", "agent.pt")
+
     def __init__(self, folder):
         self.folder = folder
-        self.config = os.path.join(folder, "config.json")
-        self.evals = os.path.join(folder, "evals.csv")
-        self.train = os.path.join(folder, "train.csv")
-        self.checkpoint = os.path.join(folder, "checkpoint.pt")
-        self.agent = os.path.join(folder, "agent.pt")
+        self.config, self.evals, self.train, self.checkpoint, self.agent = (
+            os.path.join(folder, name) for name in self.FILES)
 
-    def start(self, cfg, resume_step=None):
-        os.makedirs(self.folder, exist_ok=True)
-        if resume_step is None:
-            if os.path.exists(self.checkpoint):
-                raise ValueError(f"{self.folder} already holds a run: add --resume to continue "
-                                 "it, or choose another --out")
-            with open(self.config, "w") as f:
-                json.dump(config_dict(cfg), f, indent=2)
-            for path, header in ((self.evals, EVAL_HEADER), (self.train, TRAIN_HEADER)):
-                with open(path, "w", newline="") as f:
-                    csv.writer(f).writerow(header)
-        else:  # rows written after the checkpoint (a killed run) would be written again
-            for path in (self.evals, self.train):
-                truncate_csv(path, resume_step)
+    def check_new(self):
+        """A new run never replaces a folder that holds any run's file, finished or not."""
+        held = [name for name in self.FILES if os.path.lexists(os.path.join(self.folder, name))]
+        if held:
+            raise ValueError(f"{self.folder} holds a run ({', '.join(held)}): continue it with "
+                             "--resume, or choose another --out")
+
+    def start(self, cfg, step, eval_step):
+        """config.json with the current settings (the target steps too), and the CSVs cut to the
+        rows the checkpoint has seen: those a killed run wrote after it will be written again."""
+        write_atomic(self.config, json.dumps(config_dict(cfg), indent=2).encode())
+        truncate_csv(self.train, TRAIN_HEADER, step)
+        truncate_csv(self.evals, EVAL_HEADER, eval_step)
 
     def append(self, path, row):
         with open(path, "a", newline="") as f:
             csv.writer(f).writerow(row)
 
 
-def truncate_csv(path, last_step):
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= last_step]
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows(keep)
+def csv_rows(path):
+    """The rows of a CSV that this program appends to, less blank lines and a torn last line
+    (its writer was killed mid-row)."""
+    try:
+        with open(path, newline="") as f:
+            text = f.read()
+        return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ValueError(f"{path}: not a CSV file of this program ({e})") from None
+
+
+def truncate_csv(path, header, last_step):
+    """Rewrite `path` as `header` and its complete rows of steps up to last_step (or create it)."""
+    rows = csv_rows(path)[1:] if os.path.exists(path) else []
+    try:
+        keep = [row for row in rows if len(row) == len(header) and int(row[0]) <= last_step]
+    except ValueError:
+        raise ValueError(f"{path}: a row's step is not an integer") from None
+    text = io.StringIO()
+    csv.writer(text).writerows([header, *keep])
+    write_atomic(path, text.getvalue().encode())
 
 
 def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-# Settings that may change when a run is resumed; every other one must match the checkpoint.
+def config_from_dict(values, source="the command line"):
+    """The Config of config_dict's values (lists back to tuples)."""
+    try:
+        return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    except TypeError as e:
+        raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
+
+
+# Settings that may change when a run is resumed; every other one is the run's own.
 RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")
+FILE_KINDS = ("lffds-checkpoint", "lffds-agent")
 
 
-def check_same_run(saved, cfg, path):
-    current = config_dict(cfg)
-    differ = [f"{k}: checkpoint {saved.get(k)!r}, now {current[k]!r}" for k in current
-              if k not in RESUMABLE and saved.get(k) != current[k]]
-    if differ:
-        raise ValueError(f"{path} belongs to another configuration ({'; '.join(differ)})")
-
-
-def load_checkpoint(path):
-    if not os.path.exists(path):
-        raise ValueError(f"no checkpoint at {path}")
-    state = torch.load(path, map_location="cpu", weights_only=True)  # never runs code
-    if not isinstance(state, dict) or state.get("format") not in ("lffds-checkpoint", "lffds-agent"):
-        raise ValueError(f"{path} is not an lffds checkpoint or agent file")
-    return state
-
-
-def save_atomic(state, path):
+def write_atomic(path, *chunks):
+    """Write the byte chunks to `path` whole or not at all: a temp file, fsync, os.replace."""
     tmp = path + ".tmp"
-    torch.save(state, tmp)
+    with open(tmp, "wb") as f:
+        for chunk in chunks:
+            f.write(chunk)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def save_atomic(state, path, kind):
+    """torch.save `state` behind a one-line JSON header: its kind, length and SHA-256."""
+    payload = io.BytesIO()
+    torch.save(state, payload)
+    payload = payload.getbuffer()
+    header = {"format": kind, "bytes": len(payload), "sha256": hashlib.sha256(payload).hexdigest()}
+    write_atomic(path, json.dumps(header).encode() + b"\n", payload)
+
+
+def load_file(path, kinds=FILE_KINDS):
+    """The state save_atomic wrote to `path`, once its kind, length and SHA-256 check out; else a
+    one-line ValueError naming the file. torch.load(weights_only=True): loading never runs code."""
+    try:
+        with open(path, "rb") as f:
+            header, payload = f.readline(1024), f.read()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror})") from None
+    try:
+        meta = json.loads(header)
+        kind, size, digest = meta["format"], meta["bytes"], meta["sha256"]
+    except (ValueError, TypeError, KeyError):
+        raise ValueError(f"{path}: not an lffds checkpoint or agent file") from None
+    if kind not in kinds:
+        raise ValueError(f"{path}: an {kind} file, expected {' or '.join(kinds)}")
+    if len(payload) != size:
+        raise ValueError(f"{path}: truncated or corrupted: {len(payload):,} bytes, {size:,} written")
+    if hashlib.sha256(payload).hexdigest() != digest:
+        raise ValueError(f"{path}: corrupted: its SHA-256 differs from the one written with it")
+    try:
+        return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+    except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
+        raise ValueError(f"{path}: not loadable as weights ({type(e).__name__})") from None
 
 
 class Trainer:
     """SAC on one environment, written out in the order of the algorithm (see `train`)."""
 
-    def __init__(self, cfg, resume=False):
+    def __init__(self, cfg, checkpoint=None):
+        """A new run in cfg.out, or the run that `checkpoint` (a loaded checkpoint.pt) continues."""
         self.cfg = cfg = cfg.resolved()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.device = pick_device(cfg.device)
+        self.run = Run(cfg.out)
+        if checkpoint is None:
+            self.run.check_new()
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
         self.eval_envs = [make_env(cfg.env, **overrides)
@@ -1211,59 +1292,65 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed + 1)  # random actions and OU noise
         self.noise = (OUNoise(self.action_dim, self.rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt)
                       if cfg.ou else None)
-        self.step, self.episodes, self.last_eval, self.last_checkpoint = 0, 0, None, 0
-        self.run = Run(cfg.out)
-        self.obs, self.mid_episode = None, False
-        if resume:
-            self.resume()
-        else:
-            self.run.start(cfg)
+        self.step, self.episodes, self.last_eval, self.eval_step = 0, 0, None, 0
+        self.last_checkpoint = None  # the step of the checkpoint on disk
+        self.warmup_end = cfg.learning_starts  # random actions before it, updates after it
+        self.losses, self.stop, self.evaluating = None, None, False
+        if checkpoint is None:
             self.obs, _ = self.env.reset(seed=cfg.seed)
+            os.makedirs(cfg.out, exist_ok=True)
+            self.save()  # step 0: a run killed at any moment has a checkpoint to resume
+            self.run.start(cfg, 0, 0)
+        else:
+            self.resume(checkpoint)
 
     # -- checkpoints ---------------------------------------------------------------------------
-    def state_dict(self, mid_episode):
+    def state_dict(self):
         rng = {"torch": torch.get_rng_state(), "numpy": rng_state(self.rng),
                "env": rng_state(self.env.unwrapped.np_random)}
         if torch.cuda.is_available():
             rng["cuda"] = torch.cuda.get_rng_state_all()
-        return {"format": "lffds-checkpoint", "config": config_dict(self.cfg),
-                "step": self.step, "episodes": self.episodes, "mid_episode": mid_episode,
-                "last_eval": self.last_eval, "action_dim": self.action_dim,
+        return {"config": config_dict(self.cfg), "step": self.step, "episodes": self.episodes,
+                "last_eval": self.last_eval, "eval_step": self.eval_step,
+                "warmup_end": self.warmup_end, "action_dim": self.action_dim,
                 "model": self.agent.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in self.agent.optimizers().items()},
                 "buffer": self.buffer.state_dict(self.cfg.save_buffer), "rng": rng}
 
-    def save(self, mid_episode=False):
-        save_atomic(self.state_dict(mid_episode), self.run.checkpoint)
+    def save(self):
+        """checkpoint.pt, never of a diverged state: the one on disk is the last good one."""
+        self.check_finite()
+        save_atomic(self.state_dict(), self.run.checkpoint, "lffds-checkpoint")
         self.last_checkpoint = self.step
 
-    def resume(self):
-        state = load_checkpoint(self.run.checkpoint)
-        if state["format"] != "lffds-checkpoint":
-            raise ValueError(f"{self.run.checkpoint} is a final agent file, not a checkpoint")
-        check_same_run(state["config"], self.cfg, self.run.checkpoint)
+    def resume(self, state):
         self.agent.load_state_dict(state["model"])
         for name, opt in self.agent.optimizers().items():
             opt.load_state_dict(state["optimizers"][name])
         self.buffer.load_state_dict(state["buffer"])
-        self.step, self.episodes = state["step"], state["episodes"]
-        self.last_eval, self.last_checkpoint = state["last_eval"], state["step"]
+        self.buffer.end_episode()  # saved mid-episode, that episode ends there
+        for key in ("step", "episodes", "last_eval", "eval_step", "warmup_end"):
+            setattr(self, key, state[key])
+        self.last_checkpoint = self.step
         torch.set_rng_state(state["rng"]["torch"])
         if "cuda" in state["rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
         set_rng_state(self.rng, state["rng"]["numpy"])
-        # Saved at an episode end, the env RNG continues exactly; saved mid-episode (Ctrl-C),
-        # that episode is lost and a new one starts.
-        self.env.reset(seed=self.cfg.seed)
-        set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
-        self.obs, _ = self.env.reset()
-        if self.noise is not None:  # a new episode starts either way
-            self.noise.reset()
-        self.run.start(self.cfg, resume_step=self.step)
+        # At step 0 the run starts as a new one does; saved at an episode end, the env's RNG
+        # continues exactly; saved mid-episode (a stop signal, a run's end), a new episode starts.
+        self.obs, _ = self.env.reset(seed=self.cfg.seed)
+        if self.step:
+            set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
+            self.obs, _ = self.env.reset()
+        if self.step and "data" not in state["buffer"]:
+            self.warmup_end = self.step + self.cfg.learning_starts
+            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} "
+                  "steps of random actions refill it before the updates go on", file=sys.stderr)
+        self.run.start(self.cfg, self.step, self.eval_step)
 
     # -- the loop --------------------------------------------------------------------------------
     def policy_action(self):
-        if self.step < self.cfg.learning_starts:
+        if self.step < self.warmup_end:
             return self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
         obs = {k: torch.as_tensor(v, device=self.device)[None] for k, v in self.obs.items()}
         action = self.agent.act(obs)[0].cpu().numpy()
@@ -1272,20 +1359,34 @@ class Trainer:
         return action
 
     def train(self):
+        """Train up to cfg.steps. SIGINT or SIGTERM stops it after the current step with a
+        checkpoint (an evaluation at once; it is redone on resume). Returns the last evaluation's
+        mean return, or None when stopped before the end."""
         cfg, episode = self.cfg, Episode()
         progress = Progress(cfg.steps, self.step)
+        handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
-            while self.step < cfg.steps:
+            while not self.stop:
+                if self.eval_due():
+                    with contextlib.suppress(KeyboardInterrupt):
+                        self.evaluate()
+                if self.stop or self.step >= cfg.steps:
+                    break
                 # 1. act, 2. step the env, 3. store the transition
                 action = self.policy_action()
+                if not np.isfinite(action).all():
+                    raise self.diverged("action")
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
+                if not (np.isfinite(reward) and all(np.isfinite(v).all() for v in next_obs.values())):
+                    raise self.diverged("observation or reward")
                 self.buffer.add(self.obs, action, reward, terminated, next_obs,
                                 terminated or truncated)
                 episode.add(reward, info)
                 self.step += 1
                 # 4. one gradient step on a sampled batch
-                if self.step > cfg.learning_starts:
-                    self.agent.update(self.buffer.sample(cfg.batch_size, self.device))
+                if self.step > self.warmup_end:
+                    self.losses = self.agent.update(self.buffer.sample(cfg.batch_size, self.device,
+                                                                        self.agent.trim))
                 if terminated or truncated:
                     self.episodes += 1
                     self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}",
@@ -1298,30 +1399,65 @@ class Trainer:
                         self.noise.reset()
                 else:
                     self.obs = next_obs
-                self.mid_episode = not (terminated or truncated)
-                if self.step % cfg.eval_every == 0 or self.step == cfg.steps:
-                    self.evaluate()
                 progress.show(self.step, self.last_eval, self.episodes)
-        except KeyboardInterrupt:
-            self.save(mid_episode=self.mid_episode)
+            self.save()
+            finished = self.step >= cfg.steps and not self.eval_due()
+            if finished:
+                save_atomic({"config": config_dict(cfg), "step": self.step,
+                             "action_dim": self.action_dim, "model": self.agent.state_dict()},
+                            self.run.agent, "lffds-agent")
+        finally:
             progress.close()
-            print(f"interrupted at step {self.step}: saved {self.run.checkpoint}; "
-                  f"continue with --resume --out {cfg.out}", file=sys.stderr)
-            raise
-        progress.close()
-        self.save(mid_episode=self.mid_episode)
-        save_atomic({"format": "lffds-agent", "config": config_dict(cfg), "step": self.step,
-                     "action_dim": self.action_dim, "model": self.agent.state_dict()},
-                    self.run.agent)
-        return self.last_eval
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
+        if finished:
+            return self.last_eval
+        redo = ", its evaluation is redone on resume" if self.eval_due() else ""
+        print(f"{self.stop}: stopped at step {self.step:,}{redo}; saved {self.run.checkpoint}; "
+              f"continue with: python lffds.py --resume --out {cfg.out}", file=sys.stderr)
+        return None
+
+    def on_signal(self, signum, frame):
+        """Stop after this step; an evaluation (no state to keep) at once. A second signal only
+        repeats the request, so a checkpoint being written is written whole."""
+        self.stop = signal.Signals(signum).name
+        if self.evaluating:
+            self.evaluating = False
+            raise KeyboardInterrupt
+
+    def eval_due(self):
+        """Whether this step's evaluation is still to be written (or a signal cut it short)."""
+        s = self.step
+        return self.eval_step < s and (s % self.cfg.eval_every == 0 or s == self.cfg.steps)
 
     def evaluate(self):
-        final = self.step == self.cfg.steps
-        n = self.cfg.final_eval_episodes if final else self.cfg.eval_episodes
+        self.check_finite()
+        n = self.cfg.final_eval_episodes if self.step == self.cfg.steps else self.cfg.eval_episodes
+        self.evaluating = True
         row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
+        self.evaluating = False
         self.run.append(self.run.evals, [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}"
                                          for k in EVAL_HEADER])
-        self.last_eval = float(row["return_mean"])
+        self.last_eval, self.eval_step = float(row["return_mean"]), self.step
+
+    # -- divergence ------------------------------------------------------------------------------
+    def check_finite(self):
+        """Raise unless the last update's losses and the parameters are finite. One host sync,
+        so only before a checkpoint or an evaluation; the actions are checked at every step."""
+        values = [torch.as_tensor(v) for v in (self.losses or {}).values()]
+        values += list(self.agent.parameters())
+        if not torch.stack([torch.isfinite(v).all() for v in values]).all():
+            raise self.diverged("loss or weight")
+
+    def diverged(self, what):
+        """The error that stops a run whose `what` went non-finite, naming the likely settings."""
+        c = self.cfg
+        cause = (f"the env's settings (env_kw {list(c.env_kw)})" if what == "observation or reward"
+                 else f"a setting too large: b_cut={c.b_cut:g}, init_alpha={c.init_alpha:g}, lr={c.lr:g}")
+        kept = ("nothing was saved" if self.last_checkpoint is None else
+                f"{self.run.checkpoint} keeps step {self.last_checkpoint:,}, the last good state")
+        return FloatingPointError(f"non-finite {what} at step {self.step:,}, likely from {cause}: "
+                                  f"training stopped; {kept}")
 
 
 class Progress:
@@ -1357,10 +1493,12 @@ def format_time(seconds):
     return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
 
 
-def load_agent(path, device="cpu", render_mode=None):
-    """The agent of a checkpoint or final agent file, with its config and env."""
-    state = load_checkpoint(path)
-    cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["config"].items()})
+def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
+    """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords,
+    other fields replaced by `changes`) and its env."""
+    state = load_file(path)
+    saved = config_from_dict(state["config"], path)
+    cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
     agent.load_state_dict(state["model"])
@@ -1400,17 +1538,22 @@ def bench(cfg, seconds=10.0):
     torch.manual_seed(cfg.seed)
     agent = SAC(cfg, env.observation_space, action_dim).to(device)
     for _ in range(3):  # warm-up
-        agent.update(buffer.sample(cfg.batch_size, device))
+        agent.update(buffer.sample(cfg.batch_size, device, agent.trim))
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2:
-        agent.update(buffer.sample(cfg.batch_size, device))
+        agent.update(buffer.sample(cfg.batch_size, device, agent.trim))
         n += 1
     sync()
     update_rate = n / (time.perf_counter() - t0)
+    memory = (f", {torch.cuda.max_memory_allocated(device) / 2**20:,.0f} MiB GPU memory at most"
+              if device.type == "cuda" else "")
     print(f"SAC {cfg.extractor} on {device}, batch {cfg.batch_size}, "
-          f"{torch.get_num_threads()} threads: {update_rate:.1f} updates/s")
+          f"{torch.get_num_threads()} threads: {update_rate:.1f} updates/s{memory}")
+    env_ms, update_ms = 1e3 / env_rate, 1e3 / update_rate
+    print(f"training step: env {env_ms:.3f} ms + update {update_ms:.2f} ms; the update is "
+          f"{100 * update_ms / (env_ms + update_ms):.1f} % of a step")
     full = ReplayBuffer(1_000_000, env.observation_space, action_dim)  # pages stay untouched
     per_transition = full.nbytes / full.capacity
     print(f"replay: {per_transition:,.0f} bytes per transition, "
@@ -1512,7 +1655,8 @@ def load_runs(paths):
     or a folder searched recursively for run folders. Returns one dict per run:
     {"path", "config", "env", "extractor", "seed", "steps", "b_cut", "evals"}, where "evals"
     maps each evals.csv column to an array over evaluations ("returns": a list of per-episode
-    return arrays; empty cells are NaN)."""
+    return arrays; empty cells are NaN). Runs of the same env, extractor, seed and b_cut (a run
+    copied, or given twice) count once, as the furthest evaluated one, with a warning."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     runs, seen = [], set()
@@ -1531,14 +1675,24 @@ def load_runs(paths):
             if run_dir not in seen:
                 seen.add(run_dir)
                 runs.append(_load_run(config_path.parent))
-    return runs
+    by_key = {}
+    for run in runs:
+        by_key.setdefault((run["env"], run["extractor"], run["seed"], run["b_cut"]), []).append(run)
+    kept = []
+    for (env, extractor, seed, b_cut), same in by_key.items():
+        kept.append(max(same, key=lambda r: r["evals"]["step"][-1] if r["evals"]["step"].size else -1))
+        if len(same) > 1:
+            print(f"warning: {len(same)} runs of {env}/{extractor} seed {seed} (b_cut {b_cut}): "
+                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {kept[-1]['path']}",
+                  file=sys.stderr)
+    return kept
 
 
 def _load_run(run_dir):
     config_path = run_dir / "config.json"
     try:
         config = json.loads(config_path.read_text())
-    except json.JSONDecodeError as err:
+    except ValueError as err:  # not JSON, or not text
         raise ValueError(f"{config_path}: not valid JSON ({err})") from None
     if not isinstance(config, dict):
         raise ValueError(f"{config_path}: expected a JSON object, got {type(config).__name__}")
@@ -1566,8 +1720,7 @@ def _load_run(run_dir):
 def _load_evals(path):
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing (every run folder needs evals.csv)")
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    rows = csv_rows(path)
     if not rows:
         raise ValueError(f"{path}: empty file, expected the header {','.join(EVAL_HEADER)}")
     header = [h.strip() for h in rows[0]]
@@ -1971,9 +2124,11 @@ def build_parser():
                                   choices=CHOICES.get(f.name))
     commands = parser.add_argument_group("commands (default: train)")
     commands.add_argument("--resume", action="store_true",
-                          help="continue the run in --out from its checkpoint")
+                          help="continue the run in --out from its checkpoint, with its settings "
+                               "(--steps, --device, --threads, --checkpoint-every may change)")
     commands.add_argument("--eval", metavar="CHECKPOINT",
-                          help="evaluate a saved agent (checkpoint.pt or agent.pt)")
+                          help="evaluate a saved agent (checkpoint.pt or agent.pt) on its env, "
+                               "with --env-kw, --eval-seed, --eval-episodes if given")
     commands.add_argument("--bench", action="store_true",
                           help="measure env steps/s, SAC updates/s, replay bytes per transition")
     commands.add_argument("--bench-seconds", type=float, default=10.0,
@@ -1992,72 +2147,7 @@ def build_parser():
     commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT",
                           help="Fig. 7: the item encoder phi of one or two agents on a grid of "
                                "object positions, saved to --out (default: activations.png)")
-    commands.add_argument("--seeds", type=parse_seeds, metavar="LIST",
-                          help="train one run per seed, e.g. 0-9 or 0,3,5, each in its own folder "
-                               "<out or runs>/<env>-<extractor>-s<seed>")
-    commands.add_argument("--jobs", type=int, default=1,
-                          help="with --seeds: runs at a time, each its own process")
     return parser
-
-
-def parse_seeds(text):
-    """'0-9', '0,3,5' or '0-2,7' as a list of ints."""
-    seeds = []
-    for part in text.split(","):
-        lo, sep, hi = part.partition("-")
-        try:
-            seeds += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a seed list such as 0-9 or 0,3,5")
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"{text!r} gives no seeds or repeats one")
-    return seeds
-
-
-def train_seeds(argv, args):
-    """One training per seed, `args.jobs` at a time, each a separate `lffds.py` process that
-    logs to <run folder>/log.txt. A cluster's job array runs the same per-seed commands."""
-    if args.jobs < 1:
-        raise ValueError(f"jobs={args.jobs} is not accepted: expected a positive integer")
-    parent = args.out or "runs"
-    drop = {"--seeds", "--jobs", "--out", "--seed"}
-    base, skip = [], False
-    for a in argv:  # the command line without the options set per run
-        if skip:
-            skip = False
-            continue
-        name = a.split("=")[0]
-        if name in drop:
-            skip = "=" not in a
-            continue
-        base.append(a)
-    pending, running, failed = list(args.seeds), [], []
-    while pending or running:
-        while pending and len(running) < args.jobs:
-            seed = pending.pop(0)
-            out = os.path.join(parent, f"{args.env}-{args.extractor}-s{seed}")
-            os.makedirs(out, exist_ok=True)
-            cmd = [sys.executable, os.path.abspath(__file__), *base, "--seed", str(seed), "--out", out]
-            log = open(os.path.join(out, "log.txt"), "a")
-            print("started:", " ".join(cmd[1:]), file=sys.stderr)
-            running.append((seed, out, log, subprocess.Popen(cmd, stdout=log, stderr=log)))
-        time.sleep(1.0)
-        for job in [j for j in running if j[3].poll() is not None]:
-            running.remove(job)
-            seed, out, log, proc = job
-            log.close()
-            print(f"seed {seed} finished with exit code {proc.returncode} ({out})", file=sys.stderr)
-            if proc.returncode:
-                failed.append(seed)
-    if failed:
-        raise SystemExit(f"runs of seeds {failed} failed: see their log.txt")
-
-
-def config_from_args(args):
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
-    values["env_kw"] = tuple(values["env_kw"] or ())
-    values["hidden"] = tuple(values["hidden"])
-    return Config(**values)
 
 
 def list_extractors():
@@ -2069,21 +2159,28 @@ def list_extractors():
         env.close()
 
 
-def eval_command(args):
-    cfg = config_from_args(args).resolved()
-    device = pick_device(cfg.device)
+def eval_command(args, given):
+    """--eval: the saved agent on its env with its settings, changed by the --env-kw (added to its
+    env keywords), --eval-seed, --eval-episodes, --device and --threads given; --env must match."""
+    if args.render and args.video:
+        raise ValueError("--render and --video cannot be combined: a window or a gif")
     render_mode = "human" if args.render else "rgb_array" if args.video else None
-    agent, saved, env = load_agent(args.eval, device, render_mode)
-    n = args.eval_episodes or saved.resolved().eval_episodes
-    frames = [] if args.video else None
-    envs = [env]
+    changes = {k: given[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given}
+    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
+    if given.get("env", cfg.env) != cfg.env:
+        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given['env']} does not match")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
+    agent.to(device)
+    n, frames, envs = cfg.eval_episodes, [] if args.video else None, [env]
     if render_mode is None:  # episodes in lockstep, as in training
-        envs += [make_env(saved.env, **env_overrides(saved)) for _ in range(min(n, EVAL_WAVE) - 1)]
-    row = evaluate(agent, envs, n, saved.eval_seed, device, frames=frames)
+        envs += [make_env(cfg.env, **env_overrides(cfg)) for _ in range(min(n, EVAL_WAVE) - 1)]
+    row = evaluate(agent, envs, n, cfg.eval_seed, device, frames=frames)
     if args.video:
         save_gif(frames, args.video, fps=env.metadata.get("render_fps", 10))
         print(f"{args.video}: {len(frames)} frames of the first episode")
-    print(f"{args.eval}: {saved.env}/{saved.extractor}, {n} episodes: return "
+    print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: return "
           f"{row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate {row['failure_rate']:.2f}"
           + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
           + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| "
@@ -2120,40 +2217,102 @@ def activations_command(paths, out):
             return rows
 
         label = f"{REPORT_AGENTS[cfg.extractor]} (seed {cfg.seed})"
+        if label in grids:  # another run of that agent: a panel of its own
+            label += f" #{len(grids) + 1}"
         grids[label] = activation_grid(agent.actor.extractor.phi, features, extent)
     plot_activations(grids, extent, out)
     print(f"{out}: item-encoder activations of {', '.join(grids)}")
 
 
+COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors")
+SETTINGS = tuple(f.name for f in dataclasses.fields(Config))
+OPTIONS = {  # the options each command reads besides its own; training reads every setting
+    None: SETTINGS, "resume": SETTINGS, "bench": SETTINGS + ("bench_seconds",),
+    "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video", "render"),
+    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": ()}
+
+
+def flag(name):
+    return "--" + name.replace("_", "-")
+
+
+def parse_command_line(parser, argv):
+    """(args, given): every option, defaults filled in, and only those the command line gave."""
+    defaults = vars(parser.parse_args([]))
+    unset = object()  # no default can be it: tells an option given its default from an omitted one
+    parsed = parser.parse_args(argv, argparse.Namespace(
+        **{k: unset for k in defaults if k != "env_kw"}))  # env_kw appends: its default is None
+    given = {k: v for k, v in vars(parsed).items() if v is not unset and v is not None}
+    return argparse.Namespace(**{**defaults, **given}), given
+
+
+def resume_config(settings):
+    """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE
+    ones given in `settings`; a given setting of any other kind must equal the saved one."""
+    folder = settings.get("out") or config_from_dict(settings).resolved().out
+    path = Run(folder).checkpoint
+    state = load_file(path, ("lffds-checkpoint",))
+    saved = state["config"]
+    differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
+              if k not in RESUMABLE and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume "
+                         f"only {', '.join(map(flag, RESUMABLE))} may change")
+    resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
+    cfg = config_from_dict({**saved, **resumable, "out": folder}, path).resolved()
+    if state["step"] > cfg.steps:
+        raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
+    return cfg, state
+
+
+def run_command(args, given):
+    commands = [c for c in COMMANDS if c in given]
+    if len(commands) > 1:
+        raise ValueError(f"{' and '.join(map(flag, commands))}: one command at a time")
+    command = commands[0] if commands else None
+    stray = [flag(k) for k in given if k not in COMMANDS and k not in OPTIONS[command]]
+    if stray:
+        raise ValueError(f"{', '.join(stray)}: not an option of "
+                         f"{flag(command) if command else 'training'}")
+    if command == "list_extractors":
+        return list_extractors()
+    if command == "eval":
+        return eval_command(args, given)
+    if command == "report":
+        text = report(args.report, args.out or "report", n_boot=args.n_boot)
+        print(text)
+        return text
+    if command == "activations":
+        return activations_command(args.activations, args.out or "activations.png")
+    settings = {k: v for k, v in given.items() if k in SETTINGS}
+    if command == "bench":
+        return bench(config_from_dict(settings), args.bench_seconds)
+    cfg, state = resume_config(settings) if command == "resume" else (config_from_dict(settings), None)
+    if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
+        print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger "
+              "--steps trains it on", file=sys.stderr)
+        return None
+    trainer = Trainer(cfg, state)
+    cfg = trainer.cfg
+    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
+          + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}",
+          file=sys.stderr)
+    result = trainer.train()
+    if result is None:  # stopped by a signal: the shell's code for an interrupt
+        sys.exit(130)
+    return result
+
+
 def main(argv=None):
     parser = build_parser()
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = parser.parse_args(argv)
+    args, given = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
     try:
-        cfg = config_from_args(args).resolved()
-        if args.seeds:
-            return train_seeds(argv, args)
-        if args.list_extractors:
-            return list_extractors()
-        if args.bench:
-            return bench(cfg, args.bench_seconds)
-        if args.eval:
-            return eval_command(args)
-        if args.report:
-            text = report(args.report, args.out or "report", n_boot=args.n_boot)
-            print(text)
-            return text
-        if args.activations:
-            return activations_command(args.activations, args.out or "activations.png")
-        trainer = Trainer(cfg, resume=args.resume)
-    except (ValueError, TypeError) as e:  # bad values, unknown env keywords
-        parser.error(str(e))
-    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}; "
-          f"run folder {cfg.out}", file=sys.stderr)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # a cluster's stop saves too
-    try:
-        trainer.train()
-    except KeyboardInterrupt:
+        return run_command(args, given)
+    except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    except FloatingPointError as e:  # a diverged run
+        parser.exit(1, f"{parser.prog}: {e}\n")
+    except KeyboardInterrupt:  # outside training: nothing to save
         sys.exit(130)
 
 

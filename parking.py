@@ -1,10 +1,11 @@
 """Parking: the paper's reverse parallel-parking task (Section IV-C, eq. (8)-(9)) as a gymnasium env.
 
-A car starts on a street past a parallel parking bay marked by traffic cones and must reverse into
-it; the agent sees the cones as a set of objects in its own frame. numpy and gymnasium only
-(pygame is imported lazily, only to render). Importing this file registers ``lffds/Parking-v0``.
+A car starts on a street past a parking bay marked by traffic cones and must reverse into it; the
+agent sees the cones as a set of objects in its own frame. The defaults are the code behind the
+paper's tables (CarEnv 1a3a083): `reset(seed=i)` is the original's evaluation episode i. numpy and
+gymnasium only (pygame only to render). Importing this file registers ``lffds/Parking-v0``.
 
-    python parking.py            # park it yourself with the arrow keys
+    python parking.py            # park it yourself with the arrow keys (Esc quits)
     python parking.py --bench    # random actions, prints "bench: steps_per_s=N" last
 """
 
@@ -21,436 +22,319 @@ ENV_ID = "lffds/Parking-v0"
 
 # Scene (world frame, m): x along the street, y across it, right-handed.
 STREET_END = 25.0  # m, the street spans x in [-STREET_END, STREET_END]
-FAR_KERB_Y = -2.5  # m
-NEAR_KERB_Y = 2.5  # m, the bay opens off this kerb
-BAY_LENGTH = 8.0  # m
-BAY_DEPTH = 2.0  # m, the back wall is at NEAR_KERB_Y + BAY_DEPTH
+FAR_KERB_Y, NEAR_KERB_Y = -2.5, 2.5  # m, the bay opens off the near kerb
+BAY_LENGTH, BAY_DEPTH = 8.0, 2.0  # m, the back wall is at NEAR_KERB_Y + BAY_DEPTH
 BAY_STARTS = (-15.0, -13.0, -11.0, -9.0, -7.0)  # m, the bay's start G is drawn from these
-CONE_SPACING = 2.0  # m
-CONE_RADIUS = 0.3  # m
-CAR_LENGTH = 3.81  # m, collision box centred on the car's reference point
-CAR_WIDTH = 1.48  # m
-START_X = (8.0, 9.0)  # m, uniform
-START_Y = (-0.5, 0.5)  # m, uniform
-START_YAW = math.radians(10.0)  # rad, yaw uniform in [-START_YAW, START_YAW]
-SPEED_SCALE = 10.0  # m/s, the observed speed is speed / SPEED_SCALE
+CONE_SPACING, CONE_RADIUS = 2.0, 0.3  # m
+CAR_LENGTH, CAR_WIDTH = 3.81, 1.48  # m, collision box centred on the car's reference point
+START_X = 8.0  # m, the car starts at x = START_X + U(0, 1)
+START_YAW_SPAN = math.radians(20.0)  # rad, yaw = (U(0, 1) - 0.5) x START_YAW_SPAN
+SPEED_SCALE = 10.0  # m/s, the original observes speed / SPEED_SCALE
+MAX_STEPS = 100_000  # longest episode the env agrees to run
 
 
 def r_pose(x, y, yaw, u, v, kappa, x_max, y_max):
-    """Pose reward of eq. (9) for the car pose (x, y, yaw) and target pose (u, v, kappa).
-
-    Positions and x_max, y_max in m, angles in rad. 1 on the target, 0 far from it or facing
-    away from the target heading by 90 deg or more.
-    """
-    return (
-        max(0.0, 1.0 - abs(x - u) / x_max)
-        * max(0.0, 1.0 - abs(y - v) / y_max)
-        * max(0.0, math.cos(yaw - kappa))
-    )  # eq. (9)
+    """Pose reward of eq. (9) of the car pose (x, y, yaw) for the target pose (u, v, kappa); m, rad.
+    1 on the target, 0 far from it or facing 90 deg or more away from the target heading."""
+    return (max(0.0, x_max - abs(x - u)) / x_max * max(0.0, y_max - abs(y - v)) / y_max
+            * max(0.0, math.cos(yaw - kappa)))  # eq. (9), in the original's arithmetic
 
 
 def circle_hits_box(px, py, radius, half_length, half_width):
-    """Whether a circle at (px, py) (box frame, m) of `radius` (m) intersects the axis-aligned
-    box [-half_length, half_length] x [-half_width, half_width] (m): the distance from the centre
-    to the box's nearest point is below the radius."""
-    ex = max(abs(px) - half_length, 0.0)
-    ey = max(abs(py) - half_width, 0.0)
+    """Whether circles at (px, py) (box frame, m; scalars or arrays) of `radius` (m) overlap the box
+    [-half_length, half_length] x [-half_width, half_width] (m): the box's nearest point is nearer."""
+    ex, ey = np.maximum(np.abs(px) - half_length, 0.0), np.maximum(np.abs(py) - half_width, 0.0)
     return ex * ex + ey * ey < radius * radius
 
 
 def build_cones(bay_start):
-    """World positions (m) of the 56 cones for a bay starting at x = bay_start, shape (56, 2):
-    far kerb, near kerb (with the bay's opening left out), bay side walls, bay back wall."""
+    """World positions (m), shape (56, 2), of the cones for a bay starting at x = bay_start, in the
+    original's order: far kerb, near kerb before the bay, side wall, back wall, side wall, near kerb."""
     def row(x0, x1, y):
-        n = int(round((x1 - x0) / CONE_SPACING)) + 1
-        return [(x0 + i * CONE_SPACING, y) for i in range(n)]
+        return [(x0 + i * CONE_SPACING, y) for i in range(int(round((x1 - x0) / CONE_SPACING)) + 1)]
 
-    g, back_y = bay_start, NEAR_KERB_Y + BAY_DEPTH
-    cones = (
-        row(-STREET_END, STREET_END, FAR_KERB_Y)
-        + row(-STREET_END, g, NEAR_KERB_Y)
-        + row(g + BAY_LENGTH, STREET_END, NEAR_KERB_Y)
-        + [(g, NEAR_KERB_Y + BAY_DEPTH / 2), (g + BAY_LENGTH, NEAR_KERB_Y + BAY_DEPTH / 2)]
-        + row(g, g + BAY_LENGTH, back_y)
-    )
+    g, side_y = bay_start, NEAR_KERB_Y + BAY_DEPTH / 2
+    cones = (row(-STREET_END, STREET_END, FAR_KERB_Y) + row(-STREET_END, g, NEAR_KERB_Y) + [(g, side_y)]
+             + row(g, g + BAY_LENGTH, NEAR_KERB_Y + BAY_DEPTH) + [(g + BAY_LENGTH, side_y)]
+             + row(g + BAY_LENGTH, STREET_END, NEAR_KERB_Y))
     return np.array(cones, dtype=np.float64)
+
+
+def episode_steps(max_time, dt):
+    """Steps in a full episode. The original adds dt to a float clock and truncates once it
+    reaches max_time: 15 s of 0.1 s steps take 151 steps (150 of them sum to 14.99999999999996 s)."""
+    clock, steps = 0.0, 0
+    while clock < max_time:
+        clock, steps = clock + dt, steps + 1
+    return steps
 
 
 class Car:
     """Kinematic bicycle with rate-limited steering and an engine/brake/drag longitudinal model.
-
     State (world frame): `x`, `y` (m) of the reference point at the wheelbase centre, `yaw` (rad,
-    counter-clockwise, not wrapped), `steer` (rad, positive turns left), `speed` (m/s, signed
-    along the heading). Set them directly to place the car. Built by ParkingEnv, whose keywords
-    hold the parameters.
-    """
+    not wrapped), `steer` (rad, positive left), `speed` (m/s, signed along the heading); set them to
+    place the car. `steer_avg` (rad): the last step's mean angle. ParkingEnv's keywords set it up."""
 
-    ROLL_COEFF = 0.013  # rolling resistance coefficient per wheel
-    N_WHEELS = 4
-    GRAVITY = 9.81  # m/s^2
-    AIR_DENSITY = 1.25  # kg/m^3
-    DRAG_AREA = 3.0  # m^2, drag coefficient x frontal area
+    ROLL_COEFF, N_WHEELS, GRAVITY = 0.013, 4, 9.81  # rolling resistance per wheel; m/s^2
+    AIR_DENSITY, DRAG_AREA = 1.25, 3.0  # kg/m^3; m^2, drag coefficient x frontal area
     MIN_ENGINE_SPEED = 2.0  # m/s, the engine force P / |v| is capped at P / MIN_ENGINE_SPEED
     DEAD_ZONE = 0.05  # |accel command| below this gives no engine or brake force
 
     def __init__(self, *, wheelbase, steer_max, steer_rate, mass, power, brake_force, dt):
-        self.wheelbase = wheelbase  # m
-        self.steer_max = steer_max  # rad
-        self.steer_rate = steer_rate  # rad/s
-        self.mass = mass  # kg
-        self.power = power  # W
-        self.brake_force = brake_force  # N
-        self.dt = dt  # s
+        self.wheelbase, self.steer_max, self.steer_rate = wheelbase, steer_max, steer_rate  # m, rad, rad/s
+        self.mass, self.power, self.brake_force, self.dt = mass, power, brake_force, dt  # kg, W, N, s
         self.roll_force = self.N_WHEELS * self.ROLL_COEFF * mass * self.GRAVITY  # N
         self.drag_coeff = 0.5 * self.AIR_DENSITY * self.DRAG_AREA  # N / (m/s)^2
-        self.x = self.y = self.yaw = self.steer = self.speed = 0.0
+        self.x = self.y = self.yaw = self.steer = self.steer_avg = self.speed = 0.0
 
     def step(self, steer_cmd, accel_cmd):
-        """Advance dt under commands in [-1, 1]: steer_cmd x steer_max is the target steering
-        angle, accel_cmd runs from full brake (or full reverse) to full throttle."""
-        dt = self.dt
-        speed_after = self.speed_after(accel_cmd)
-        v = 0.5 * (self.speed + speed_after)  # m/s, mean speed over the step
-        delta = self.steer  # rad, the angle at the step's start drives the step
-        tan_delta = math.tan(delta)
-        beta = math.atan(0.5 * tan_delta)  # rad, slip angle of the wheelbase centre
-        heading = self.yaw + beta
-        self.x += v * math.cos(heading) * dt
-        self.y += v * math.sin(heading) * dt
-        self.yaw += v * math.cos(beta) * tan_delta / self.wheelbase * dt
-        self.speed = speed_after
-        # The steering actuator moves toward its target at the rate limit.
-        target = steer_cmd * self.steer_max
+        """Advance dt under commands in [-1, 1] (target angle / steer_max; full brake or reverse to
+        full throttle), in the original's order: steering, speed, pose."""
+        # The wheel turns toward its target at the rate limit and then holds, so the mean angle
+        # over the step (the original's SteeringController.py:56-65) drives the pose update.
+        dt, old = self.dt, self.steer
         max_change = self.steer_rate * dt
-        if abs(target - delta) <= max_change:
-            self.steer = target
-        else:
-            self.steer = delta + math.copysign(max_change, target - delta)
+        new = min(max(steer_cmd * self.steer_max, old - max_change), old + max_change)
+        tau = abs(new - old) / self.steer_rate / dt  # fraction of the step spent turning
+        delta = (new + old) / 2 * tau + new * (1 - tau)  # rad
 
-    def speed_after(self, accel_cmd):
-        """Signed speed (m/s) after dt under accel_cmd in [-1, 1]; the state is not changed."""
         v = self.speed
         a = 0.0 if abs(accel_cmd) < self.DEAD_ZONE else accel_cmd
         if a * v < 0.0:  # the command opposes the motion: brake
             force = a * self.brake_force
         else:  # engine, forward or reverse, constant power above MIN_ENGINE_SPEED
             force = a * self.power / max(abs(v), self.MIN_ENGINE_SPEED)
-        resist = self.roll_force + self.drag_coeff * v * v
-        if v > 0.0:
-            force -= resist
-        elif v < 0.0:
-            force += resist
-        v_new = v + force / self.mass * self.dt
-        # Brakes and resistance stop the car; they never push it back through zero.
-        return 0.0 if v * v_new < 0.0 else v_new
+        force -= (self.roll_force + self.drag_coeff * v * v) * ((v > 0.0) - (v < 0.0))  # none at rest
+        v_new = v + force / self.mass * dt
+        if v * v_new < 0.0:  # brakes and resistance stop the car, they never push it back
+            v_new = 0.0
+
+        v_mean = 0.5 * (v + v_new)  # m/s
+        tan_delta = math.tan(delta)
+        beta = math.atan(0.5 * tan_delta)  # rad, slip angle of the wheelbase centre
+        heading = self.yaw + beta
+        self.x += v_mean * math.cos(heading) * dt
+        self.y += v_mean * math.sin(heading) * dt
+        self.yaw += v_mean * math.cos(beta) * tan_delta / self.wheelbase * dt
+        self.steer, self.steer_avg, self.speed = new, delta, v_new
 
     def top_speed(self):
         """Speed (m/s) at which full engine force P / v balances rolling resistance and drag."""
-        lo, hi = self.MIN_ENGINE_SPEED, self.power / self.roll_force
-        for _ in range(100):
-            mid = 0.5 * (lo + hi)
-            if self.power / mid > self.roll_force + self.drag_coeff * mid * mid:
-                lo = mid
-            else:
-                hi = mid
-        return lo
+        roots = np.roots([self.drag_coeff, 0.0, self.roll_force, -self.power])  # one real root
+        return float(roots[np.argmin(np.abs(roots.imag))].real)
 
 
 class ParkingEnv(gymnasium.Env):
     """Reverse parallel parking between traffic cones (the paper's Parking, Section IV-C).
 
     ## Description
-    A street runs along x from -25 m to +25 m between two kerbs of traffic cones at y = -2.5 m
-    and y = +2.5 m. Behind the near kerb (y > 0) lies a parallel parking bay, 8 m long and 2 m
-    deep, starting at x = G with G drawn from {-15, -13, -11, -9, -7} m; cones mark its side walls
-    at (G, 3.5) and (G + 8, 3.5) and its back wall at y = 4.5 m every 2 m: 56 cones, radius
-    0.3 m, spaced 2 m along the kerbs. The car starts past the bay and must reverse into it. Its
-    target pose (u, v, kappa) = (G + 4 m, 2.5 m + car width / 2 = 3.24 m, 0 rad) is the bay's
-    centre, facing +x. World frame right-handed, x along the street, yaw counter-clockwise.
-
-    The car is a kinematic bicycle (wheelbase 2.4 m, reference point at the wheelbase centre,
-    slip angle beta = atan(tan(delta) / 2)) with a 3.81 m x 1.48 m collision box centred on the
-    reference point. Its steering angle moves toward the commanded angle at 60 deg/s, at most
-    0.52 rad either way. The longitudinal model: engine force a x 20 kW / max(|v|, 2 m/s), in
-    reverse too; brake force a x 12 kN when a opposes the motion; rolling resistance
-    4 x 0.013 x m x g and drag 1.25 / 2 x 3 m^2 x v^2 against the motion; mass 800 kg; a speed
-    that would change sign within a step is set to 0. Top speed about 18.7 m/s. 10 Hz, one
-    physics step per action. `env.unwrapped.car` holds the state (see `Car`).
+    A street along x in [-25, 25] m between kerbs of cones at y = -2.5 m and +2.5 m; behind the near
+    kerb a bay, 8 m long and 2 m deep, from x = G, with side-wall cones at (G, 3.5) and (G + 8, 3.5)
+    and a back wall at y = 4.5 m: 56 cones of radius 0.3 m, 2 m apart. The car starts past the bay
+    and must reverse into it, to the target pose (u, v, kappa) = (G + 4 m, 2.5 m + car width / 2
+    = 3.24 m, 0 rad). The car (`env.unwrapped.car`, see `Car`): kinematic bicycle,
+    wheelbase 2.4 m, 3.81 m x 1.48 m collision box centred on the reference point at the wheelbase
+    centre, steering at 60 deg/s up to pi/6 (the pose update takes the mean angle of the step),
+    20 kW engine, 12 kN brakes, 800 kg, top speed 18.745 m/s; 10 Hz, one physics step per action.
+    The defaults are the code behind the paper's tables (CarEnv 1a3a083); one keyword each gives
+    the paper's text instead: x_max=40.0, normalise_state=True, max_time=14.95 (150 steps).
 
     ## Action Space
-    `Box(-1, 1, (2,), float32)`. Values outside [-1, 1] are clipped; a wrong shape or a
-    non-finite value raises ValueError.
-
-    | Num | Action | Range  | Meaning                                                          |
-    |-----|--------|--------|------------------------------------------------------------------|
-    | 0   | steer  | -1, 1  | target steering angle / steer_max, positive left                 |
-    | 1   | accel  | -1, 1  | full brake or reverse (-1) to full throttle (+1), dead zone 0.05 |
+    `Box(-1, 1, (2,), float32)`: (steer, accel). steer x steer_max is the target steering angle,
+    positive left; accel: full brake or reverse (-1) to full throttle (+1), dead zone |accel| < 0.05.
+    Values outside [-1, 1] are clipped; a wrong shape or a non-finite value raises ValueError.
 
     ## Observation Space
-    `Dict(state=Box((2,)), objects=Box((100, 5)))`, float32, every feature divided by its
-    maximum observable value.
+    `Dict(state=Box((2,)), objects=Box((n_objects, 5)))`, float32, end-of-step values.
 
-    | key     | index | meaning                                    | range           |
-    |---------|-------|--------------------------------------------|-----------------|
-    | state   | 0     | speed (m/s, signed) / 10 m/s               | [-1.9, 1.9]     |
-    | state   | 1     | steering angle (rad) / steer_max           | [-1, 1]         |
-    | objects | i, 0  | presence, exactly 1.0 or 0.0               | {0, 1}          |
-    | objects | i, 1  | cone x (m) in the ego frame / obs_range    | (-1, 1)         |
-    | objects | i, 2  | cone y (m) in the ego frame / obs_range    | (-1, 1)         |
-    | objects | i, 3  | is_left, 1 for every cone (one colour)     | {0, 1}          |
-    | objects | i, 4  | is_right, 0 for every cone                 | {0, 1}          |
+    | key     | index  | meaning                                            | range         |
+    |---------|--------|----------------------------------------------------|---------------|
+    | state   | 0      | speed (m/s, signed) / 10 m/s                       | [-1.9, 1.9]   |
+    | state   | 1      | steering angle, rad                                | [-pi/6, pi/6] |
+    | objects | i, 0   | presence, exactly 1.0 or 0.0                       | {0, 1}        |
+    | objects | i, 1   | cone x (m) in the ego frame / obs_range            | (-1, 1)       |
+    | objects | i, 2   | cone y (m) in the ego frame / obs_range            | (-1, 1)       |
+    | objects | i, 3-4 | is_left, is_right: 1 and 0 for every cone          | {1}, {0}      |
 
-    Ego frame: origin at the car's reference point, x forward, y to the left. A cone is seen
-    when its ego x and y both lie in (-obs_range, obs_range) = (-30 m, 30 m). Rows: the seen
-    cones first, nearest first (ties keep the scene's cone order, so the order is stable), then
-    zero rows. If more cones are seen than there are rows, the nearest are kept and a warning
-    is given once. The speed bound is ceil(top speed) / 10 m/s, 1.9 with the default car; the
-    bounds are finite (not +-inf) so that gymnasium's env_checker has nothing to warn about.
+    normalise_state=True: state = (speed / top speed, steering angle / steer_max), in [-1, 1].
+    Ego frame: origin at the reference point, x forward, y left. Rows: the cones whose ego x and y
+    both lie strictly inside (-obs_range, obs_range), in the cone array's order (far kerb, near kerb
+    before the bay, side wall at G, back wall, side wall at G + 8, near kerb after), then zero rows.
+    With more seen cones than rows, the nearest are kept (in array order), with one warning.
 
     ## Rewards
     eq. (8): r = -1[failure] + c r_pose, with eq. (9):
-    r_pose = max(0, 1 - |x - u| / x_max) max(0, 1 - |y - v| / y_max) max(0, cos(yaw - kappa)),
-    c = 0.05, x_max = 40 m, y_max = 5 m (the original code used x_max = 20 m). A failing step
-    gives exactly -1 (reference: "reward -1 for that step"), as a failure does on Country Road
-    and Highway. The best return is a little below 150 x 0.05 = 7.5.
+    r_pose = max(0, 1 - |x - u| / x_max) max(0, 1 - |y - v| / y_max) max(0, cos(yaw - kappa)).
+    A failing step gives exactly -1. A full episode's return is below 151 x 0.05 = 7.55.
 
     ## Starting State
-    Bay start G uniform over its five values; car at x = 8 + U(0, 1) m, y = U(-0.5, 0.5) m,
-    yaw = U(-10, 10) deg, at rest, steering straight.
+    G uniform over {-15, -13, -11, -9, -7} m, then in this order x = 8 + U(0, 1) m,
+    yaw = U(-10, 10) deg, y = U(-0.5, 0.5) m; at rest, steering straight.
 
     ## Episode End
-    Terminated (failure, info["failure"] True) when a cone's circle intersects the collision
-    box or the reference point leaves x in [-25 m, 25 m]. Truncated after max_time = 15 s
-    (150 steps). Stepping on after the end keeps simulating.
-
-    ## Info
-    On every reset and step: `failure` (bool), `pose_error` (dx m, dy m, dyaw deg): the car's
-    pose relative to the target in the target's frame, signed, dyaw wrapped to [-180, 180];
-    `r_pose` (eq. (9) of the current pose).
-
-    ## Rendering
-    Top-down, 16 px/m, world x in [-27, 27] m and y in [-5, 7.5] m (864 x 200 px): street,
-    bay, cones, the target pose (green outline), the car with its heading line and wheels (the
-    front ones at the steering angle), and a line of time, reward and pose error.
-    "rgb_array" returns it as H x W x 3 uint8; "human" shows it in a pygame window at 1 / dt Hz.
-    `reset(options=...)` takes no options.
+    Terminated (info["failure"] True, truncated False) when a cone overlaps the collision box at the
+    end of a step (the cone is removed at once: it is missing from that step's observation) or the
+    reference point leaves x in [-25 m, 25 m]. Truncated once the summed step time reaches max_time:
+    151 steps for 15 s, the last one rewarded. Stepping on after the end keeps simulating. info:
+    `failure`, `pose_error` (dx m, dy m, dyaw deg in [-180, 180], in the target's frame), `r_pose`.
 
     ## Arguments
     `ParkingEnv(render_mode=None, **keywords)` or `gymnasium.make("lffds/Parking-v0", ...)`.
-    An unknown keyword raises TypeError naming it; a bad value raises ValueError.
+    An unknown keyword raises TypeError naming it, a bad value ValueError; `reset` takes no options.
 
-    | keyword     | default       | meaning                                              |
-    |-------------|---------------|------------------------------------------------------|
-    | render_mode | None          | None, "rgb_array" (H x W x 3 uint8) or "human"       |
-    | x_max       | 40.0 m        | longitudinal scale of eq. (9) (20.0 in the original) |
-    | y_max       | 5.0 m         | lateral scale of eq. (9)                             |
-    | c           | 0.05          | weight of r_pose in eq. (8)                          |
-    | max_time    | 15.0 s        | episode length before truncation                     |
-    | dt          | 0.1 s         | control and physics step                             |
-    | steer_rate  | 60 deg/s      | steering rate limit in rad/s (1.0 in the original)   |
-    | steer_max   | 0.52 rad      | steering angle limit                                 |
-    | wheelbase   | 2.4 m         | axle distance                                        |
-    | mass        | 800.0 kg      | car mass                                             |
-    | power       | 20000.0 W     | engine power                                         |
-    | brake_force | 12000.0 N     | full brake force                                     |
-    | obs_range   | 30.0 m        | half side of the ego-frame box in which cones are seen |
-    | n_objects   | 100           | rows of the objects observation                      |
+    | keyword                 | default         | meaning                                          |
+    |-------------------------|-----------------|--------------------------------------------------|
+    | render_mode             | None            | "rgb_array" (H x W x 3 uint8 top view), "human"  |
+    | x_max, y_max            | 20.0 m, 5.0 m   | scales of eq. (9); the paper's text: x_max 40.0  |
+    | c                       | 0.05            | weight of r_pose in eq. (8)                      |
+    | max_time, dt            | 15.0 s, 0.1 s   | truncation time (14.95: the text's 150 steps);   |
+    |                         |                 | control and physics step                         |
+    | steer_rate, steer_max   | 60 deg/s, pi/6  | steering rate (rad/s) and angle (rad) limits     |
+    | wheelbase, mass         | 2.4 m, 800.0 kg | the car                                          |
+    | power, brake_force      | 20e3 W, 12e3 N  | engine power, full brake force                   |
+    | obs_range, n_objects    | 30.0 m, 100     | half side of the ego box where cones are seen;   |
+    |                         |                 | rows of the objects observation                  |
+    | normalise_state         | False           | True: the text's state, entries / their maximum  |
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
-    PIXELS_PER_M = 16.0  # render scale
-    VIEW_X = (-27.0, 27.0)  # m, world x shown by render
-    VIEW_Y = (-5.0, 7.5)  # m, world y shown by render
+    PIXELS_PER_M, VIEW_X, VIEW_Y = 16.0, (-27.0, 27.0), (-5.0, 7.5)  # render scale; m, world box shown
 
-    def __init__(
-        self,
-        render_mode=None,
-        *,
-        x_max=40.0,
-        y_max=5.0,
-        c=0.05,
-        max_time=15.0,
-        dt=0.1,
-        steer_rate=math.radians(60.0),
-        steer_max=0.52,
-        wheelbase=2.4,
-        mass=800.0,
-        power=20e3,
-        brake_force=12e3,
-        obs_range=30.0,
-        n_objects=100,
-    ):
+    def __init__(self, render_mode=None, *, x_max=20.0, y_max=5.0, c=0.05, max_time=15.0, dt=0.1,
+                 steer_rate=math.radians(60.0), steer_max=math.pi / 6, wheelbase=2.4, mass=800.0,
+                 power=20e3, brake_force=12e3, obs_range=30.0, n_objects=100, normalise_state=False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}"
-            )
-        positive = dict(x_max=x_max, y_max=y_max, max_time=max_time, dt=dt, steer_rate=steer_rate,
-                        steer_max=steer_max, wheelbase=wheelbase, mass=mass, power=power,
-                        brake_force=brake_force, obs_range=obs_range)
-        def is_number(value):
-            return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
-
-        for name, value in positive.items():
-            if not (is_number(value) and value > 0):
-                raise ValueError(f"{name}={value!r}: expected a finite number > 0")
-        if not (is_number(c) and c >= 0):
-            raise ValueError(f"c={c!r}: expected a finite number >= 0")
+            raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        for name, value in dict(x_max=x_max, y_max=y_max, max_time=max_time, dt=dt, steer_rate=steer_rate,
+                                steer_max=steer_max, wheelbase=wheelbase, mass=mass, power=power,
+                                brake_force=brake_force, obs_range=obs_range, c=c).items():
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+                    and (value > 0 or name == "c" and value == 0)):
+                raise ValueError(f"{name}={value!r}: expected a finite number > 0" + " or 0" * (name == "c"))
         if isinstance(n_objects, bool) or not isinstance(n_objects, numbers.Integral) or n_objects < 1:
             raise ValueError(f"n_objects={n_objects!r}: expected an integer >= 1")
+        if not isinstance(normalise_state, bool):
+            raise ValueError(f"normalise_state={normalise_state!r}: expected True or False")
         if steer_max >= math.pi / 2:
             raise ValueError(f"steer_max={steer_max!r}: expected below pi/2 rad")
-        self.max_steps = int(round(max_time / dt))
-        if self.max_steps < 1:
-            raise ValueError(f"max_time={max_time!r}: expected at least one step of dt={dt!r}")
+        if max_time / dt > MAX_STEPS or episode_steps(max_time, dt) > MAX_STEPS:
+            raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in max_time={max_time!r} s")
 
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / dt}
-        self.x_max, self.y_max, self.c = float(x_max), float(y_max), float(c)
-        self.max_time, self.dt = float(max_time), float(dt)
+        self.x_max, self.y_max, self.c, self.max_time, self.dt = map(float, (x_max, y_max, c, max_time, dt))
+        self.max_steps = episode_steps(self.max_time, self.dt)
         self.obs_range, self.n_objects = float(obs_range), int(n_objects)
-        self.car = Car(wheelbase=float(wheelbase), steer_max=float(steer_max),
-                       steer_rate=float(steer_rate), mass=float(mass), power=float(power),
-                       brake_force=float(brake_force), dt=float(dt))
-
-        speed_bound = math.ceil(self.car.top_speed()) / SPEED_SCALE
+        self.car = car = Car(wheelbase=float(wheelbase), steer_max=float(steer_max), steer_rate=float(steer_rate),
+                             mass=float(mass), power=float(power), brake_force=float(brake_force), dt=float(dt))
+        if normalise_state:  # the text: "normalized by division with the maximum observable values"
+            self._state_scale, bound = (car.top_speed(), car.steer_max), np.ones(2, np.float32)
+        else:  # the original: speed / 10 m/s (up to 1.87), steering in rad; finite, true bounds
+            self._state_scale = (SPEED_SCALE, 1.0)
+            bound = np.array((math.ceil(car.top_speed()) / SPEED_SCALE, car.steer_max), np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = gymnasium.spaces.Dict({
-            "state": gymnasium.spaces.Box(
-                np.array([-speed_bound, -1.0], np.float32),
-                np.array([speed_bound, 1.0], np.float32), dtype=np.float32),
-            "objects": gymnasium.spaces.Box(-1.0, 1.0, (self.n_objects, 5), np.float32),
-        })
+            "state": gymnasium.spaces.Box(-bound, bound, dtype=np.float32),
+            "objects": gymnasium.spaces.Box(-1.0, 1.0, (self.n_objects, 5), np.float32)})
 
-        # The five possible scenes are built once; reset only picks one.
-        self._scenes = {g: build_cones(g) for g in BAY_STARTS}
-        n_cones = len(self._scenes[BAY_STARTS[0]])
-        # Constant columns of each cone's row: presence 1, is_left 1, is_right 0.
-        self._cone_rows = np.zeros((n_cones, 5), np.float32)
-        self._cone_rows[:, 0] = 1.0
-        self._cone_rows[:, 3] = 1.0
-        # A cone can touch the box only within the box's circumradius plus the cone radius
-        # (in units of obs_range, like the ego-frame positions of _observe).
-        self._hit_range = (math.hypot(CAR_LENGTH / 2, CAR_WIDTH / 2) + CONE_RADIUS) / self.obs_range
-        self._warned_full = False
-        self._steps = 0
-        self._last_reward = 0.0
+        self._scenes = {g: build_cones(g) for g in BAY_STARTS}  # built once; reset picks one
+        self._cone_rows = np.zeros((len(self._scenes[BAY_STARTS[0]]), 5), np.float32)
+        self._cone_rows[:, (0, 3)] = 1.0  # presence 1, is_left 1, is_right 0; _observe fills x, y
+        self._hit_range = math.hypot(CAR_LENGTH / 2, CAR_WIDTH / 2) + CONE_RADIUS  # m, nearer cones may touch
+        self._warned_full, self._steps, self._last_reward = False, 0, 0.0
         self._window = self._clock = self._font = None
-        self.bay_start = None
-        self.cones = None  # (56, 2) world positions, m
-        self._cones_complex = None  # the same as x + iy
-        self.target = None  # (u m, v m, kappa rad)
+        self.bay_start = self.cones = self.target = None  # G m; (56, 2) world m; (u m, v m, kappa rad)
+        self._cones_complex = None  # the same cones as x + iy
 
     def reset(self, *, seed=None, options=None):
+        if not (options is None or options == {}):
+            raise ValueError("ParkingEnv.reset accepts no options")
         super().reset(seed=seed)
-        rng = self.np_random
+        rng = self.np_random  # = numpy.random.default_rng(seed), as the original's env.seed(seed)
         self.bay_start = BAY_STARTS[int(rng.integers(len(BAY_STARTS)))]
         self.cones = self._scenes[self.bay_start]
         self._cones_complex = self.cones[:, 0] + 1j * self.cones[:, 1]
         self.target = (self.bay_start + BAY_LENGTH / 2, NEAR_KERB_Y + CAR_WIDTH / 2, 0.0)
         car = self.car
-        car.x = float(rng.uniform(*START_X))
-        car.y = float(rng.uniform(*START_Y))
-        car.yaw = float(rng.uniform(-START_YAW, START_YAW))
-        car.speed = car.steer = 0.0
-        self._steps = 0
-        self._last_reward = 0.0
+        car.x = START_X + rng.random()  # the original's order of draws: x, yaw, y
+        car.yaw = (rng.random() - 0.5) * START_YAW_SPAN
+        car.y = rng.random() - 0.5
+        car.speed = car.steer = car.steer_avg = 0.0
+        self._steps, self._last_reward = 0, 0.0
         obs, _ = self._observe()
-        info = self._info(False, r_pose(car.x, car.y, car.yaw, *self.target, self.x_max, self.y_max))
         if self.render_mode == "human":
             self.render()
-        return obs, info
+        return obs, self._info(False)
 
     def step(self, action):
         if self.cones is None:
             raise RuntimeError("ParkingEnv.step() called before reset()")
-        steer_cmd, accel_cmd = self._check_action(action)
-        car = self.car
-        car.step(steer_cmd, accel_cmd)
+        self.car.step(*self._check_action(action))
         obs, hit = self._observe()
-        failure = hit or not (-STREET_END <= car.x <= STREET_END)
-        pose_reward = r_pose(car.x, car.y, car.yaw, *self.target, self.x_max, self.y_max)
-        reward = -1.0 if failure else self.c * pose_reward  # eq. (8): a failing step is -1
-        self._steps += 1
-        self._last_reward = reward
+        failure = hit or not (-STREET_END <= self.car.x <= STREET_END)
+        info = self._info(failure)
+        reward = -1.0 if failure else self.c * info["r_pose"]  # eq. (8): a failing step is -1
+        self._steps, self._last_reward = self._steps + 1, reward
+        truncated = not failure and self._steps >= self.max_steps  # the original checks failure first
         if self.render_mode == "human":
             self.render()
-        return obs, reward, failure, self._steps >= self.max_steps, self._info(failure, pose_reward)
+        return obs, reward, failure, truncated, info
 
     def _check_action(self, action):
         a = np.asarray(action)
-        if a.shape != (2,):
-            raise ValueError(f"action {action!r} has shape {a.shape}: expected (2,) = (steer, accel)")
-        try:
-            steer_cmd, accel_cmd = (float(value) for value in a.tolist())
-        except (TypeError, ValueError):
-            raise ValueError(f"action {action!r} is not numeric: expected values in [-1, 1]") from None
+        if a.shape != (2,) or a.dtype.kind not in "biuf":
+            raise ValueError(f"action={action!r}: expected two numbers (steer, accel), shape (2,), got {a.shape}")
+        steer_cmd, accel_cmd = map(float, a.tolist())
         if not (math.isfinite(steer_cmd) and math.isfinite(accel_cmd)):
-            raise ValueError(f"action {action!r} is not finite: expected values in [-1, 1]")
+            raise ValueError(f"action={action!r}: expected finite values in [-1, 1]")
         return min(max(steer_cmd, -1.0), 1.0), min(max(accel_cmd, -1.0), 1.0)
 
     def _observe(self):
-        """Observation of the current state and whether a cone touches the car, in one numpy
-        pass over the cones. Cones are complex numbers: multiplying by e^{-i yaw} / obs_range
-        rotates the world into the ego frame and normalises it in one go."""
+        """Remove the cones the car touches, then observe, as the original does: (observation, whether
+        a cone was hit). The cones are complex numbers: times e^{-i yaw} they are in the ego frame."""
         car, r = self.car, self.obs_range
-        ego = (self._cones_complex - complex(car.x, car.y)) * (
-            complex(math.cos(car.yaw), -math.sin(car.yaw)) / r)  # ego frame, units of obs_range
+        ego = (self._cones_complex - complex(car.x, car.y)) * complex(math.cos(car.yaw), -math.sin(car.yaw))  # m
         dist = np.abs(ego)
-        order = dist.argsort(kind="stable")  # nearest first, ties in scene order
-        hit = False
-        if dist[order[0]] < self._hit_range:
-            for i in order[:np.count_nonzero(dist < self._hit_range)].tolist():
-                p = ego[i] * r  # m
-                if circle_hits_box(p.real, p.imag, CONE_RADIUS, CAR_LENGTH / 2, CAR_WIDTH / 2):
-                    hit = True
-                    break
-        seen = (np.abs(ego.real) < 1.0) & (np.abs(ego.imag) < 1.0)
-        n_seen = int(np.count_nonzero(seen))
-        if n_seen < len(order):
-            order = order[seen[order]]
-        if n_seen > self.n_objects:
-            n_seen = self.n_objects
-            order = order[:n_seen]
+        near = np.flatnonzero(dist < self._hit_range) if dist.min() < self._hit_range else ()
+        touching = [i for i in near
+                    if circle_hits_box(ego[i].real, ego[i].imag, CONE_RADIUS, CAR_LENGTH / 2, CAR_WIDTH / 2)]
+        if touching:
+            self.cones = np.delete(self.cones, touching, axis=0)
+            self._cones_complex, ego, dist = (np.delete(a, touching) for a in (self._cones_complex, ego, dist))
+        seen = (np.abs(ego.real) < r) & (np.abs(ego.imag) < r)  # strict, in m, as the original
+        rows = self._cone_rows[:len(ego)]
+        rows[:, 1:3] = ego.view(np.float64).reshape(-1, 2) / r
+        rows = rows[seen]  # in array order
+        if len(rows) > self.n_objects:
+            rows = rows[np.sort(np.argsort(dist[seen], kind="stable")[:self.n_objects])]
             if not self._warned_full:
                 self._warned_full = True
-                warnings.warn(f"ParkingEnv: more cones seen than n_objects={self.n_objects} rows; "
-                              "keeping the nearest", stacklevel=3)
-        rows = self._cone_rows  # constant presence and colour columns, positions filled here
-        rows[:, 1:3] = ego.view(np.float64).reshape(-1, 2)
+                warnings.warn(f"more cones seen than n_objects={self.n_objects}; keeping the nearest", stacklevel=3)
         objects = np.zeros((self.n_objects, 5), np.float32)
-        objects[:n_seen] = rows[order]
-        state = np.array((car.speed / SPEED_SCALE, car.steer / car.steer_max), np.float32)
-        return {"state": state, "objects": objects}, hit
+        objects[:len(rows)] = rows
+        state = np.array((car.speed / self._state_scale[0], car.steer / self._state_scale[1]), np.float32)
+        return {"state": state, "objects": objects}, bool(touching)
 
-    def _info(self, failure, pose_reward):
-        u, v, kappa = self.target
-        car = self.car
-        cos_k, sin_k = math.cos(kappa), math.sin(kappa)
-        ex, ey = car.x - u, car.y - v
-        dyaw = math.remainder(car.yaw - kappa, 2.0 * math.pi)
-        pose_error = (cos_k * ex + sin_k * ey, -sin_k * ex + cos_k * ey, math.degrees(dyaw))
-        return {"failure": failure, "pose_error": pose_error, "r_pose": pose_reward}
-
-    # Rendering: none of this runs unless asked.
+    def _info(self, failure):
+        car, (u, v, kappa) = self.car, self.target  # kappa = 0: the target frame is the world's, shifted
+        return {"failure": failure, "r_pose": r_pose(car.x, car.y, car.yaw, u, v, kappa, self.x_max, self.y_max),
+                "pose_error": (car.x - u, car.y - v, math.degrees(math.remainder(car.yaw - kappa, 2 * math.pi)))}
 
     def render(self):
         if self.render_mode is None:
-            gymnasium.logger.warn("ParkingEnv.render() called without a render_mode; "
-                                  'pass render_mode="rgb_array" or "human"')
+            gymnasium.logger.warn('ParkingEnv.render() called without a render_mode; pass "rgb_array" or "human"')
             return None
         if self.cones is None:
             raise RuntimeError("ParkingEnv.render() called before reset()")
         import pygame
-
         surface = self._draw(pygame)
         if self.render_mode == "rgb_array":
             return np.transpose(pygame.surfarray.array3d(surface), (1, 0, 2))
         if self._window is None:
             pygame.display.init()
             pygame.display.set_caption("lffds Parking")
-            self._window = pygame.display.set_mode(surface.get_size())
-            self._clock = pygame.time.Clock()
+            self._window, self._clock = pygame.display.set_mode(surface.get_size()), pygame.time.Clock()
         self._window.blit(surface, (0, 0))
         pygame.event.pump()
         pygame.display.flip()
@@ -459,70 +343,53 @@ class ParkingEnv(gymnasium.Env):
 
     def _to_screen(self, x, y):
         """Pixel of the world point (x, y) m; screen y runs down, world y up."""
-        return ((x - self.VIEW_X[0]) * self.PIXELS_PER_M, (self.VIEW_Y[1] - y) * self.PIXELS_PER_M)
+        return (x - self.VIEW_X[0]) * self.PIXELS_PER_M, (self.VIEW_Y[1] - y) * self.PIXELS_PER_M
 
     def _box(self, cx, cy, yaw, length, width):
-        """Screen corners of a length x width (m) rectangle centred at (cx, cy) m, rotated by yaw."""
-        c, s = math.cos(yaw), math.sin(yaw)
+        """Screen corners of a length x width (m) rectangle centred at (cx, cy) m, turned by yaw."""
+        c, s, hl, hw = math.cos(yaw), math.sin(yaw), length / 2, width / 2
         return [self._to_screen(cx + c * lx - s * ly, cy + s * lx + c * ly)
-                for lx, ly in ((length / 2, width / 2), (-length / 2, width / 2),
-                               (-length / 2, -width / 2), (length / 2, -width / 2))]
+                for lx, ly in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]
 
     def _draw(self, pygame):
-        ppm = self.PIXELS_PER_M
-        size = (int(round((self.VIEW_X[1] - self.VIEW_X[0]) * ppm)),
-                int(round((self.VIEW_Y[1] - self.VIEW_Y[0]) * ppm)))
+        """Street, bay, cones, target pose (green outline), the car with heading line and wheels
+        (the front ones at the steering angle), and a line of time, reward and pose error."""
+        ppm, car, (u, v, kappa), g = self.PIXELS_PER_M, self.car, self.target, self.bay_start
+        size = (round((self.VIEW_X[1] - self.VIEW_X[0]) * ppm), round((self.VIEW_Y[1] - self.VIEW_Y[0]) * ppm))
         surface = pygame.Surface(size)
         surface.fill((150, 160, 150))  # pavement
-        x0, y0 = self._to_screen(-STREET_END, NEAR_KERB_Y)
-        x1, y1 = self._to_screen(STREET_END, FAR_KERB_Y)
-        pygame.draw.rect(surface, (70, 70, 75), (x0, y0, x1 - x0, y1 - y0))  # street
-        g = self.bay_start
-        bx0, by0 = self._to_screen(g, NEAR_KERB_Y + BAY_DEPTH)
-        bx1, by1 = self._to_screen(g + BAY_LENGTH, NEAR_KERB_Y)
-        pygame.draw.rect(surface, (95, 95, 105), (bx0, by0, bx1 - bx0, by1 - by0))  # bay
-
-        u, v, kappa = self.target
+        for (x0, y0, x1, y1), colour in (((-STREET_END, NEAR_KERB_Y, STREET_END, FAR_KERB_Y), (70, 70, 75)),
+                                         ((g, NEAR_KERB_Y + BAY_DEPTH, g + BAY_LENGTH, NEAR_KERB_Y), (95, 95, 105))):
+            (px0, py0), (px1, py1) = self._to_screen(x0, y0), self._to_screen(x1, y1)
+            pygame.draw.rect(surface, colour, (px0, py0, px1 - px0, py1 - py0))  # street, bay
         pygame.draw.polygon(surface, (90, 200, 90), self._box(u, v, kappa, CAR_LENGTH, CAR_WIDTH), 2)
-        pygame.draw.line(surface, (90, 200, 90), self._to_screen(u, v),
-                         self._to_screen(u + math.cos(kappa) * CAR_LENGTH / 2,
-                                         v + math.sin(kappa) * CAR_LENGTH / 2), 2)
         for cx, cy in self.cones.tolist():
             pygame.draw.circle(surface, (255, 140, 0), self._to_screen(cx, cy), CONE_RADIUS * ppm)
-
-        car = self.car
         pygame.draw.polygon(surface, (40, 110, 220), self._box(car.x, car.y, car.yaw, CAR_LENGTH, CAR_WIDTH))
         c, s = math.cos(car.yaw), math.sin(car.yaw)
-        half_l, track = car.wheelbase / 2, 0.6  # m, axle offset and half track
-        for ax, wheel_yaw in ((half_l, car.yaw + car.steer), (-half_l, car.yaw)):
-            for side in (track, -track):
+        for ax, wheel_yaw in ((car.wheelbase / 2, car.yaw + car.steer), (-car.wheelbase / 2, car.yaw)):
+            for side in (0.6, -0.6):  # m, half track
                 wx, wy = car.x + c * ax - s * side, car.y + s * ax + c * side
                 pygame.draw.polygon(surface, (20, 20, 20), self._box(wx, wy, wheel_yaw, 0.6, 0.22))
-        pygame.draw.line(surface, (255, 255, 255), self._to_screen(car.x, car.y),
-                         self._to_screen(car.x + c * CAR_LENGTH / 2, car.y + s * CAR_LENGTH / 2), 2)
-
+        for x, y, yaw, colour in ((u, v, kappa, (90, 200, 90)), (car.x, car.y, car.yaw, (255, 255, 255))):
+            end = self._to_screen(x + math.cos(yaw) * CAR_LENGTH / 2, y + math.sin(yaw) * CAR_LENGTH / 2)
+            pygame.draw.line(surface, colour, self._to_screen(x, y), end, 2)  # heading
         if self._font is None:
             pygame.font.init()
             self._font = pygame.font.Font(None, 20)
-        info = self._info(False, r_pose(car.x, car.y, car.yaw, u, v, kappa, self.x_max, self.y_max))
-        dx, dy, dyaw = info["pose_error"]
-        text = (f"t {self._steps * self.dt:4.1f} s   reward {self._last_reward:+.3f}   "
-                f"r_pose {info['r_pose']:.3f}   dx {dx:+.2f} m   dy {dy:+.2f} m   dyaw {dyaw:+.1f} deg   "
-                f"v {car.speed:+.1f} m/s")
+        info = self._info(False)
+        text = (f"t {self._steps * self.dt:4.1f} s   reward {self._last_reward:+.3f}   r_pose {info['r_pose']:.3f}   "
+                "dx {:+.2f} m   dy {:+.2f} m   dyaw {:+.1f} deg   v {:+.1f} m/s".format(*info["pose_error"], car.speed))
         surface.blit(self._font.render(text, True, (0, 0, 0)), (6, size[1] - 18))
         return surface
 
     def close(self):
-        if self._window is not None:
+        if self._window is not None or self._font is not None:
             import pygame
-
-            pygame.display.quit()
-            self._window = None
-        if self._font is not None:
-            import pygame
-
-            pygame.font.quit()
-            self._font = None
+            for module, handle in ((pygame.display, self._window), (pygame.font, self._font)):
+                if handle is not None:
+                    module.quit()
+            self._window = self._font = None
 
 
 if ENV_ID not in gymnasium.registry:
@@ -530,45 +397,36 @@ if ENV_ID not in gymnasium.registry:
 
 
 def play():
-    """Park with the arrow keys: up/down accelerate/brake-or-reverse, left/right steer."""
+    """Park with the arrow keys: up/down accelerate/brake-or-reverse, left/right steer; Esc quits."""
     import pygame
-
-    env = ParkingEnv(render_mode="human")
+    env, episode_return = ParkingEnv(render_mode="human"), 0.0
     env.reset()
-    episode_return = 0.0
-    while True:
-        for event in pygame.event.get():
-            if event.type == pygame.QUIT or (event.type == pygame.KEYDOWN and event.key == pygame.K_ESCAPE):
-                env.close()
-                return
+    while not any(event.type == pygame.QUIT or event.type == pygame.KEYDOWN and event.key == pygame.K_ESCAPE
+                  for event in pygame.event.get()):
         keys = pygame.key.get_pressed()
-        action = np.array([keys[pygame.K_LEFT] - keys[pygame.K_RIGHT],
-                           keys[pygame.K_UP] - keys[pygame.K_DOWN]], np.float32)
+        action = (keys[pygame.K_LEFT] - keys[pygame.K_RIGHT], keys[pygame.K_UP] - keys[pygame.K_DOWN])
         _, reward, terminated, truncated, info = env.step(action)
         episode_return += reward
         if terminated or truncated:
-            dx, dy, dyaw = info["pose_error"]
             print(f"return {episode_return:.3f}  failure {info['failure']}  r_pose {info['r_pose']:.3f}  "
-                  f"dx {dx:+.2f} m  dy {dy:+.2f} m  dyaw {dyaw:+.1f} deg")
+                  "dx {:+.2f} m  dy {:+.2f} m  dyaw {:+.1f} deg".format(*info["pose_error"]))
             env.reset()
             episode_return = 0.0
+    env.close()
 
 
 def bench(seconds=5.0, seed=0):
-    """Time uniform random actions, resets included, in this process, for at least `seconds`
-    (s) of wall time. The actions are drawn ahead in blocks so the figure is the environment's,
-    not the sampler's. Returns (steps, wall time s, CPU time s of this process)."""
-    env = ParkingEnv()
-    rng = np.random.default_rng(seed)
+    """(steps, wall s, CPU s of this process) of uniform random actions, resets included, for at least
+    `seconds` of wall time; the actions are drawn ahead in blocks, so the figure is the env's."""
+    env, rng, steps = ParkingEnv(), np.random.default_rng(seed), 0
     env.reset(seed=seed)
-    steps, block = 0, 1000
     start, start_cpu = time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
-        for action in rng.uniform(-1.0, 1.0, (block, 2)).astype(np.float32):
+        for action in rng.uniform(-1.0, 1.0, (1000, 2)).astype(np.float32):
             _, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
                 env.reset()
-        steps += block
+        steps += 1000
     return steps, time.perf_counter() - start, time.process_time() - start_cpu
 
 
@@ -578,14 +436,13 @@ def main(argv=None):
     parser.add_argument("--seconds", type=float, default=5.0, help="bench duration in s (default 5)")
     args = parser.parse_args(argv)
     if not args.seconds > 0:
-        parser.error(f"--seconds {args.seconds}: expected > 0")
-    if args.bench:
-        steps, wall, cpu = bench(args.seconds)
-        # CPU time shows what a loaded machine hides in the wall-clock figure.
-        print(f"{steps} steps in {wall:.2f} s wall, {cpu:.2f} s CPU: {steps / cpu:.0f} steps per CPU s")
-        print(f"bench: steps_per_s={steps / wall:.0f}")
-    else:
-        play()
+        parser.error(f"--seconds={args.seconds!r}: expected > 0")
+    if not args.bench:
+        return play()
+    steps, wall, cpu = bench(args.seconds)
+    # CPU time shows what a loaded machine hides in the wall-clock figure.
+    print(f"{steps} steps in {wall:.2f} s wall, {cpu:.2f} s CPU: {steps / cpu:.0f} steps per CPU s")
+    print(f"bench: steps_per_s={steps / wall:.0f}")
 
 
 if __name__ == "__main__":

@@ -9,14 +9,18 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import contextlib
 import csv
+import hashlib
 import inspect
 import io
 import json
 import math
 import re
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
@@ -29,7 +33,7 @@ from gymnasium.utils.env_checker import check_env
 import countryroad
 import lffds
 import parking
-from countryroad import Car, CountryRoadEnv, Track, band_overlaps, make_track, self_intersects
+from countryroad import CountryRoadEnv
 from lffds import (activation_grid, ARCH, arch_key, CNNExtractor, count_parameters, HIGHWAY_CONFIG,
                    HighwayEnv, iqm, LFF, load_runs, make_extractor, make_phi, mean_task_iqm,
                    plot_activations, PositionalEncoding, report, SENSOR, SirenLayer,
@@ -211,6 +215,36 @@ def test_one_sac_update_runs_with_each_extractor(extractor):
     assert any(not torch.equal(a, b) for a, b in zip(before, sac.actor.extractor.parameters()))
 
 
+def masked_sum_deepsets(self, obs):
+    """Deep Sets as first written (acbc1c4): phi on the 3-D table, the sum masked by presence."""
+    objects = obs["objects"]
+    pooled = (self.phi(objects[..., 1:]) * objects[..., :1]).sum(1)
+    return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
+
+
+@pytest.mark.parametrize("extractor", ["lffds", "ds", "positional", "siren"])
+def test_fast_update_matches_the_plain_formulation(extractor, monkeypatch):
+    """One update on a fixed batch: the fused, trimmed Deep Sets path gives the losses and new
+    parameters of the plain masked sum over every slot, to float rounding."""
+    batch = random_batch(64)
+    trimmed = list(batch)
+    for i in (0, 3):  # the replay buffer's host-side cut after the last used slot
+        trimmed[i] = {k: torch.as_tensor(v) for k, v in
+                      lffds.trim_objects({k: v.numpy() for k, v in batch[i].items()}).items()}
+    assert trimmed[0]["objects"].shape[1] < batch[0]["objects"].shape[1]
+    fast, _ = small_sac(extractor=extractor)
+    torch.manual_seed(1)
+    fast_losses = fast.update(trimmed)
+    plain, _ = small_sac(extractor=extractor)
+    monkeypatch.setattr(lffds.DeepSets, "forward", masked_sum_deepsets)
+    torch.manual_seed(1)
+    plain_losses = plain.update(batch)
+    for k in ("critic_loss", "actor_loss"):
+        torch.testing.assert_close(fast_losses[k], plain_losses[k], rtol=1e-5, atol=0)
+    for (name, a), b in zip(fast.state_dict().items(), plain.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+
+
 def test_soft_update_is_polyak_average():
     sac, _ = small_sac()
     with torch.no_grad():
@@ -328,31 +362,82 @@ def run_cli(*args, check=True):
     return code, out.getvalue(), err.getvalue()
 
 
+def refused(args, *words):
+    """The CLI refuses `args` with exit code 2 and one line that holds every word."""
+    code, _, err = run_cli(*args, check=False)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and all(str(w) in lines[0] for w in words), err
+
+
 def read_csv(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
 
 
-TINY = ["--env", "parking", "--eval-every", "150", "--eval-episodes", "3", "--batch-size", "32",
-        "--learning-starts", "50", "--buffer-size", "2000", "--threads", "1", "--device", "cpu"]
+def eval_steps(run):
+    return [int(r["step"]) for r in read_csv(Path(run) / "evals.csv")]
+
+
+MINI = ["--env", "parking", "--extractor", "ds", "--hidden", "16", "--batch-size", "8",
+        "--learning-starts", "20", "--buffer-size", "500", "--eval-every", "50", "--eval-episodes",
+        "1", "--threads", "1", "--device", "cpu"]  # with --steps 100: evaluations at 50 and 100
+
+
+def signal_during_step(monkeypatch, step, signum=signal.SIGINT):
+    """Send `signum` to this process during training step `step`, and once more while the
+    checkpoint it asks for is written (bytes out, not yet in place: the worst moment)."""
+    sent, real_action, real_fsync = [], lffds.Trainer.policy_action, os.fsync
+
+    def policy_action(self):
+        if self.step + 1 == step:
+            sent.append(os.kill(os.getpid(), signum))
+        return real_action(self)
+
+    def fsync(fd):
+        if len(sent) == 1:
+            sent.append(os.kill(os.getpid(), signum))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(lffds.Trainer, "policy_action", policy_action)
+    monkeypatch.setattr(os, "fsync", fsync)
+    return sent
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A finished MINI run of 100 steps; copy it before changing it."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    run_cli(*MINI, "--steps", "100", "--out", out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """A MINI run of 100 steps that SIGINT stopped at step 70; copy it before changing it."""
+    out = tmp_path_factory.mktemp("stopped") / "run"
+    with pytest.MonkeyPatch.context() as mp:
+        signal_during_step(mp, 70)
+        code, _, err = run_cli(*MINI, "--steps", "100", "--out", out, check=False)
+    assert code == 130 and "SIGINT: stopped at step 70" in err, err
+    return out
 
 
 def test_train_resume_eval_end_to_end(tmp_path):
     out = str(tmp_path / "run")
-    run_cli(*TINY, "--steps", "300", "--out", out)
+    run_cli(*MINI, "--extractor", "lffds", "--eval-episodes", "2", "--steps", "100", "--out", out)
     evals = read_csv(os.path.join(out, "evals.csv"))
-    assert [int(r["step"]) for r in evals] == [150, 300]
-    assert all(len(r["returns"].split()) == 3 for r in evals)
+    assert [int(r["step"]) for r in evals] == [50, 100]
+    assert all(len(r["returns"].split()) == 2 for r in evals)
     assert all(r["dx"] != "" and 0 <= float(r["r_pose"]) <= 1 for r in evals)
     assert read_csv(os.path.join(out, "train.csv"))
     config = json.load(open(os.path.join(out, "config.json")))
     assert config["env"] == "parking" and config["b_cut"] == 30.0 and config["ou"] is False
-    state = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=True)
-    assert state["step"] == 300 and "optimizers" in state and "rng" in state
+    state = lffds.load_file(os.path.join(out, "checkpoint.pt"))
+    assert state["step"] == 100 and "optimizers" in state and "rng" in state
 
-    run_cli(*TINY, "--steps", "450", "--out", out, "--resume")
-    assert [int(r["step"]) for r in read_csv(os.path.join(out, "evals.csv"))] == [150, 300, 450]
-    assert torch.load(os.path.join(out, "checkpoint.pt"), weights_only=True)["step"] == 450
+    run_cli("--steps", "150", "--out", out, "--resume")
+    assert eval_steps(out) == [50, 100, 150]
+    assert lffds.load_file(os.path.join(out, "checkpoint.pt"))["step"] == 150
 
     _, stdout, _ = run_cli("--eval", os.path.join(out, "agent.pt"), "--eval-episodes", "2")
     assert "2 episodes" in stdout and "return" in stdout
@@ -360,7 +445,7 @@ def test_train_resume_eval_end_to_end(tmp_path):
     # the experiment commands work on this run: report, Fig. 7, a video of an episode
     report_dir = tmp_path / "report"
     _, stdout, _ = run_cli("--report", out, "--out", report_dir, "--n-boot", "2000")
-    assert "Table II" in stdout and "Parking" in stdout and "(n=1, 450)" in stdout
+    assert "Table II" in stdout and "Parking" in stdout and "(n=1, 150)" in stdout
     assert (report_dir / "report.md").is_file() and (report_dir / "fig4_return.png").is_file()
     run_cli("--activations", os.path.join(out, "agent.pt"), "--out", tmp_path / "act.png")
     assert (tmp_path / "act.png").stat().st_size > 1000
@@ -370,32 +455,268 @@ def test_train_resume_eval_end_to_end(tmp_path):
     with Image.open(gif) as image:
         assert image.n_frames > 1 and image.size[0] > 100
 
-    # another extractor (or env) cannot resume this run
-    code, _, err = run_cli(*TINY, "--steps", "600", "--out", out, "--resume", "--extractor", "ds",
-                           check=False)
-    assert code == 2 and "extractor: checkpoint 'lffds', now 'ds'" in err
-    # a fresh run does not overwrite it
-    code, _, err = run_cli(*TINY, "--steps", "600", "--out", out, check=False)
-    assert code == 2 and "--resume" in err
+    # another extractor (or env) cannot resume this run; a fresh run does not overwrite it
+    refused(["--out", out, "--resume", "--extractor", "ds"], "--extractor (run: 'lffds', now: 'ds')")
+    refused([*MINI, "--out", out], "holds a run", "--resume")
 
 
-def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path, monkeypatch):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_training_with_a_checkpoint_that_resumes(tmp_path, monkeypatch, signum):
+    out, handlers = tmp_path / "run", [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
+    sent = signal_during_step(monkeypatch, 70, signum)
+    code, _, err = run_cli(*MINI, "--steps", "100", "--out", out, check=False)
+    assert len(sent) == 2  # the second signal came while the checkpoint was written
+    assert code == 130 and f"{signal.Signals(signum).name}: stopped at step 70;" in err
+    assert f"saved {out / 'checkpoint.pt'}; continue with: python lffds.py --resume --out {out}" in err
+    assert lffds.load_file(out / "checkpoint.pt")["step"] == 70
+    assert not (out / "checkpoint.pt.tmp").exists() and not (out / "agent.pt").exists()
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
+    run_cli("--resume", "--out", out)
+    assert eval_steps(out) == [50, 100] and lffds.load_file(out / "agent.pt")["step"] == 100
+
+
+@pytest.mark.parametrize("at", [50, 100])  # a periodic evaluation, the final one
+def test_an_evaluation_cut_short_is_redone_on_resume(tmp_path, monkeypatch, at):
+    out, real = tmp_path / "run", lffds.evaluate
+
+    def evaluate(*args, **kwargs):
+        if kwargs.get("step", args[5] if len(args) > 5 else 0) == at:
+            monkeypatch.setattr(lffds, "evaluate", real)
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lffds, "evaluate", evaluate)
+    code, _, err = run_cli(*MINI, "--steps", "100", "--out", out, check=False)
+    assert code == 130 and f"stopped at step {at}, its evaluation is redone on resume" in err
+    assert eval_steps(out) == [50, 100][:[50, 100].index(at)] and not (out / "agent.pt").exists()
+    run_cli("--resume", "--out", out)
+    assert eval_steps(out) == [50, 100] and lffds.load_file(out / "agent.pt")["step"] == 100
+
+
+def test_sigkill_leaves_a_run_that_resumes(tmp_path):
     out = tmp_path / "run"
-    real_step, calls = parking.ParkingEnv.step, [0]
+    proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000",
+                             "--eval-every", "100000", "--checkpoint-every", "1", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    train, deadline = out / "train.csv", time.time() + 60
+    try:  # killed as the first episode ends, while its checkpoint is written
+        while time.time() < deadline and len(lffds.csv_rows(train) if train.is_file() else []) < 2:
+            time.sleep(0.01)
+    finally:
+        proc.kill()
+        proc.wait()
+    step = lffds.load_file(out / "checkpoint.pt")["step"]
+    run_cli("--resume", "--out", out, "--steps", step + 20)
+    rows = read_csv(out / "train.csv")
+    assert [int(r["step"]) for r in rows] == sorted({int(r["step"]) for r in rows})
+    assert lffds.load_file(out / "agent.pt")["step"] == step + 20
 
-    def step(self, action):  # the user presses Ctrl-C during the 120th env step
-        calls[0] += 1
-        if calls[0] == 120:
-            raise KeyboardInterrupt
-        return real_step(self, action)
+
+def test_resume_alone_continues_with_the_saved_settings(tmp_path, finished_run, monkeypatch):
+    out = tmp_path / "run"
+    shutil.copytree(finished_run, out)
+    files = {p.name: p.read_bytes() for p in out.iterdir()}
+    _, _, err = run_cli("--resume", "--out", out, "--batch-size", "8")  # a setting given again
+    assert "is finished: 100 steps" in err and {p.name: p.read_bytes() for p in out.iterdir()} == files
+    refused(["--resume", "--out", out, "--lr", "1e-3", "--extractor", "lffds"],
+            f"--lr (run: {lffds.Config().lr!r}, now: 0.001)", "--extractor (run: 'ds', now: 'lffds')")
+    refused(["--resume", "--out", out, "--steps", "60"], "steps=60", "at step 100")
+    refused(["--resume", "--out", out / "agent.pt"], "checkpoint.pt: cannot be read")
+
+    updates, real = [], lffds.SAC.update
+    monkeypatch.setattr(lffds.SAC, "update", lambda self, batch: updates.append(1) or real(self, batch))
+    _, _, err = run_cli("--resume", "--out", out, "--steps", "150")
+    # no buffer saved: steps 101-120 refill it with random actions, 121-150 update
+    assert "20 steps of random actions refill it" in err and len(updates) == 30
+    assert json.loads((out / "config.json").read_text())["steps"] == 150
+    assert lffds.load_file(out / "checkpoint.pt")["config"]["hidden"] == [16]  # MINI's, kept
+    assert eval_steps(out) == [50, 100, 150] and lffds.load_file(out / "agent.pt")["step"] == 150
+
+
+def test_resume_with_the_buffer_from_an_episode_end_is_exact(tmp_path, monkeypatch):
+    a, b, first, real = tmp_path / "a", tmp_path / "b", [], lffds.save_atomic
+
+    def save_atomic(state, path, kind):  # keeps the first checkpoint at an episode end
+        real(state, path, kind)
+        if kind == "lffds-checkpoint" and 0 < state["step"] < 150 and not first:
+            first.append(Path(path).read_bytes())
+
+    monkeypatch.setattr(lffds, "save_atomic", save_atomic)
+    run_cli(*MINI, "--steps", "150", "--save-buffer", "--checkpoint-every", "1", "--out", a)
+    monkeypatch.undo()
+    assert first, "no episode ended in 150 steps"
+    b.mkdir()
+    (b / "checkpoint.pt").write_bytes(first[0])
+    for name in ("config.json", "evals.csv", "train.csv"):
+        shutil.copy(a / name, b / name)
+    run_cli("--resume", "--out", b)
+    assert (a / "evals.csv").read_text() == (b / "evals.csv").read_text()
+    assert (a / "train.csv").read_text() == (b / "train.csv").read_text()
+    model_a, model_b = (lffds.load_file(run / "agent.pt")["model"] for run in (a, b))
+    assert all(torch.equal(model_a[k], model_b[k]) for k in model_a)
+
+
+def test_a_mid_episode_checkpoint_joins_no_two_episodes(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    signal_during_step(monkeypatch, 30)
+    run_cli(*MINI, "--steps", "100", "--save-buffer", "--out", out, check=False)
+    before = lffds.load_file(out / "checkpoint.pt")["buffer"]
+    assert not before["episode_start"]
+    end = before["pos"]  # the slot of the interrupted episode's last observation
+    run_cli("--resume", "--out", out, "--steps", "40")
+    after = lffds.load_file(out / "checkpoint.pt")["buffer"]["data"]
+    for key, data in before["data"].items():  # the stored episode is kept as it was ...
+        assert torch.equal(after[key][:end + 1], data[:end + 1]), key
+    # ... and ends there: no transition from its last slot, the new episode in the next one
+    assert after["valid"][end - 1] and not after["valid"][end] and after["valid"][end + 1]
+
+
+def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
+    for name in lffds.Run.FILES:
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / name).write_text("kept")
+        refused([*MINI, "--steps", "100", "--out", folder], f"{folder} holds a run ({name})")
+        assert [p.name for p in folder.iterdir()] == [name] and (folder / name).read_text() == "kept"
+
+
+class RunsCode:
+    """Pickles as a call of os.system: loading it must not run it."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
+    good = (finished_run / "agent.pt").read_bytes()
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0xFF
+    code, foreign = io.BytesIO(), io.BytesIO()
+    torch.save(RunsCode(tmp_path / "ran"), code)
+    torch.save({"weights": torch.zeros(2)}, foreign)
+    code = code.getvalue()  # behind a header that is right for it
+    header = {"format": "lffds-agent", "bytes": len(code), "sha256": hashlib.sha256(code).hexdigest()}
+    cases = {"flipped.pt": (bytes(flipped), "corrupted"), "cut.pt": (good[:-4096], "truncated"),
+             "empty.pt": (b"", "not an lffds"), "foreign.pt": (foreign.getvalue(), "not an lffds"),
+             "random.pt": (np.random.default_rng(0).bytes(4096), "not an lffds"),
+             "config.json": ((finished_run / "config.json").read_bytes(), "not an lffds"),
+             "code.pt": (json.dumps(header).encode() + b"\n" + code, "not loadable as weights")}
+    for name, (data, words) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        refused(["--eval", tmp_path / name], f"{tmp_path / name}: {words}")
+    assert not (tmp_path / "ran").exists()
+    (tmp_path / "folder.pt").mkdir()
+    refused(["--eval", tmp_path / "folder.pt"], "folder.pt: cannot be read (Is a directory)")
+    refused(["--activations", tmp_path / "flipped.pt"], "flipped.pt: corrupted")
+    run = tmp_path / "run"  # --resume: the checkpoint is checked, and must be one
+    shutil.copytree(finished_run, run)
+    shutil.copy(run / "agent.pt", run / "checkpoint.pt")
+    refused(["--resume", "--out", run], "checkpoint.pt: an lffds-agent file, expected lffds-checkpoint")
+    checkpoint = bytearray((finished_run / "checkpoint.pt").read_bytes())
+    checkpoint[-1000] ^= 0x01
+    (run / "checkpoint.pt").write_bytes(bytes(checkpoint))
+    refused(["--resume", "--out", run], "checkpoint.pt: corrupted")
+
+
+def test_path_errors_are_one_line(tmp_path, finished_run):
+    (tmp_path / "file").write_text("x")
+    agent = finished_run / "agent.pt"
+    refused([*MINI, "--out", tmp_path / "file"], "File exists", tmp_path / "file")
+    refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], tmp_path / "no" / "x.gif")
+    refused(["--activations", agent, "--out", tmp_path / "no" / "a.png"], tmp_path / "no" / "a.png")
+    refused(["--report", tmp_path / "none"], tmp_path / "none")
+
+
+def test_non_finite_values_stop_training_and_name_the_likely_setting(tmp_path, monkeypatch):
+    real, updates = lffds.SAC.update, []
+
+    def update(self, batch):  # the networks diverge at the 10th update
+        updates.append(1)
+        if len(updates) == 10:
+            with torch.no_grad():
+                for p in self.actor.parameters():
+                    p.fill_(math.nan)
+        return real(self, batch)
+
+    monkeypatch.setattr(lffds.SAC, "update", update)
+    code, _, err = run_cli(*MINI, "--steps", "100", "--b-cut", "20", "--init-alpha", "0.5", "--lr",
+                           "1e-3", "--out", tmp_path / "a", check=False)
+    assert code == 1 and "non-finite action at step 30" in err
+    assert "b_cut=20, init_alpha=0.5, lr=0.001" in err and "checkpoint.pt keeps step 0" in err
+    state = lffds.load_file(tmp_path / "a" / "checkpoint.pt")
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+    monkeypatch.undo()
+
+    # a poisoned state is never saved: the checkpoint on disk stays the last good one
+    trainer = lffds.Trainer(lffds.Config(env="parking", extractor="ds", hidden=(16,),
+                                         buffer_size=500, eval_episodes=1, device="cpu",
+                                         out=str(tmp_path / "b")))
+    saved = (tmp_path / "b" / "checkpoint.pt").read_bytes()
+    with torch.no_grad():
+        next(trainer.agent.critic.parameters()).fill_(math.inf)
+    with pytest.raises(FloatingPointError, match="non-finite loss or weight.*keeps step 0"):
+        trainer.save()
+    assert (tmp_path / "b" / "checkpoint.pt").read_bytes() == saved
+
+    real_step = parking.ParkingEnv.step
+
+    def step(self, action):
+        obs, *rest = real_step(self, action)
+        return ({k: np.full_like(v, np.nan) for k, v in obs.items()}, *rest)
 
     monkeypatch.setattr(parking.ParkingEnv, "step", step)
-    code, _, err = run_cli(*TINY, "--steps", "1000", "--out", out, check=False)
-    assert code == 130 and "interrupted at step 119" in err and "--resume" in err
-    state = torch.load(out / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 119 and state["mid_episode"]
-    run_cli(*TINY, "--steps", "200", "--out", out, "--resume")
-    assert [int(r["step"]) for r in read_csv(out / "evals.csv")] == [150, 200]
+    code, _, err = run_cli(*MINI, "--steps", "100", "--out", tmp_path / "c", check=False)
+    assert code == 1 and "non-finite observation or reward at step 0" in err and "env_kw" in err
+
+
+def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
+    agent = finished_run / "agent.pt"
+    rows = [lffds.main(["--eval", str(agent), "--eval-episodes", "2", "--eval-seed", str(seed)])
+            for seed in (5, 5, 6)]
+    assert rows[0]["returns"] == rows[1]["returns"] != rows[2]["returns"]
+    assert "2 episodes from seed 6" in capsys.readouterr().out
+    refused(["--eval", agent, "--env-kw", "no_such_keyword=1"], "no_such_keyword")  # reaches the env
+    refused(["--eval", agent, "--env", "highway"], "holds a parking agent", "--env highway")
+    refused(["--eval", agent, "--eval-seed", "-1"], "eval_seed=-1")
+    refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
+
+
+def test_activations_draws_every_agent_given(finished_run, tmp_path):
+    agent = finished_run / "agent.pt"
+    _, stdout, _ = run_cli("--activations", agent, agent, "--out", tmp_path / "fig7.png")
+    assert "activations of DS (seed 0), DS (seed 0) #2" in stdout
+
+
+def test_torn_and_blank_csv_rows_break_neither_resume_nor_report(tmp_path, stopped_run):
+    out = tmp_path / "run"
+    shutil.copytree(stopped_run, out)
+    with open(out / "evals.csv", "a") as f:  # a blank line, then a row torn by a kill
+        f.write("\n60,1,0.5")
+    with open(out / "train.csv", "a") as f:
+        f.write("\n\n60,3")
+    _, stdout, _ = run_cli("--report", out, "--out", tmp_path / "report", "--n-boot", "100")
+    assert "(n=1, 50)" in stdout
+    run_cli("--resume", "--out", out)
+    assert eval_steps(out) == [50, 100]
+    assert all(len(row) == 5 for row in csv.reader(open(out / "train.csv", newline="")))
+    (out / "evals.csv").write_bytes(b"step\x00\xff\n")  # not even text
+    refused(["--report", out, "--out", tmp_path / "report"], out / "evals.csv", "not a CSV file")
+    (out / "config.json").write_bytes(b"\xff\xfe{")
+    refused(["--report", out, "--out", tmp_path / "report"], out / "config.json", "not valid JSON")
+
+
+def test_options_of_another_command_and_two_commands_are_refused():
+    for args, words in ((["--video", "x.gif"], "--video: not an option of training"),
+                        (["--render"], "--render: not an option of training"),
+                        (["--n-boot", "10", "--steps", "5"], "--n-boot: not an option of training"),
+                        (["--report", "runs", "--lr", "1e-3"], "--lr: not an option of --report"),
+                        (["--eval", "a.pt", "--n-boot", "5"], "--n-boot: not an option of --eval"),
+                        (["--eval", "a.pt", "--report", "runs"], "--eval and --report"),
+                        (["--resume", "--bench"], "--resume and --bench")):
+        refused(args, words)
 
 
 def test_bench_prints_the_figures_last():
@@ -410,24 +731,22 @@ def test_seeded_runs_are_reproducible(tmp_path):
     rows = []
     for name in ("a", "b"):
         out = str(tmp_path / name)
-        run_cli(*TINY, "--steps", "200", "--eval-every", "200", "--out", out, "--seed", "3")
+        run_cli(*MINI, "--steps", "100", "--out", out, "--seed", "3")
         rows.append(open(os.path.join(out, "evals.csv")).read())
     assert rows[0] == rows[1]
 
 
-def test_cli_rejects_bad_values_by_name():
+def test_cli_rejects_bad_values_by_name(tmp_path):
     for args, words in ((["--steps", "0"], "steps=0"), (["--gamma", "1.5"], "gamma=1.5"),
                         (["--extractor", "gnn"], "invalid choice: 'gnn'"),
-                        (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE")):
-        code, _, err = run_cli(*args, check=False)
+                        (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE"),
+                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1")):
+        code, _, err = run_cli(*args, "--out", tmp_path / "run", check=False)
         assert code == 2 and words in err, err
+    refused(["--env-kw", "dt=1e-300", "--out", tmp_path / "run"], "dt")  # the env's own limit
 
 
-def test_seed_lists_and_extractor_listing():
-    assert lffds.parse_seeds("0-3") == [0, 1, 2, 3] and lffds.parse_seeds("0-1,7") == [0, 1, 7]
-    for bad in ("a", "3,3", "2-1"):
-        with pytest.raises(lffds.argparse.ArgumentTypeError, match=repr(bad)):
-            lffds.parse_seeds(bad)
+def test_extractor_listing():
     _, stdout, _ = run_cli("--list-extractors")
     lines = stdout.strip().splitlines()
     assert [line.split(":")[0] for line in lines] == list(lffds.ENVS)
@@ -439,13 +758,6 @@ def test_help_lists_every_config_option_with_its_default():
     for f in lffds.dataclasses.fields(lffds.Config):
         assert "--" + f.name.replace("_", "-") in text
     assert "(default: 0.95)" in text and "(default: 256)" in text
-
-
-def test_loading_refuses_foreign_files(tmp_path):
-    path = str(tmp_path / "x.pt")
-    torch.save({"weights": torch.zeros(2)}, path)
-    with pytest.raises(ValueError, match="not an lffds checkpoint"):
-        lffds.load_checkpoint(path)
 
 
 # =============================================================================================
@@ -540,18 +852,17 @@ def one_object(env_name, x, y, features):
     return objects
 
 
-@pytest.mark.parametrize("env_name, x, y, colour, row, col", [
-    ("parking", 10.5, -3.5, "right", 26, 40),       # row floor(-3.5 + 30), col floor(10.5 + 30)
-    ("parking", -29.5, 29.5, "left", 59, 0),
-    ("countryroad", 44.5, -29.5, "left", 0, 59),    # col floor(44.5 + 15)
-    ("countryroad", 0.2, 0.7, "right", 30, 15),
+@pytest.mark.parametrize("env_name, x, y, channel, row, col, shape", [
+    ("parking", 10.5, -3.5, 1, 26, 40, (60, 60)),       # row floor(-3.5 + 30), col floor(10.5 + 30)
+    ("parking", -29.5, 29.5, 0, 59, 0, (60, 60)),
+    ("countryroad", 59.5, -34.5, 0, 0, 74, (70, 75)),   # row floor(-34.5 + 35), col floor(59.5 + 15)
+    ("countryroad", 0.2, 0.7, 1, 35, 15, (70, 75)),
 ])
-def test_cnn_grid_places_cone(env_name, x, y, colour, row, col):
+def test_cnn_grid_places_cone(env_name, x, y, channel, row, col, shape):
     net = extractor("cnn", env_name)
-    flags = (1.0, 0.0) if colour == "left" else (0.0, 1.0)
-    grid = net.grid(one_object(env_name, x, y, flags))
-    assert grid.shape == (1, 2, 60, 60)
-    channel = 0 if colour == "left" else 1
+    types = (1.0, 0.0) if channel == 0 else (0.0, 1.0)  # object columns 3 and 4: the cone's type
+    grid = net.grid(one_object(env_name, x, y, types))
+    assert grid.shape == (1, 2, *shape)  # the original's images: (2, 60, 60) and (2, 70, 75)
     assert grid[0, channel, row, col] == 1.0 and grid.sum() == 1.0
 
 
@@ -606,18 +917,20 @@ def test_cnn_grid_cell_override_and_limit():
         make_extractor("cnn", space("parking"), "racetrack")
 
 
-@pytest.mark.parametrize("in_features, out_features", [(4, 64), (4, 128), (3, 20)])
-def test_positional_encoding_closed_form_and_fixed(in_features, out_features):
-    enc = PositionalEncoding(in_features, out_features)
-    assert count_parameters(enc) == 0 and len(list(enc.parameters())) == 0 and "octaves" in dict(enc.named_buffers())
+@pytest.mark.parametrize("in_features, out_features, b_cut", [(4, 64, 30.0), (4, 128, 3.0), (3, 20, 10.0)])
+def test_positional_encoding_closed_form_and_fixed(in_features, out_features, b_cut):
+    enc = PositionalEncoding(in_features, out_features, b_cut)
+    assert count_parameters(enc) == 0 and len(list(enc.parameters())) == 0 and "freqs" in dict(enc.named_buffers())
     x = torch.rand(7, in_features, dtype=torch.float64) * 2 - 1
     out = enc.double()(x)
     assert out.shape == (7, out_features)
+    n = math.ceil(out_features / (2 * in_features))
+    freqs = np.geomspace(1.0, b_cut, n)  # log-spaced from 1 to b_cut, both ends included
     expected = []
-    for k in range(math.ceil(out_features / (2 * in_features))):
-        expected += [torch.sin(2**k * math.pi * x[:, i]) for i in range(in_features)]
-        expected += [torch.cos(2**k * math.pi * x[:, i]) for i in range(in_features)]
-    torch.testing.assert_close(out, torch.stack(expected[:out_features], dim=-1), rtol=0, atol=1e-9)
+    for f in freqs:
+        expected += [torch.sin(f * math.pi * x[:, i]) for i in range(in_features)]
+        expected += [torch.cos(f * math.pi * x[:, i]) for i in range(in_features)]
+    torch.testing.assert_close(out, torch.stack(expected[:out_features], dim=-1), rtol=0, atol=1e-5)
 
 
 def test_siren_init_ranges():
@@ -924,6 +1237,17 @@ def test_load_runs_errors_name_the_file(tmp_path):
         load_runs(run)
 
 
+def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
+    root = tmp_path / "runs"
+    first = write_run(root / "a", "parking-ds-s0", "parking", "ds", 0, {100_000: 5.0, 200_000: 6.0})
+    write_run(root / "b", "parking-ds-s0", "parking", "ds", 0, {100_000: 5.0})  # a stale copy
+    write_run(root / "b", "parking-ds-s1", "parking", "ds", 1, {100_000: 7.0, 200_000: 8.0})
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=2, 200k")
+    assert "2 runs of parking/ds seed 0 (b_cut None): " in capsys.readouterr().err
+    assert [run["path"] for run in load_runs(root)][0] == first.resolve()
+
+
 # --- Fig. 7 ---------------------------------------------------------------------------------
 
 def test_activation_grid_closed_form_phi(tmp_path):
@@ -1014,10 +1338,11 @@ def test_highway_spaces_and_layout():
                                               15 * math.sin(ego.heading) / 15], rtol=1e-6, atol=1e-7)
 
 
-def test_highway_objects_match_simulator_and_kinematics():
+@pytest.mark.parametrize("see_behind", [False, True])
+def test_highway_objects_match_simulator_and_kinematics(see_behind):
     from highway_env.envs.common.observation import KinematicObservation
 
-    env = make_highway_env()
+    env = make_highway_env(see_behind=see_behind)
     env.reset(seed=5)
     for _ in range(3):
         env.step([0.2, 0.0])
@@ -1031,14 +1356,16 @@ def test_highway_objects_match_simulator_and_kinematics():
     evx, evy = ego.velocity
     expected = [((v.position[0] - ex) / 80, (v.position[1] - ey) / 20, (v.velocity[0] - evx) / 30,
                  (v.velocity[1] - evy) / 15)
-                for v in env.sim.road.vehicles if v is not ego and abs(v.position[0] - ex) < 80]
+                for v in env.sim.road.vehicles if v is not ego and abs(v.position[0] - ex) < 80
+                and (see_behind or v.position[0] - ex > -2 * ego.LENGTH)]
     assert len(rows) == len(expected) and (rows[:, 0] < 0).any() and (rows[:, 0] > 0).any()
+    assert see_behind or rows[:, 0].min() > -10 / 80  # unseen: more than two car lengths behind
     np.testing.assert_allclose(highway_sort_rows(rows), np.array(sorted(expected)), rtol=1e-5, atol=1e-6)
 
-    # highway-env's own Kinematics (seeing behind, unclipped) agrees on the same vehicles.
+    # highway-env's own Kinematics (unclipped, same see_behind) agrees on the same vehicles.
     kin = KinematicObservation(env.sim, features=["presence", "x", "y", "vx", "vy"], vehicles_count=100,
                                features_range=HIGHWAY_CONFIG["observation"]["features_range"],
-                               clip=False, see_behind=True).observe()[1:]
+                               clip=False, see_behind=see_behind).observe()[1:]
     kin = kin[(kin[:, 0] == 1) & (np.abs(kin[:, 1]) < 1), 1:].astype(np.float64)
     np.testing.assert_allclose(highway_sort_rows(rows), highway_sort_rows(kin), rtol=1e-5, atol=1e-6)
 
@@ -1047,7 +1374,7 @@ def test_highway_objects_match_simulator_and_kinematics():
 
 
 def test_highway_range_cut_order_and_overflow():
-    env = make_highway_env(vehicles_count=3)
+    env = make_highway_env(vehicles_count=3, see_behind=True)
     env.reset(seed=0)
     assert env.observation_space["objects"].shape == (3, 5)
     highway_alone(env)
@@ -1068,7 +1395,7 @@ def test_highway_range_cut_order_and_overflow():
 
 
 def test_highway_reward_is_eq6_of_forward_speed():
-    env = make_highway_env()
+    env = make_highway_env(reward="eq6")
     env.reset(seed=11)
     rng = np.random.default_rng(0)
     for _ in range(8):
@@ -1082,7 +1409,7 @@ def test_highway_reward_is_eq6_of_forward_speed():
 
 
 def test_highway_reward_negative_when_reversing():
-    env = make_highway_env()
+    env = make_highway_env(reward="eq6")
     env.reset(seed=1)
     highway_alone(env)
     env.vehicle.speed = -6.0
@@ -1091,28 +1418,53 @@ def test_highway_reward_negative_when_reversing():
     assert reward == pytest.approx(0.4 * -6.0 / 30, abs=1e-12) and info["speed"] == pytest.approx(-6.0)
 
 
-def test_highway_crash_gives_minus_one_and_terminates():
+def highway_original_reward(env):
+    """highway-env's reward with the original's settings, written out (HIGHWAY_ORIGINAL_REWARD)."""
+    ego = env.vehicle
+    speed_term = min(max((ego.speed * math.cos(ego.heading) - 5.0) / 25.0, 0.0), 1.0)
+    return (-1.0 * ego.crashed + 0.2 * speed_term) * ego.on_road
+
+
+def test_highway_original_reward_is_highway_envs_with_the_original_settings():
     env = make_highway_env()
+    env.reset(seed=11)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        _, reward, terminated, _, info = env.step(rng.uniform(-1, 1, 2) * [1.0, 0.3])
+        assert reward == pytest.approx(highway_original_reward(env), abs=1e-12)
+        assert 0.0 <= reward <= 0.2 or terminated
+        if terminated:
+            break
+    env.vehicle.speed = 3.0  # below 5 m/s the speed term is 0
+    assert env.step([0.0, 0.0])[1] == 0.0
+
+
+@pytest.mark.parametrize("reward", ["original", "eq6"])
+def test_highway_crash_terminates_and_costs_one(reward):
+    env = make_highway_env(reward=reward)
     env.reset(seed=2)
     ego = env.vehicle
     highway_place(env, ego.position[0] + 1.0, ego.position[1], speed=15.0)
-    _, reward, terminated, truncated, info = env.step([1.0, 0.0])
-    assert reward == -1.0 and terminated and not truncated
+    _, r, terminated, truncated, info = env.step([1.0, 0.0])
+    assert terminated and not truncated
     assert info["failure"] and info["crashed"] and not info["offroad"]
+    assert r == (-1.0 if reward == "eq6" else pytest.approx(-1.0 + 0.2 * (ego.speed - 5) / 25))
 
 
-def test_highway_leaving_the_road_gives_minus_one_and_terminates():
-    env = make_highway_env(initial_lane_id=0)
+@pytest.mark.parametrize("reward", ["original", "eq6"])
+def test_highway_leaving_the_road_terminates(reward):
+    env = make_highway_env(initial_lane_id=0, reward=reward)
     env.reset(seed=4)
     highway_alone(env)
     for step in range(60):
-        _, reward, terminated, _, info = env.step([0.0, -1.0])  # steer towards y < 0, off lane 0
+        _, r, terminated, _, info = env.step([0.0, -1.0])  # steer towards y < 0, off lane 0
         y = env.vehicle.position[1]  # m; lane 0 is centred on y = 0 m and 4 m wide
         if terminated:
             break
-        assert y >= -2.0 and reward > 0
+        assert y >= -2.0 and r > 0
     assert terminated and y < -2.0 and step > 2
-    assert reward == -1.0 and info["failure"] and info["offroad"] and not info["crashed"]
+    assert info["failure"] and info["offroad"] and not info["crashed"]
+    assert r == (-1.0 if reward == "eq6" else 0.0)  # the original: no reward off the road
 
 
 def test_highway_action_mapping():
@@ -1144,6 +1496,10 @@ def test_highway_bad_actions_and_config():
         HighwayEnv(action={"type": "DiscreteMetaAction"})
     with pytest.raises(ValueError, match="render_mode"):
         HighwayEnv(render_mode="ascii")
+    with pytest.raises(ValueError, match="reward='eq7'.*original, eq6"):
+        HighwayEnv(reward="eq7")
+    with pytest.raises(ValueError, match="reset accepts no options"):
+        env.reset(options={"seed": 1})
 
 
 def test_highway_same_seed_same_episode_bit_for_bit():
@@ -1198,7 +1554,11 @@ def test_highway_env_checker():
 # parking.py
 # =============================================================================================
 
-REFERENCE = HERE.parent / "shared" / "reference"
+# =============================================================================================
+# parking.py
+# =============================================================================================
+
+PARKING_CSV = HERE / "tests" / "data" / "kinematic_paper_reference.csv"  # CarEnv 1a3a083's output
 ZERO = np.zeros(2, np.float32)
 
 
@@ -1217,26 +1577,111 @@ def _fresh_car(**keywords):
     return car
 
 
+def _reference_rows():
+    """The CSV's rows grouped by manoeuvre, in file order."""
+    with open(PARKING_CSV) as f:
+        rows = list(csv.DictReader(f))
+    groups = {}
+    for r in rows:
+        groups.setdefault(r["maneuver"], []).append(r)
+    return groups
+
+
+def _ego(env):
+    """Ego-frame positions (m) of the env's remaining cones, in array order."""
+    car = env.car
+    c, s = math.cos(car.yaw), math.sin(car.yaw)
+    d = env.cones - (car.x, car.y)
+    return np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]
+
+
+# The CSV prints 12 significant digits; a faithful model matches to ~4e-15.
+CSV_TOL = dict(rel=1e-10, abs=1e-11)
+
+
 # ---------------------------------------------------------------- car model
 
 
-def test_car_replays_kinematic_reference_csv():
-    with open(REFERENCE / "kinematic_reference.csv") as f:
-        rows = list(csv.DictReader(f))
-    manoeuvres = {r["maneuver"] for r in rows}
-    assert manoeuvres == {"reverse_full_lock", "forward_then_brake", "slalom"}
-    car, compared = None, 0
-    for r in rows:
-        if float(r["t_s"]) == 0.0:
-            car = _fresh_car()
+def test_car_replays_the_paper_era_reference_manoeuvres():
+    groups = _reference_rows()
+    assert set(groups) == {"forward_full", "reverse_full", "reverse_full_lock", "forward_then_brake",
+                           "slalom", "steer_sweep_reverse", "dead_zone_coast", "episode_seed0",
+                           "episode_seed1_hit"}
+    compared = 0
+    for name, rows in groups.items():
+        if name.startswith("episode"):
             continue
-        car.step(float(r["steer_cmd"]), float(r["accel_cmd"]))
-        for key, value in (("x_m", car.x), ("y_m", car.y), ("yaw_rad", car.yaw),
-                           ("speed_mps", car.speed), ("steer_rad", car.steer)):
-            # The CSV prints 6 significant digits: half a unit of the 6th digit at most.
-            assert value == pytest.approx(float(r[key]), rel=5.01e-6, abs=1e-12), (r["maneuver"], r["t_s"], key)
-            compared += 1
-    assert compared == 5 * (len(rows) - 3)
+        car = _fresh_car()
+        for r in rows[1:]:
+            steer_cmd, accel_cmd = float(r["steer_cmd"]), float(r["accel_cmd"])
+            assert steer_cmd * math.pi / 6 == pytest.approx(float(r["steer_target_rad"]), **CSV_TOL)
+            car.step(steer_cmd, accel_cmd)
+            for key, value in (("x_m", car.x), ("y_m", car.y), ("yaw_rad", car.yaw),
+                               ("speed_mps", car.speed), ("steer_rad", car.steer),
+                               ("steer_avg_rad", car.steer_avg), ("obs_speed", car.speed / 10),
+                               ("obs_steer", car.steer)):
+                assert value == pytest.approx(float(r[key]), **CSV_TOL), (name, r["t_s"], key)
+                compared += 1
+    assert compared == 8 * (708 - 152 - 9 - 7)
+
+
+@pytest.mark.parametrize("name, seed", [("episode_seed0", 0), ("episode_seed1_hit", 1)])
+def test_env_replays_the_paper_era_reference_episodes(name, seed):
+    rows = _reference_rows()[name]
+    env = parking.ParkingEnv()
+    obs, _ = env.reset(seed=seed)
+    car = env.car
+    done = False
+    for i, r in enumerate(rows):
+        if i > 0:
+            assert not done
+            obs, reward, terminated, truncated, info = env.step(
+                np.array([float(r["steer_cmd"]), float(r["accel_cmd"])]))  # float64, as the CSV's run
+            assert reward == pytest.approx(float(r["reward"]), **CSV_TOL), (name, r["t_s"])
+            assert (terminated, truncated) == (r["terminated"] == "1", r["truncated"] == "1"), r["t_s"]
+            assert info["failure"] is terminated
+            assert car.steer_avg == pytest.approx(float(r["steer_avg_rad"]), **CSV_TOL)
+            done = terminated or truncated
+        for key, value in (("x_m", car.x), ("y_m", car.y), ("yaw_rad", car.yaw), ("speed_mps", car.speed),
+                           ("steer_rad", car.steer)):
+            assert value == pytest.approx(float(r[key]), **CSV_TOL), (name, r["t_s"], key)
+        expected_state = [float(r["obs_speed"]), float(r["obs_steer"])]
+        np.testing.assert_allclose(obs["state"], expected_state, rtol=6e-8, atol=1e-30)  # float32 of it
+        assert int(obs["objects"][:, 0].sum()) == int(r["n_cones_seen"]), (name, r["t_s"])
+    assert done
+    assert env.bay_start == {0: -7.0, 1: -11.0}[seed]
+
+
+def test_figures_of_the_note():
+    # Full-lock radius at the reference point: R = L / (cos(beta) tan(delta)), beta = atan(tan(delta) / 2).
+    delta = math.pi / 6
+    radius = 2.4 / (math.cos(math.atan(math.tan(delta) / 2)) * math.tan(delta))
+    assert radius == pytest.approx(4.3267, abs=1e-4)
+    assert _fresh_car().top_speed() == pytest.approx(18.745212, abs=1e-6)
+    car = _fresh_car()
+    for _ in range(10):
+        car.step(0.0, 1.0)
+    assert car.speed == pytest.approx(6.6495, abs=1e-4)
+    # Standing still at seed 0: 151 steps, truncated, return 0.830621.
+    env = parking.ParkingEnv()
+    env.reset(seed=0)
+    total, steps, done = 0.0, 0, False
+    while not done:
+        _, reward, terminated, truncated, _ = env.step(ZERO)
+        total, steps, done = total + reward, steps + 1, terminated or truncated
+    assert (steps, terminated, truncated) == (151, False, True)
+    assert total == pytest.approx(0.830621, abs=1e-6)
+    # Seed 1 reversing at full left lock: hits the near-kerb cone (5, 2.5) at step 8.
+    env.reset(seed=1)
+    assert int(env.step(np.array([1.0, -1.0]))[0]["objects"][:, 0].sum()) == 52
+    for step in range(2, 9):
+        obs, reward, terminated, truncated, info = env.step(np.array([1.0, -1.0]))
+        assert terminated is (step == 8) and not truncated
+        if step == 7:
+            assert int(obs["objects"][:, 0].sum()) == 56
+    assert reward == -1.0 and info["failure"] is True
+    assert int(obs["objects"][:, 0].sum()) == 55 and len(env.cones) == 55
+    assert not np.any(np.all(env.cones == (5.0, 2.5), axis=1))
 
 
 @pytest.mark.parametrize("delta", [0.3, -0.45])
@@ -1274,7 +1719,6 @@ def test_top_speed_balances_power_against_roll_and_drag():
     roll, drag = 4 * 0.013 * 800 * 9.81, 1.25 / 2 * 3.0  # N, N/(m/s)^2
     roots = np.roots([drag, 0.0, roll, -20e3])  # P / v = roll + drag v^2
     v_top = float(max(r.real for r in roots if abs(r.imag) < 1e-9))
-    assert car.speed == pytest.approx(18.7, abs=0.1)
     assert car.speed == pytest.approx(v_top, rel=1e-9)
     assert car.top_speed() == pytest.approx(v_top, rel=1e-9)
     reverse = _fresh_car()
@@ -1301,68 +1745,101 @@ def test_speed_zero_crossing_rule_and_dead_zone():
     assert speeds[-1] == 0.0 and min(speeds) == 0.0 and speeds == sorted(speeds, reverse=True)
     car.step(0.0, 0.049)  # inside the dead zone: no force, stays at rest
     assert car.speed == 0.0
-    car.step(0.0, 0.05)
-    assert car.speed == pytest.approx(0.05 * 20e3 / 2.0 / 800.0 * 0.1, rel=1e-12)
+    car.step(0.0, 0.05)  # the dead zone's edge acts: 0.0625 m/s after one step
+    assert car.speed == pytest.approx(0.0625, rel=1e-12)
 
 
-def test_steering_is_rate_limited_and_clamped():
-    car = _fresh_car(steer_rate=1.0)  # the original's 1 rad/s
-    angles = []
-    for _ in range(8):
+def test_steering_is_rate_limited_to_pi_6_and_the_pose_uses_the_mean_angle():
+    rate = math.pi / 30  # rad per step: 60 deg/s x 0.1 s
+    car = _fresh_car()
+    car.step(1.0, -1.0)  # reverse_full_lock, t = 0.1
+    assert (car.steer, car.steer_avg) == pytest.approx((rate, rate / 2), rel=1e-12)
+    assert (car.x, car.y, car.yaw) == pytest.approx(
+        (-0.0624785534242, -0.00163718111889, -0.00136431759908), rel=1e-10)
+    angles, means = [car.steer], [car.steer_avg]
+    for _ in range(6):
         car.step(1.0, 0.0)
         angles.append(car.steer)
-    assert angles[:5] == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5], rel=1e-12)
-    assert angles[5:] == [0.52, 0.52, 0.52]
-    car.step(-0.5, 0.0)
-    assert car.steer == pytest.approx(0.42, rel=1e-12)
+        means.append(car.steer_avg)
+    assert angles == pytest.approx([k * rate for k in (1, 2, 3, 4, 5, 5, 5)], rel=1e-12)
+    assert angles[4] == math.pi / 6 and angles[6] == math.pi / 6  # full lock at 0.5 s, exactly
+    assert means == pytest.approx([(k - 0.5) * rate for k in (1, 2, 3, 4, 5)] + [5 * rate] * 2, rel=1e-12)
+    car.step(-0.5, 0.0)  # target -pi/12: rate limited, the wheel turns the whole step
+    assert (car.steer, car.steer_avg) == pytest.approx((4 * rate, 4.5 * rate), rel=1e-12)
+    car = _fresh_car()
+    car.step(0.1, 0.0)  # target pi/60, reached after half a step, then held: mean 3/4 of it
+    assert (car.steer, car.steer_avg) == pytest.approx((math.pi / 60, 0.75 * math.pi / 60), rel=1e-12)
+    small = _fresh_car(steer_max=0.3, steer_rate=1.0)
+    for _ in range(5):
+        small.step(1.0, 0.0)
+    assert small.steer == 0.3
 
 
 # ---------------------------------------------------------------- scene, reward, episode end
 
 
-def test_scene_start_and_target_follow_the_reference():
-    seen_bays = set()
+def test_cones_follow_the_original_array_order():
+    for g in parking.BAY_STARTS:
+        cones = parking.build_cones(g)
+        n_before, n_after = int((g + 25) / 2 + 1), int((17 - g) / 2 + 1)
+        assert len(cones) == 26 + n_before + 1 + 5 + 1 + n_after == 56
+        expected = ([(x, -2.5) for x in range(-25, 26, 2)] + [(x, 2.5) for x in np.arange(-25, g + 1, 2)]
+                    + [(g, 3.5)] + [(g + 2 * k, 4.5) for k in range(5)] + [(g + 8, 3.5)]
+                    + [(x, 2.5) for x in np.arange(g + 8, 26, 2)])
+        assert cones.tolist() == [list(map(float, p)) for p in expected]
+    env = parking.ParkingEnv()
+    env.reset(seed=0)
+    cones = env.cones
+    assert env.bay_start == -7.0  # the note's example indices for G = -7
+    assert np.all(cones[0:26, 1] == -2.5) and cones[0].tolist() == [-25, -2.5] and cones[25].tolist() == [25, -2.5]
+    assert np.all(cones[26:36, 1] == 2.5) and cones[35].tolist() == [-7, 2.5]
+    assert cones[36].tolist() == [-7, 3.5] and cones[42].tolist() == [1, 3.5]
+    assert cones[37:42].tolist() == [[-7, 4.5], [-5, 4.5], [-3, 4.5], [-1, 4.5], [1, 4.5]]
+    assert cones[43].tolist() == [1, 2.5] and cones[55].tolist() == [25, 2.5] and np.all(cones[43:, 1] == 2.5)
+
+
+def test_start_draws_g_then_x_yaw_y_like_the_original():
+    bays = set()
     for seed in range(30):
         env = parking.ParkingEnv()
         env.reset(seed=seed)
-        g = env.bay_start
-        seen_bays.add(g)
-        cones = env.cones
-        assert cones.shape == (56, 2)
-        far = cones[cones[:, 1] == -2.5, 0]
-        near = cones[cones[:, 1] == 2.5, 0]
-        sides = cones[cones[:, 1] == 3.5, 0]
-        back = cones[cones[:, 1] == 4.5, 0]
-        assert sorted(far) == pytest.approx(list(np.arange(-25, 26, 2)))
-        assert sorted(near) == pytest.approx([x for x in range(-25, 26, 2) if x <= g or x >= g + 8])
-        assert sorted(sides) == pytest.approx([g, g + 8])
-        assert sorted(back) == pytest.approx([g, g + 2, g + 4, g + 6, g + 8])
-        assert env.target == pytest.approx((g + 4, 2.5 + 1.48 / 2, 0.0))
+        rng = np.random.default_rng(seed)  # the original's env.seed(seed)
+        g = parking.BAY_STARTS[int(rng.integers(5, 10)) - 5]  # 2 integers(5, 10) - 25
+        u1, u2, u3 = rng.random(3)
         car = env.car
-        assert 8.0 <= car.x <= 9.0 and -0.5 <= car.y <= 0.5
-        assert abs(car.yaw) <= math.radians(10) and car.speed == 0.0 and car.steer == 0.0
-    assert seen_bays == {-15.0, -13.0, -11.0, -9.0, -7.0}
+        assert env.bay_start == g == 2 * (int(np.random.default_rng(seed).integers(5, 10))) - 25
+        assert (car.x, car.yaw, car.y) == pytest.approx((8 + u1, (u2 - 0.5) * math.radians(20), u3 - 0.5),
+                                                        rel=1e-15, abs=1e-16)
+        # The note's check: the paper-era y is the yaw / 20 deg of the former x, y, yaw order.
+        old = np.random.default_rng(seed)
+        old.integers(5)
+        old.uniform(8, 9), old.uniform(-0.5, 0.5)
+        assert car.y == pytest.approx(old.uniform(-math.radians(10), math.radians(10)) / math.radians(20), abs=1e-15)
+        assert env.target == pytest.approx((g + 4, 2.5 + 1.48 / 2, 0.0))
+        assert car.speed == 0.0 and car.steer == 0.0
+        bays.add(g)
+    assert bays == set(parking.BAY_STARTS)
 
 
 def test_r_pose_pure_function_matches_eq_9():
     u, v = -7.0, 3.24
-    assert parking.r_pose(u, v, 0.0, u, v, 0.0, 40.0, 5.0) == 1.0
+    assert parking.r_pose(u, v, 0.0, u, v, 0.0, 20.0, 5.0) == 1.0
     assert parking.r_pose(u + 4, v, 0.0, u, v, 0.0, 40.0, 5.0) == pytest.approx(0.9)
     assert parking.r_pose(u - 4, v, 0.0, u, v, 0.0, 20.0, 5.0) == pytest.approx(0.8)
-    assert parking.r_pose(u, v + 1, 0.0, u, v, 0.0, 40.0, 5.0) == pytest.approx(0.8)
-    assert parking.r_pose(u, v, math.radians(60), u, v, 0.0, 40.0, 5.0) == pytest.approx(0.5)
-    assert parking.r_pose(u, v, math.radians(-120), u, v, 0.0, 40.0, 5.0) == 0.0
-    assert parking.r_pose(u + 41, v, 0.0, u, v, 0.0, 40.0, 5.0) == 0.0
-    assert parking.r_pose(u, v - 6, 0.0, u, v, 0.0, 40.0, 5.0) == 0.0
-    assert parking.r_pose(u + 2, v - 0.5, math.radians(45), u, v, 0.0, 40.0, 5.0) == pytest.approx(
-        0.95 * 0.9 * math.sqrt(0.5))
+    assert parking.r_pose(u, v + 1, 0.0, u, v, 0.0, 20.0, 5.0) == pytest.approx(0.8)
+    assert parking.r_pose(u, v, math.radians(60), u, v, 0.0, 20.0, 5.0) == pytest.approx(0.5)
+    assert parking.r_pose(u, v, math.radians(-120), u, v, 0.0, 20.0, 5.0) == 0.0
+    assert parking.r_pose(u + 21, v, 0.0, u, v, 0.0, 20.0, 5.0) == 0.0
+    assert parking.r_pose(u, v - 6, 0.0, u, v, 0.0, 20.0, 5.0) == 0.0
+    assert parking.r_pose(u + 2, v - 0.5, math.radians(45), u, v, 0.0, 20.0, 5.0) == pytest.approx(
+        0.9 * 0.9 * math.sqrt(0.5))
 
 
 @pytest.mark.parametrize("offset, keywords, expected_r_pose", [
     ((0.0, 0.0, 0.0), {}, 1.0),                            # on target
     ((0.0, -1.0, 0.0), {}, 0.8),                           # 1 m short of the back wall
-    ((4.0, -3.24, 0.0), {}, 0.9 * (1 - 3.24 / 5)),         # on the street centre, 4 m ahead
-    ((4.0, -3.24, 0.0), {"x_max": 20.0}, 0.8 * (1 - 3.24 / 5)),  # the original's x_max
+    ((4.0, -3.24, 0.0), {}, 0.8 * (1 - 3.24 / 5)),         # on the street centre, 4 m ahead
+    ((4.0, -3.24, 0.0), {"x_max": 40.0}, 0.9 * (1 - 3.24 / 5)),  # the paper's text's x_max
     ((0.0, -3.24, 60.0), {}, (1 - 3.24 / 5) * 0.5),        # rotated by 60 deg
     ((0.0, -3.24, 120.0), {}, 0.0),                        # facing away
     ((0.0, -3.24, 360.0 + 30.0), {"c": 0.1}, (1 - 3.24 / 5) * math.cos(math.radians(30))),
@@ -1391,41 +1868,69 @@ def test_circle_box_intersection_geometry():
     assert not hit(-hl - 0.25, hw + 0.25, r, hl, hw)
     assert hit(-hl - 0.2, hw + 0.2, r, hl, hw)
     assert hit(0.0, 0.0, r, hl, hw)
+    assert hit(np.array([hl + 0.29, hl + 0.31]), np.zeros(2), r, hl, hw).tolist() == [True, False]
 
 
-@pytest.mark.parametrize("x, y, yaw, hits", [
-    (0.0, -1.5, 0.0, True),            # far-kerb cones 0.26 m from the car's right side
-    (0.0, -1.4, 0.0, False),           # 0.36 m: clear
-    (1.0, -0.3, math.pi / 2, True),    # facing +y: cone (1, -2.5) 0.295 m behind the rear
-    (1.0, -0.2, math.pi / 2, False),   # 0.395 m behind: clear
-    (0.0, -0.3, math.pi / 2, False),   # between two cones, each beyond a rear corner
+@pytest.mark.parametrize("x, y, yaw, hit_cones", [
+    (0.0, -1.5, 0.0, [(-1, -2.5), (1, -2.5)]),  # far-kerb cones 0.26 m from the car's right side
+    (0.0, -1.4, 0.0, []),                       # 0.36 m: clear
+    (1.0, -0.3, math.pi / 2, [(1, -2.5)]),      # facing +y: cone (1, -2.5) 0.295 m behind the rear
+    (1.0, -0.2, math.pi / 2, []),               # 0.395 m behind: clear
+    (0.0, -0.3, math.pi / 2, []),               # between two cones, each beyond a rear corner
 ])
-def test_cone_hit_terminates_with_reward_minus_1(x, y, yaw, hits):
+def test_cone_hit_terminates_with_reward_minus_1_and_removes_the_cone(x, y, yaw, hit_cones):
     env = _parked_env(x, y, yaw)
-    _, reward, terminated, _, info = env.step(ZERO)
-    assert terminated is hits and info["failure"] is hits
+    obs, reward, terminated, truncated, info = env.step(ZERO)
+    hits = bool(hit_cones)
+    assert terminated is hits and info["failure"] is hits and truncated is False
     assert reward == (-1.0 if hits else pytest.approx(0.05 * info["r_pose"], abs=1e-12))
+    assert len(env.cones) == 56 - len(hit_cones)
+    for cone in hit_cones:  # gone from the scene and from this step's observation
+        assert not np.any(np.all(env.cones == cone, axis=1))
+    ego = _ego(env)
+    assert int(obs["objects"][:, 0].sum()) == int(np.all(np.abs(ego) < 30.0, axis=1).sum())
+    assert len(parking.ParkingEnv()._scenes[env.bay_start]) == 56  # the scene itself is kept
 
 
 @pytest.mark.parametrize("x, speed, leaves", [(24.9, 2.0, True), (24.0, 2.0, False),
                                                (-24.9, -2.0, True), (-24.0, -2.0, False)])
 def test_leaving_the_street_terminates(x, speed, leaves):
     env = _parked_env(x, 0.0, 0.0, speed=speed)
-    _, reward, terminated, _, info = env.step(ZERO)
+    _, reward, terminated, truncated, info = env.step(ZERO)
     assert (abs(env.car.x) > 25.0) is leaves
-    assert terminated is leaves and info["failure"] is leaves
+    assert terminated is leaves and info["failure"] is leaves and truncated is False
     assert reward == (-1.0 if leaves else pytest.approx(0.05 * info["r_pose"], abs=1e-12))
 
 
-def test_truncation_after_15_s():
+def test_truncation_at_step_151_by_the_float_clock():
+    clock = 0.0
+    for _ in range(150):
+        clock += 0.1
+    assert clock < 15.0 and clock + 0.1 >= 15.0  # the note: 14.999999999999963, then 15.09...
     env = parking.ParkingEnv()
     env.reset(seed=0)
-    for step in range(1, 151):
-        _, _, terminated, truncated, _ = env.step(ZERO)
-        assert not terminated and truncated is (step == 150)
-    short = parking.ParkingEnv(max_time=1.0)
-    short.reset(seed=0)
-    assert [short.step(ZERO)[3] for _ in range(10)] == [False] * 9 + [True]
+    assert env.max_steps == parking.episode_steps(15.0, 0.1) == 151
+    for step in range(1, 152):
+        _, reward, terminated, truncated, _ = env.step(ZERO)
+        assert not terminated and truncated is (step == 151)
+    assert reward > 0.0  # the 151st step is rewarded
+    text = parking.ParkingEnv(max_time=14.95)  # the paper's text: 15 s = 150 steps
+    text.reset(seed=0)
+    assert [text.step(ZERO)[3] for _ in range(150)] == [False] * 149 + [True]
+    assert parking.episode_steps(1.0, 0.1) == 11  # ten 0.1 s sum to 0.9999999999999999 s
+    with pytest.raises(ValueError, match="dt"):
+        parking.ParkingEnv(dt=1e-4)  # 150,000 steps
+
+
+def test_a_failing_last_step_is_not_truncated():
+    env = parking.ParkingEnv()
+    env.reset(seed=0)
+    for _ in range(150):
+        env.step(ZERO)
+    car = env.car
+    car.x, car.y, car.yaw = 0.0, -1.5, 0.0  # onto the far kerb's cones
+    _, reward, terminated, truncated, info = env.step(ZERO)
+    assert (reward, terminated, truncated, info["failure"]) == (-1.0, True, False, True)
 
 
 def test_same_seed_same_episode_bit_for_bit():
@@ -1469,7 +1974,13 @@ def test_cone_straight_ahead_is_at_y_zero_and_left_is_positive():
     assert np.any(np.all(np.abs(rows[:, 1:3] - [2.5 / 30, -4.0 / 30]) < 1e-6, axis=1))
 
 
-def test_objects_are_the_seen_cones_in_the_ego_frame_nearest_first():
+def test_objects_are_the_seen_cones_in_array_order_then_zero_rows():
+    env = parking.ParkingEnv()
+    obs, _ = env.reset(seed=0)
+    ego = _ego(env)
+    index = list(range(2, 26)) + list(range(28, 56))  # the note: seed 0's start sees these 52
+    assert obs["objects"][:52, 1:3] == pytest.approx(ego[index] / 30.0, abs=1e-7)
+    assert np.all(obs["objects"][52:] == 0.0)
     rng = np.random.default_rng(5)
     for seed in range(6):
         env = parking.ParkingEnv()
@@ -1480,23 +1991,45 @@ def test_objects_are_the_seen_cones_in_the_ego_frame_nearest_first():
                 break
         car = env.car
         assert obs in env.observation_space
-        assert obs["state"] == pytest.approx([car.speed / 10.0, car.steer / 0.52], rel=1e-6)
+        assert obs["state"] == pytest.approx([car.speed / 10.0, car.steer], rel=1e-6)  # steer in rad
         objects = obs["objects"]
         assert objects.shape == (100, 5) and objects.dtype == np.float32
         assert set(np.unique(objects[:, 0])) <= {0.0, 1.0}
-        c, s = math.cos(car.yaw), math.sin(car.yaw)
-        d = env.cones - (car.x, car.y)
-        ego = np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]
+        ego = _ego(env)
         seen = np.all(np.abs(ego) < 30.0, axis=1)
         n = int(seen.sum())
         assert np.all(objects[:n, 0] == 1.0) and np.all(objects[n:] == 0.0)
         assert np.all(objects[:n, 3] == 1.0) and np.all(objects[:n, 4] == 0.0)
-        expected = ego[seen][np.argsort(np.hypot(*ego[seen].T), kind="stable")] / 30.0
-        assert objects[:n, 1:3] == pytest.approx(expected, abs=1e-6)
-        assert np.all(np.abs(objects[:, 1:3]) < 1.0)
+        assert objects[:n, 1:3] == pytest.approx(ego[seen] / 30.0, abs=1e-6)
+        assert np.all(np.abs(objects[:, 1:3]) <= 1.0)
 
 
-def test_more_cones_than_rows_keeps_the_nearest_and_warns_once():
+def test_the_sensor_box_is_strict():
+    env = _parked_env(-5.0, 0.0, 0.0)  # the cones at x = 25 m lie exactly 30 m ahead
+    obs, *_ = env.step(ZERO)
+    assert int(obs["objects"][:, 0].sum()) == 54
+    assert np.max(obs["objects"][:, 1]) == pytest.approx(28 / 30)
+    env = _parked_env(-4.9, 0.0, 0.0)
+    obs, *_ = env.step(ZERO)
+    assert int(obs["objects"][:, 0].sum()) == 56
+    assert np.max(obs["objects"][:, 1]) == pytest.approx(29.9 / 30)
+
+
+def test_state_bounds_and_the_texts_normalised_state():
+    env = parking.ParkingEnv()
+    space = env.observation_space["state"]
+    assert space.high.tolist() == pytest.approx([1.9, math.pi / 6]) and np.all(space.low == -space.high)
+    text = parking.ParkingEnv(normalise_state=True)
+    assert text.observation_space["state"].high.tolist() == [1.0, 1.0]
+    text.reset(seed=3)
+    for _ in range(8):
+        obs, *_ = text.step(np.array([1.0, 1.0]))
+    car = text.car
+    assert obs["state"] == pytest.approx([car.speed / 18.745212, car.steer / (math.pi / 6)], rel=1e-6)
+    assert obs in text.observation_space
+
+
+def test_more_cones_than_rows_keeps_the_nearest_in_array_order_and_warns_once():
     env = parking.ParkingEnv(n_objects=10)
     with pytest.warns(UserWarning, match="n_objects=10"):
         obs, _ = env.reset(seed=0)
@@ -1504,10 +2037,10 @@ def test_more_cones_than_rows_keeps_the_nearest_and_warns_once():
         warnings.simplefilter("error")
         for _ in range(3):
             obs, *_ = env.step(ZERO)
-    car = env.car
-    nearest = np.sort(np.hypot(env.cones[:, 0] - car.x, env.cones[:, 1] - car.y))[:10]
+    ego = _ego(env)
+    nearest = np.sort(np.argsort(np.hypot(*ego.T), kind="stable")[:10])
     assert obs["objects"].shape == (10, 5) and np.all(obs["objects"][:, 0] == 1.0)
-    assert np.hypot(obs["objects"][:, 1], obs["objects"][:, 2]) * 30 == pytest.approx(nearest, rel=1e-6)
+    assert obs["objects"][:, 1:3] == pytest.approx(ego[nearest] / 30.0, abs=1e-7)
 
 
 # ---------------------------------------------------------------- API
@@ -1515,27 +2048,41 @@ def test_more_cones_than_rows_keeps_the_nearest_and_warns_once():
 
 def test_registration_keywords_and_their_validation():
     assert parking.ENV_ID == "lffds/Parking-v0"
-    env = gymnasium.make("lffds/Parking-v0", x_max=20.0)
-    assert isinstance(env.unwrapped, parking.ParkingEnv) and env.unwrapped.x_max == 20.0
+    env = gymnasium.make("lffds/Parking-v0", x_max=40.0)
+    assert isinstance(env.unwrapped, parking.ParkingEnv) and env.unwrapped.x_max == 40.0
+    env.reset(seed=0)
+    car = env.unwrapped.car
+    assert all(isinstance(getattr(car, name), float) for name in ("x", "y", "yaw", "steer", "speed"))
     env.close()
     with pytest.raises(TypeError, match="x_maxx"):
         parking.ParkingEnv(x_maxx=20.0)
-    for keyword, value in [("dt", -0.1), ("max_time", 0.0), ("y_max", float("nan")),
-                           ("c", -1.0), ("n_objects", 0), ("steer_rate", "fast")]:
-        with pytest.raises(ValueError, match=keyword):
+    for keyword, value in [("dt", -0.1), ("max_time", 0.0), ("y_max", float("nan")), ("c", -1.0),
+                           ("n_objects", 0), ("steer_rate", "fast"), ("normalise_state", "yes"),
+                           ("steer_max", 2.0), ("mass", True)]:
+        with pytest.raises(ValueError, match=f"{keyword}="):
             parking.ParkingEnv(**{keyword: value})
     with pytest.raises(ValueError, match="render_mode"):
         parking.ParkingEnv(render_mode="ascii")
     doc = parking.ParkingEnv.__doc__
+    assert re.findall(r"## (.+)", doc) == ["Description", "Action Space", "Observation Space", "Rewards",
+                                           "Starting State", "Episode End", "Arguments"]
     for name in inspect.signature(parking.ParkingEnv.__init__).parameters:
         if name != "self":
             assert name in doc, f"keyword {name} is not documented"
 
 
+def test_reset_accepts_no_options():
+    env = parking.ParkingEnv()
+    env.reset(seed=0, options=None)
+    env.reset(seed=0, options={})
+    with pytest.raises(ValueError, match="accepts no options"):
+        env.reset(options={"start": (0.0, 0.0)})
+
+
 def test_bad_actions_raise_and_out_of_range_is_clipped():
     env = parking.ParkingEnv()
     env.reset(seed=0)
-    for bad in ([0.0, 0.0, 0.0], [[0.0, 0.0]], 0.5):
+    for bad in ([0.0, 0.0, 0.0], [[0.0, 0.0]], 0.5, ["a", "b"]):
         with pytest.raises(ValueError, match="shape"):
             env.step(bad)
     for bad in ([float("nan"), 0.0], [0.0, float("inf")]):
@@ -1593,270 +2140,425 @@ def test_bench_prints_steps_per_s_last():
 # countryroad.py
 # =============================================================================================
 
-DUGOFF_CSV = next((p / "shared" / "reference" / "dugoff_reference.csv" for p in HERE.parents
-                   if (p / "shared" / "reference" / "dugoff_reference.csv").is_file()),
-                  Path("shared/reference/dugoff_reference.csv (not found above this file)"))
-MU_G = 1.05 * 9.81  # m/s^2, the friction limit of the reference car
+SIMPLE_CSV = HERE / "tests" / "data" / "simple_reference.csv"  # from the original CarEnv 1a3a083
+ROAD_F_Z = 700 * 9.81 / 2  # N, normal load per axle of the paper-era car
 
 
-def _segment_distance(points, a, d, lengths):
-    """Distance (m) of each point (k, 2) to the closest of the segments a + t d, t in [0, length]."""
-    p = points[:, None, :] - a[None]
-    t = np.clip((p * d[None]).sum(-1), 0.0, lengths[None])
-    q = p - t[..., None] * d[None]
-    dist = np.sqrt((q ** 2).sum(-1))
-    return dist.min(1), dist.argmin(1), t[np.arange(len(points)), dist.argmin(1)]
+def _road_reference_runs():
+    runs = {}
+    with open(SIMPLE_CSV) as f:
+        for row in csv.DictReader(f):
+            runs.setdefault(row["maneuver"], []).append({k: (v if k == "maneuver" else float(v)) for k, v in row.items()})
+    return runs
 
 
-def _brute_force_crossing(loop):
-    """Any pair of non-adjacent segments of the closed polyline that properly intersect (no broad phase)."""
+def _road_stadium(straight, radius, spacing=1.0):
+    """A closed stadium (counter-clockwise) whose first straight runs along +x from the origin, (n, 2) m."""
+    points = []
+    for u in np.arange(0.0, 2 * straight + 2 * math.pi * radius, spacing):
+        if u < straight:
+            points.append((u, 0.0))
+        elif u < straight + math.pi * radius:
+            phi = (u - straight) / radius
+            points.append((straight + radius * math.sin(phi), radius - radius * math.cos(phi)))
+        elif u < 2 * straight + math.pi * radius:
+            points.append((2 * straight + math.pi * radius - u, 2 * radius))
+        else:
+            phi = (u - 2 * straight - math.pi * radius) / radius
+            points.append((-radius * math.sin(phi), radius + radius * math.cos(phi)))
+    return np.array(points)
+
+
+def _road_straight():
+    """A Track whose first 600 m run straight along +x from the origin."""
+    return countryroad.Track(_road_stadium(600.0, 50.0, spacing=2.0))
+
+
+def _road_env(track, monkeypatch, **keywords):
+    """An env reset onto the given Track instead of a random one."""
+    monkeypatch.setattr(countryroad, "make_track", lambda rng: track)
+    env = CountryRoadEnv(**keywords)
+    return env, env.reset(seed=0)[0]
+
+
+def _road_body_velocity(car):
+    c, s = math.cos(car.yaw), math.sin(car.yaw)
+    return c * car.vx_world + s * car.vy_world, c * car.vy_world - s * car.vx_world
+
+
+def _road_place_cone(env, k, ex, ey):
+    """Move cone k to (ex, ey) m in the car's frame."""
+    car = env.car
+    c, s = math.cos(car.yaw), math.sin(car.yaw)
+    env.track.cones[k] = (car.x + c * ex - s * ey, car.y + s * ex + c * ey)
+
+
+ROAD_RELEASED = [0.0, -1.0, -1.0]  # both pedals released: a car at rest stays exactly at rest
+
+
+# --------------------------------------------------------------------------------------------
+# the car: SimpleModel against the original's reference manoeuvres
+# --------------------------------------------------------------------------------------------
+
+def test_road_replays_simple_reference_through_env_step(monkeypatch):
+    """All eight manoeuvres of simple_reference.csv, each from rest at the origin facing +x,
+    through env.step: pose, velocities, yaw rate, steering and the state observation (with its
+    one-sub-step lag) to 1e-6 relative."""
+    runs = _road_reference_runs()
+    assert sorted(runs) == sorted(["launch", "throttle_coast_brake", "circle_half_lock", "step_steer",
+                                   "power_in_turn", "steer_sweep", "brake_in_turn", "zero_action"])
+    for name, rows in runs.items():
+        env, observation = _road_env(_road_straight(), monkeypatch)
+        assert np.all(observation["state"] == 0.0)  # the original observes zeros at reset
+        env.car.reset(0.0, 0.0, 0.0)  # the reference's start: at the origin facing +x
+        for row in rows[1:]:
+            action = [row["a_steer"], row["a_throttle"], row["a_brake"]]
+            pedals = countryroad.interpret(action)
+            want = [row["steer_target_rad"], row["throttle_pedal"], row["brake_pedal"]]
+            assert pedals == pytest.approx(want, rel=1e-6, abs=1e-9), (name, row["t_s"])
+            observation = env.step(action)[0]
+            car = env.car
+            got = [car.x, car.y, car.yaw, *_road_body_velocity(car), car.yaw_rate, car.steer, *observation["state"]]
+            want = [row[k] for k in ("x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps", "steer_rad",
+                                     "obs_vx", "obs_vy", "obs_yaw_rate", "obs_steer")]
+            assert got == pytest.approx(want, rel=1e-6, abs=1e-9), (name, row["t_s"])
+        assert car.speed == pytest.approx(rows[-1]["vx_mps"], rel=1e-6, abs=1e-9)
+
+
+def test_road_top_speed_normaliser_and_terminal_speed():
+    assert countryroad.TOP_SPEED == pytest.approx((60e3 / 0.90625) ** (1 / 3), rel=1e-15)
+    assert countryroad.TOP_SPEED == pytest.approx(40.4546, abs=5e-5)
+    # terminal speed: P / v = drag v^2 + rolling resistance of both axles, by bisection
+    lo, hi = 30.0, 40.4546
+    for _ in range(60):
+        v = (lo + hi) / 2
+        lo, hi = (v, hi) if 60e3 / v > 0.90625 * v * v + 2 * 0.01 * ROAD_F_Z * math.tanh(5 * v) else (lo, v)
+    assert round(v, 2) == 39.83  # the note's figure
+    car = countryroad.SimpleModel()
+    for _ in range(1200):  # 120 s of full throttle
+        car.step(*countryroad.interpret([0.0, 1.0, -1.0]))
+    assert car.speed == pytest.approx(v, abs=1e-3) and car.speed < countryroad.TOP_SPEED
+
+
+def test_road_launch_brake_and_creep_figures_of_the_note():
+    full = countryroad.interpret([0.0, 1.0, -1.0])
+    car = countryroad.SimpleModel()
+    speeds = []
+    for _ in range(20):
+        car.step(*full)
+        speeds.append(car.speed)
+    assert speeds[9] == pytest.approx(1.671, abs=5e-4) and speeds[19] == pytest.approx(3.330, abs=5e-4)
+    # throttle 8 s, coast 2 s, then full brake: 21.2 m/s, at rest by 12.2 s, 22.2 m later
+    for _ in range(60):
+        car.step(*full)
+    for _ in range(20):
+        car.step(*countryroad.interpret([0.0, -1.0, -1.0]))
+    assert car.speed == pytest.approx(21.2, abs=0.05)
+    x_brake, speeds = car.x, []
+    for _ in range(25):
+        car.step(*countryroad.interpret([0.0, -1.0, 1.0]))
+        speeds.append(car.speed)
+    assert speeds[20] > 0.05 and speeds[21] < 1e-3  # 2.1 s still moving, 2.2 s stopped
+    assert min(speeds) >= 0.0 and car.x - x_brake == pytest.approx(22.2, abs=0.05)  # never reverses
+    # the zero action presses both pedals half-way: the car creeps, above the idle threshold
+    car = countryroad.SimpleModel()
+    for _ in range(100):
+        car.step(*countryroad.interpret([0.0, 0.0, 0.0]))
+    assert car.speed == pytest.approx(0.148, abs=5e-4)
+
+
+def test_road_car_at_rest_stays_at_rest():
+    for action in ([0.0, -1.0, -1.0], [0.0, -1.0, 1.0], [0.0, -0.95, 0.3]):
+        car = countryroad.SimpleModel()
+        car.reset(3.0, -2.0, 1.0)
+        for _ in range(100):
+            car.step(*countryroad.interpret(action))
+        assert (car.x, car.y, car.yaw, car.vx_world, car.vy_world, car.yaw_rate, car.steer) == (3.0, -2.0, 1.0, 0, 0, 0, 0)
+
+
+def test_road_random_driving_stays_finite_and_inside_the_observation_bounds():
+    """20,000 steps of random actions, each held 0.5 s so that slides and spins develop, the car
+    put back at a random speed every 20 s: the state stays finite and inside the declared box."""
+    rng = np.random.default_rng(7)
+    car, worst_v, worst_w = countryroad.SimpleModel(), 0.0, 0.0
+    for k in range(20_000):
+        if k % 200 == 0:
+            car.reset(car.x, car.y, car.yaw, speed=rng.uniform(0.0, 40.0))
+        if k % 5 == 0:
+            pedals = countryroad.interpret(rng.uniform(-1.0, 1.0, 3).tolist())
+        car.step(*pedals)
+        state = [car.x, car.y, car.yaw, car.vx_world, car.vy_world, car.yaw_rate, car.seen_vx, car.seen_vy]
+        assert all(map(math.isfinite, state)), k
+        worst_v, worst_w = max(worst_v, abs(car.seen_vx), abs(car.seen_vy)), max(worst_w, abs(car.yaw_rate))
+    assert worst_v < countryroad.VELOCITY_BOUND * countryroad.TOP_SPEED and worst_w < countryroad.YAW_RATE_BOUND
+    assert worst_w > 1.0  # it did slide and spin
+
+
+def test_road_combined_force_curve_g():
+    g = countryroad.grip
+    assert g(0.7 * ROAD_F_Z) == pytest.approx(0.7 * ROAD_F_Z, rel=1e-12)  # continuous with the identity
+    h = 1e-3 * ROAD_F_Z
+    assert (g(0.7 * ROAD_F_Z + h) - g(0.7 * ROAD_F_Z - h)) / (2 * h) == pytest.approx(1.0, rel=1e-9)  # slope 1
+    n = np.linspace(0.7, 5.0, 4301) * ROAD_F_Z
+    values = np.array([g(x) for x in n])
+    assert values.max() == pytest.approx(1.1 * ROAD_F_Z, rel=1e-12) and n[values.argmax()] == pytest.approx(1.5 * ROAD_F_Z)
+    floor = n >= (1.5 + math.sqrt(1.2)) * ROAD_F_Z  # 2.595 F_z
+    assert np.all(values[floor] == 0.35 * ROAD_F_Z) and np.all(values[~floor] > 0.35 * ROAD_F_Z)
+    # below 0.7 F_z a tyre passes its demand; lateral demand alone saturates at 0.875 F_z
+    assert countryroad.tyre(0.3 * ROAD_F_Z, 20.0, 0.0, 5.0) == pytest.approx((0.3 * ROAD_F_Z - 0.01 * ROAD_F_Z, 0.0), rel=1e-9)
+    fx, fy = countryroad.tyre(0.0, 0.0, 20.0, 6.0)  # rolling resistance 0 at U = 0, alpha past 0.35 rad
+    assert fx == 0.0 and fy == pytest.approx(-(1.1 - 0.6 ** 2 / 1.6) * ROAD_F_Z, rel=1e-6)
+
+
+def test_road_steering_rate_and_pedal_mapping():
+    car = countryroad.SimpleModel()
+    car.step(math.pi / 6, 0.0, 0.0)
+    assert car.steer == pytest.approx(10 * 0.01 * math.radians(60), rel=1e-12)  # 60 deg/s
+    for _ in range(5):
+        car.step(math.pi / 6, 0.0, 0.0)
+    assert car.steer == math.pi / 6
+    interpret = countryroad.interpret
+    assert interpret([3.0, 0.0, 0.0]) == (math.pi / 6, 0.5, 0.5)  # the zero action: both pedals half-way
+    assert interpret([-1.0, 0.9, -0.9]) == (-math.pi / 6, 1.0, 0.0)  # dead zones beyond +-0.9
+    assert interpret([0.5, 0.45, -0.45]) == pytest.approx((math.pi / 12, 0.75, 0.25), rel=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# track
+# --------------------------------------------------------------------------------------------
+
+def _road_crossing(loop):
+    """Any two non-adjacent segments of the closed polyline that properly cross (brute force)."""
     a, b = loop, np.roll(loop, -1, 0)
-    n = len(loop)
 
     def orient(p, q, r):
         return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
 
     ai, bi, aj, bj = a[:, None], b[:, None], a[None], b[None]
-    cross = (orient(ai, bi, aj) != orient(ai, bi, bj)) & (orient(aj, bj, ai) != orient(aj, bj, bi))
-    cross &= (orient(ai, bi, aj) != 0) & (orient(aj, bj, ai) != 0)
-    i, j = np.indices((n, n))
-    gap = np.abs(i - j)
-    return bool(np.any(cross & (gap > 1) & (gap < n - 1)))
+    cross = (orient(ai, bi, aj) * orient(ai, bi, bj) < 0) & (orient(aj, bj, ai) * orient(aj, bj, bi) < 0)
+    i, j = np.indices(cross.shape)
+    return bool(np.any(cross & (abs(i - j) > 1) & (abs(i - j) < len(loop) - 1)))
 
 
-def _stadium(straight=300.0, radius=60.0, spacing=1.0):
-    """A closed stadium track (counter-clockwise), straight along +x from (0, 0), as a Track."""
-    s = np.arange(0.0, 2 * straight + 2 * math.pi * radius, spacing)
-    pts = []
-    for u in s:
-        if u < straight:
-            pts.append((u, 0.0))
-        elif u < straight + math.pi * radius:
-            phi = (u - straight) / radius
-            pts.append((straight + radius * math.sin(phi), radius - radius * math.cos(phi)))
-        elif u < 2 * straight + math.pi * radius:
-            pts.append((straight - (u - straight - math.pi * radius), 2 * radius))
-        else:
-            phi = (u - 2 * straight - math.pi * radius) / radius
-            pts.append((-radius * math.sin(phi), radius + radius * math.cos(phi)))
-    return Track(np.array(pts), 3.5, 5.0)
+def _road_distance_side(points, track):
+    """Distance (m) of each point to the centre line and its side (+1 left of the driving direction)."""
+    p = points[:, None] - track.centre[None]
+    t = np.clip((p * track.tangent[None]).sum(-1), 0.0, track.seg_length[None])
+    q = p - t[..., None] * track.tangent[None]
+    dist = np.sqrt((q ** 2).sum(-1))
+    k = dist.argmin(1)
+    (tx, ty), (px, py) = track.tangent[k].T, p[np.arange(len(points)), k].T
+    side = np.sign(tx * py - ty * px)
+    return dist.min(1), side
 
 
-# --------------------------------------------------------------------------------------------
-# track generator
-# --------------------------------------------------------------------------------------------
-
-def test_track_generator_over_many_seeds():
-    lengths, orientations, gaps = [], [], []
-    for seed in range(60):
-        track = make_track(np.random.default_rng(seed))
+def test_road_tracks_run_counter_clockwise_with_type_2_cones_on_the_left():
+    lengths, counts = [], []
+    for seed in range(25):
+        track = countryroad.make_track(np.random.default_rng(seed))
         c = track.centre
-        # closed: the last point leads back to the first like any other step (1 m)
-        assert np.allclose(track.seg_length, track.length / len(c), rtol=0.05)
-        assert abs(np.linalg.norm(c[0] - c[-1]) - track.seg_length.mean()) < 0.05
-        assert not _brute_force_crossing(c), seed
-        # band: stretches of road farther apart along it than pi x 4 m are at least 8 m apart
-        x, y = c[:, 0], c[:, 1]
-        d = np.hypot(x[:, None] - x, y[:, None] - y)
+        area = 0.5 * np.sum(c[:, 0] * np.roll(c[:, 1], -1) - np.roll(c[:, 0], -1) * c[:, 1])
+        assert area > 0, seed  # counter-clockwise along the driving direction, on every track
+        assert not _road_crossing(c), seed
+        # the road band does not overlap itself: stretches apart along the road by more than
+        # a U-turn of radius 4 m are at least 8 m apart (up to the 1 m resampling)
+        d = np.hypot(c[:, 0, None] - c[:, 0], c[:, 1, None] - c[:, 1])
         along = np.abs(track.s[:, None] - track.s)
         along = np.minimum(along, track.length - along)
-        assert d[along > math.pi * 4.0].min() > 8.0 - 0.05, seed
+        assert d[along > math.pi * 4.0 + 2.0].min() > 8.0 - 1.0, seed
+        dist, side = _road_distance_side(track.cones, track)
+        assert np.all(side[track.cone_type == 2] > 0) and np.all(side[track.cone_type == 1] < 0), seed
+        assert np.all(track.cone_type[:-1] <= track.cone_type[1:])  # right edge first, then left
+        assert 3.3 < dist.min() and dist.max() < 3.7 and np.mean(np.abs(dist - 3.5) < 0.02) > 0.9, seed
+        for kind in (1, 2):  # consecutive cones 5 m apart; the loop's last gap what is left
+            gaps = np.linalg.norm(np.diff(track.cones[track.cone_type == kind], axis=0), axis=1)
+            assert np.allclose(gaps, 5.0, rtol=1e-9), seed
         lengths.append(track.length)
-        orientations.append(np.sign(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)))
-        # cones on the edges, 3.5 m off the centre line, never inside the road, flags by side
-        dist, seg, _ = _segment_distance(track.cones, c, track.tangent, track.seg_length)
-        assert 3.2 < dist.min() and dist.max() < 3.7, seed
-        rel = track.cones - c[seg]
-        side = track.tangent[seg, 0] * rel[:, 1] - track.tangent[seg, 1] * rel[:, 0]  # > 0: left of the driving direction
-        assert np.all((side > 0) == track.cone_left), seed
-        assert 150 <= len(track.cones) <= 260
-        for flag in (track.cone_left, ~track.cone_left):
-            edge = track.cones[flag]
-            gaps.append(np.linalg.norm(np.roll(edge, -1, 0) - edge, axis=1))
-    assert 390.0 <= min(lengths) and max(lengths) <= 600.0
-    assert 470.0 < np.median(lengths) < 530.0
-    gaps = np.concatenate(gaps)
-    assert gaps.max() < 5.1 and abs(np.median(gaps) - 5.0) < 0.05
-    # both driving directions occur (clockwise and counter-clockwise)
-    assert 15 < sum(o > 0 for o in orientations) < 45
+        counts.append(len(track.cones))
+    assert 380 < min(lengths) and max(lengths) < 610 and 470 < np.median(lengths) < 520  # note: 388-601, 500
+    assert 150 <= min(counts) and max(counts) <= 245  # note: 155-241
 
 
-def test_track_checks_on_known_shapes():
-    theta = np.linspace(0, 2 * np.pi, 200, endpoint=False) + 0.01  # no vertex on the crossing
-    circle = np.stack([50 * np.cos(theta), 50 * np.sin(theta)], 1)
-    eight = np.stack([50 * np.sin(theta), 25 * np.sin(2 * theta)], 1)
-    assert not self_intersects(circle) and not band_overlaps(circle, 4.0)
-    assert self_intersects(eight) and band_overlaps(eight, 4.0)
-    for gap, overlaps in ((6.0, True), (9.0, False)):  # a hairpin: two straights gap m apart
-        assert band_overlaps(_stadium(100.0, gap / 2.0).centre, 4.0) == overlaps
-        assert not self_intersects(_stadium(100.0, gap / 2.0).centre)
+def test_road_cone_rows_skip_the_folds_of_corners_tighter_than_35_m():
+    """A 60 m square with 1 m corner radii: the inner offset curve folds at every corner; the
+    cones follow the road's edge around it instead (a buffer ring's behaviour)."""
+    corners, points = [(59.0, 1.0), (59.0, 59.0), (1.0, 59.0), (1.0, 1.0)], []
+    for k, (cx, cy) in enumerate(corners):  # counter-clockwise: a quarter circle, then a straight
+        a = (k - 1) * math.pi / 2
+        points += [(cx + math.cos(a + t), cy + math.sin(a + t)) for t in np.arange(0.0, math.pi / 2, 0.25)]
+        end, heading = np.array([cx + math.cos(a + math.pi / 2), cy + math.sin(a + math.pi / 2)]), a + math.pi
+        points += [tuple(end + s * np.array([math.cos(heading), math.sin(heading)])) for s in np.arange(0.0, 58.0)]
+    track = countryroad.Track(np.array(points))
+    dist, side = _road_distance_side(track.cones, track)
+    assert 3.4 < dist.min() and dist.max() < 3.5 + 1e-9
+    assert np.all(side[track.cone_type == 2] > 0) and np.all(side[track.cone_type == 1] < 0)
 
 
-def test_track_fallback():
+def test_road_track_start_and_generator_steps():
+    env = CountryRoadEnv()
     for seed in range(5):
-        track = make_track(np.random.default_rng(seed), retries=0)
-        assert track.fallback
-        assert not self_intersects(track.centre) and not band_overlaps(track.centre, 4.0)
-        assert abs(track.length - 500.0) < 1.0
-    rng = np.random.default_rng(123)  # with the default retries the fallback is rarely needed
-    assert not any(make_track(rng).fallback for _ in range(40))
+        env.reset(seed=seed)
+        track, car = env.track, env.car
+        assert (car.x, car.y) == tuple(track.centre[0]) and car.speed == 0.0 and car.steer == 0.0
+        # facing along the closing segment, into the start: the original's -(centerline[1] - centerline[0])
+        assert car.yaw == math.atan2(*(track.centre[0] - track.centre[-1])[::-1])
+        assert abs(math.remainder(car.yaw - math.atan2(*track.tangent[0][::-1]), 2 * math.pi)) < 0.5
+    # push_apart moves a pair closer than 15 m by the whole deficit each: 30 - d apart
+    pair = countryroad.push_apart(np.array([[0.0, 0.0], [10.0, 0.0]]))
+    assert pair[:, 1].tolist() == [0.0, 0.0] and pair[1, 0] - pair[0, 0] == pytest.approx(20.0)
+    # the hull: clockwise from the lowest point, every point on or right of every edge
+    points = np.random.default_rng(3).uniform(0, 150, (18, 2))
+    hull = countryroad.convex_hull(points)
+    assert hull[0].tolist() == points[points[:, 1].argmin()].tolist()
+    edge, rel = np.roll(hull, -1, 0) - hull, points[None] - hull[:, None]
+    assert np.all(edge[:, None, 0] * rel[..., 1] - edge[:, None, 1] * rel[..., 0] <= 1e-9)
+    # the spline: 20 samples per segment from P_i-1 to P_i, both ends
+    control = countryroad.make_non_convex(hull, np.random.default_rng(0))
+    line = countryroad.catmull_rom(control)
+    assert line.shape == (20 * len(control), 2) and len(control) == 2 * len(hull)
+    assert np.allclose(line[::20], np.roll(control, 1, 0)) and np.allclose(line[19::20], control)
+    # band test on known shapes: a circle passes, a figure eight and a 6 m hairpin do not
+    theta = np.linspace(0, 2 * np.pi, 300, endpoint=False) + 0.01
+    assert not countryroad.band_overlaps(np.stack([50 * np.cos(theta), 50 * np.sin(theta)], 1))
+    assert countryroad.band_overlaps(np.stack([50 * np.sin(theta), 25 * np.sin(2 * theta)], 1))
+    for gap, overlaps in ((6.0, True), (9.0, False)):  # two straights gap m apart, U-turns of radius gap / 2
+        assert countryroad.band_overlaps(_road_stadium(100.0, gap / 2, 0.5)) == overlaps
+    # the same seed, the same track
+    a, b = (countryroad.make_track(np.random.default_rng(7)) for _ in range(2))
+    assert np.array_equal(a.centre, b.centre) and np.array_equal(a.cones, b.cones)
 
 
 # --------------------------------------------------------------------------------------------
-# physics
+# observation
 # --------------------------------------------------------------------------------------------
 
-def test_replays_reference_trajectories():
-    """The six manoeuvres of the original model, driven open loop: within 0.2 % of each curve's range
-    (+ 0.02 for the chattering rear axle at launch); the brief allows a few per cent."""
-    columns = ["x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps", "steer_rad",
-               "front_axle_radps", "rear_axle_radps"]
-    runs = {}
-    with open(DUGOFF_CSV) as f:
-        for row in csv.DictReader(f):
-            runs.setdefault(row["maneuver"], []).append(row)
-    assert len(runs) == 6
-    for name, rows in runs.items():
-        car = Car()
-        car.reset(speed=float(rows[0]["vx_mps"]))
-        got, want = [], []
-        for row in rows[1:]:
-            car.step(float(row["steer_cmd"]) * car.steer_max, float(row["throttle_pedal"]), float(row["brake_pedal"]))
-            got.append([car.x, car.y, car.yaw, car.vx, car.vy, car.yaw_rate, car.steer, car.omega_front, car.omega_rear])
-            want.append([float(row[c]) for c in columns])
-        got, want = np.array(got), np.array(want)
-        span = want.max(0) - want.min(0)
-        error = np.abs(got - want).max(0)
-        for column, e, s in zip(columns, error, span):
-            assert e <= 0.002 * s + 0.02, f"{name} {column}: max error {e:.4f} over a range of {s:.3f}"
-    # the manoeuvres really slide: the front wheel spins up, the car slides sideways
-    assert float(runs["full_lock_20"][-1]["front_axle_radps"]) * 0.3 > 10 * float(runs["full_lock_20"][-1]["vx_mps"])
-
-
-def test_car_at_rest_stays_at_rest():
-    car = Car()
-    car.reset(x=3.0, y=-2.0, yaw=1.0)
-    for _ in range(100):
-        car.step(0.0, 0.0, 0.0)
-    assert (car.x, car.y, car.yaw, car.vx, car.vy, car.yaw_rate, car.omega_front, car.omega_rear) == (3.0, -2.0, 1.0, 0, 0, 0, 0, 0)
-
-
-def test_full_throttle_accelerates_monotonically_below_top_speed():
-    car = Car()
-    assert abs(car.top_speed - (2 * 60e3 / 0.86) ** (1 / 3)) < 1e-9 and abs(car.top_speed - 51.9) < 0.05
-    speeds = []
-    for _ in range(600):  # 60 s
-        car.step(0.0, 1.0, 0.0)
-        speeds.append(car.vx)
-    assert np.all(np.diff(speeds) > 0)
-    assert 0.9 * car.top_speed < speeds[-1] < car.top_speed
-    assert car.y == 0.0 and car.yaw == 0.0
-
-
-def test_tyre_force_never_exceeds_friction_circle():
+def test_road_objects_are_the_cones_in_the_strict_box_in_array_order():
+    env = CountryRoadEnv()
+    env.reset(seed=4)
     rng = np.random.default_rng(0)
-    f_z = 750 * 9.81 / 2
-    for _ in range(20000):
-        wheel, u = rng.uniform(-60, 60, 2) * rng.choice([0.0, 0.01, 1.0], 2)
-        fx, fy = countryroad.dugoff(wheel, u, rng.uniform(-20, 20), 10.0, 10.0, 1.05 * f_z, f_z)
-        assert math.hypot(fx, fy) <= 1.05 * f_z * (1 + 1e-12)
-    # and inside the car while it slides about
-    car = Car()
-    car.reset(speed=25.0)
-    biggest = 0.0
-    for k in range(300):
-        car.step(0.52 * math.sin(k / 7.0), float(k % 40 < 20), float(k % 60 > 50))
-        fxf, fyf, fxr, fyr = car.tyre_forces
-        biggest = max(biggest, math.hypot(fxf, fyf), math.hypot(fxr, fyr))
-    assert 0.8 * car.mu_front * car.f_z < biggest <= car.mu_front * car.f_z * (1 + 1e-12)
-
-
-def test_hard_steering_saturates_lateral_acceleration_and_understeers():
-    car = Car()
-    car.reset(speed=20.0)
-    previous = None
-    for k in range(15):
-        car.step(car.steer_max, 0.3, 0.0)
+    for step in range(60):
+        observation, _, terminated, truncated, _ = env.step(rng.uniform([-0.3, 0.5, -1.0], [0.3, 1.0, -0.9]))
+        if terminated or truncated:
+            break
+        assert env.observation_space.contains(observation)
+        car, track, objects = env.car, env.track, observation["objects"]
         c, s = math.cos(car.yaw), math.sin(car.yaw)
-        v = np.array([car.vx * c - car.vy * s, car.vx * s + car.vy * c])
-        if previous is not None and k >= 6:  # full lock from 0.5 s on
-            a = (v - previous) / 0.1
-            drag = 0.43 * v @ v / 750  # m/s^2 of aerodynamic drag
-            assert 0.85 * MU_G < np.linalg.norm(a) < MU_G + drag
-            normal = np.array([-v[1], v[0]]) / np.linalg.norm(v)
-            assert abs(a @ normal) > 0.75 * MU_G
-            # the kinematic yaw rate v tan(delta) / L is out of reach: the front axle slides
-            assert car.yaw_rate < 0.3 * car.vx * math.tan(car.steer) / car.wheelbase
-        previous = v
+        rel = track.cones - (car.x, car.y)
+        ex, ey = rel[:, 0] * c + rel[:, 1] * s, rel[:, 1] * c - rel[:, 0] * s
+        seen = np.flatnonzero(env.cone_alive & (ex > -15) & (ex < 60) & (ey > -35) & (ey < 35))
+        k = len(seen)
+        assert 10 <= k <= 100 and np.all(objects[:k, 0] == 1.0) and np.all(objects[k:] == 0.0)
+        assert np.allclose(objects[:k, 1], ex[seen] / 60, atol=1e-6) and np.allclose(objects[:k, 2], ey[seen] / 60, atol=1e-6)
+        assert np.array_equal(objects[:k, 3], (track.cone_type[seen] == 1).astype(np.float32))  # right edge
+        assert np.array_equal(objects[:k, 4], (track.cone_type[seen] == 2).astype(np.float32))  # left edge
+    assert step >= 20  # checked on at least 20 steps
 
 
-def test_car_can_spin():
-    """A pendulum turn at 30 m/s with throttle: the rear lets go and the car ends up sliding backwards."""
-    car = Car()
-    car.reset(speed=30.0)
-    slip = []
-    for k in range(40):
-        car.step(car.steer_max if k < 5 else -car.steer_max, 1.0, 0.0)
-        slip.append(abs(math.degrees(math.atan2(car.vy, car.vx))))
-    assert max(slip) > 150.0  # body slip angle: the velocity points nearly backwards
+def test_road_box_edges_are_strict_and_columns_follow_left_first(monkeypatch):
+    for left_first in (False, True):
+        env, _ = _road_env(_road_straight(), monkeypatch, left_first=left_first)
+        env.car.reset(500.0, 0.0, 0.0)  # on the straight, far from every cone the test does not move
+        inside = [(59.999, 0.0), (-14.999, 10.0), (30.0, 34.999), (30.0, -34.999)]
+        outside = [(60.0, 0.0), (-15.0, 10.0), (30.0, 35.0), (30.0, -35.0)]
+        far = np.flatnonzero(np.abs(env.track.cones[:, 0] - 500.0) > 200)
+        for k, (ex, ey) in zip(far, inside + outside):
+            _road_place_cone(env, k, ex, ey)
+        objects = env.step(ROAD_RELEASED)[0]["objects"]
+        seen = objects[objects[:, 0] == 1.0]
+        got = {(round(x * 60, 3), round(y * 60, 3)) for x, y in seen[:, 1:3].tolist()}
+        assert set(inside) <= got and not set(outside) & got
+        left = env.track.cone_type[far[0]] == 2  # the first moved cone's edge, in its row
+        row = seen[np.argmin(np.abs(seen[:, 1] * 60 - 59.999))]
+        assert row[3:].tolist() == ([1.0, 0.0] if left == left_first else [0.0, 1.0])
 
 
-def test_no_nan_over_100000_random_action_steps():
-    """100,000 steps of 0.1 s of the model with random actions (held for random spells, so
-    slides and spins develop), the car put back at a random speed every 200 steps."""
-    rng = np.random.default_rng(7)
-    actions = rng.uniform(-1.0, 1.0, (100_000, 3))
-    hold = np.repeat(actions[::5], 5, axis=0)  # each action held 0.5 s
-    actions = np.where(rng.random((100_000, 1)) < 0.5, actions, hold)
-    pedals = np.clip(actions[:, 1:] / 1.8 + 0.5, 0.0, 1.0)
-    steer = (actions[:, 0] * 0.52).tolist()
-    throttle, brake = pedals[:, 0].tolist(), pedals[:, 1].tolist()
-    restarts = rng.uniform(-5.0, 50.0, 500).tolist()
-    car = Car()
-    worst = 0.0
-    for k in range(100_000):
-        if k % 200 == 0:
-            car.reset(car.x, car.y, car.yaw, restarts[k // 200])
-        car.step(steer[k], throttle[k], brake[k])
-        total = car.x + car.y + car.yaw + car.vx + car.vy + car.yaw_rate + car.omega_front + car.omega_rear
-        worst = max(worst, abs(car.yaw_rate))
-        if not math.isfinite(total):
-            raise AssertionError(f"non-finite state at step {k}: {vars(car)}")
-    assert worst < 10.0  # rad/s
+def test_road_more_cones_than_rows_keeps_the_first_in_array_order_and_warns_once():
+    env = CountryRoadEnv(n_objects=8)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        observation, _ = env.reset(seed=2)
+        env.step(ROAD_RELEASED)
+    assert len([w for w in caught if "n_objects=8" in str(w.message)]) == 1
+    car, objects = env.car, observation["objects"]
+    c, s = math.cos(car.yaw), math.sin(car.yaw)
+    rel = env.track.cones - (car.x, car.y)
+    ex, ey = rel[:, 0] * c + rel[:, 1] * s, rel[:, 1] * c - rel[:, 0] * s
+    first = np.flatnonzero((ex > -15) & (ex < 60) & (np.abs(ey) < 35))[:8]
+    assert objects.shape == (8, 5) and np.allclose(objects[:, 1] * 60, ex[first], atol=1e-4)
+
+
+def test_road_yaw_rate_scale_divides_the_yaw_rate_and_its_bound():
+    raw, scaled = CountryRoadEnv(), CountryRoadEnv(yaw_rate_scale=2.0)
+    for env in (raw, scaled):
+        env.reset(seed=1)
+        for _ in range(15):
+            state = env.step([1.0, 0.5, -1.0])[0]["state"]
+    assert state[2] == pytest.approx(scaled.car.yaw_rate / 2.0, rel=1e-6) and abs(state[2]) > 0.1
+    assert raw.observation_space["state"].high[2] == pytest.approx(2 * math.pi)
+    assert scaled.observation_space["state"].high[2] == pytest.approx(math.pi)
+    assert raw.observation_space["objects"].high[0].tolist() == pytest.approx([1.0, 1.0, 35 / 60, 1.0, 1.0])
+    assert raw.observation_space["objects"].low[0].tolist() == pytest.approx([0.0, -0.25, -35 / 60, 0.0, 0.0])
 
 
 # --------------------------------------------------------------------------------------------
-# reward, termination, truncation, info
+# reward, cones, termination, truncation
 # --------------------------------------------------------------------------------------------
 
-def _on_stadium(**overrides):
-    env = CountryRoadEnv(**overrides)
-    env.reset(seed=0, options={"track": _stadium()})
-    return env
-
-
-def test_reward_along_centre_line_is_001_speed():
-    env = _on_stadium()
-    env.car.reset(0.0, 0.0, 0.0, speed=20.0)  # the start, now at 20 m/s
-    previous_progress = 0.0
+def test_road_reward_is_001_of_the_speed_along_the_track(monkeypatch):
+    env, _ = _road_env(_road_straight(), monkeypatch)
+    env.car.reset(100.0, 0.0, 0.0, speed=20.0)
     for _ in range(10):
-        _, reward, terminated, truncated, info = env.step([0.0, -1.0, -1.0])  # coasting straight
-        assert not (terminated or truncated)
-        assert info["speed"] == pytest.approx(env.car.vx, abs=1e-9)  # along +x, the track direction
-        assert reward == pytest.approx(0.01 * env.car.vx, rel=1e-12)  # eq. (7)
-        assert 19.5 < info["speed"] < 20.0
-        assert info["progress"] - previous_progress == pytest.approx(0.1 * env.car.vx, rel=0.01)
-        previous_progress = info["progress"]
-    assert set(info) == {"failure", "speed", "cones_hit", "progress"}
-    assert info["failure"] is False and info["cones_hit"] == 0
+        _, reward, terminated, truncated, info = env.step([0.0, -1.0, -1.0])
+        assert not (terminated or truncated) and info["speed"] == env.car.vx_world  # along +x
+        assert reward == pytest.approx(0.01 * env.car.vx_world, rel=1e-12)
+    assert set(info) == {"failure", "speed", "cones_hit", "progress"} and info["failure"] is False
+    assert info["progress"] == pytest.approx(env.car.x, rel=1e-9)  # the arc from the start, the origin
+    env.car.reset(300.0, 0.0, math.pi / 2, speed=3.0)  # across the road: no speed along it
+    _, reward, _, _, info = env.step([0.0, -1.0, -1.0])
+    assert abs(info["speed"]) < 1e-12 and abs(reward) < 1e-12
 
 
-def test_leaving_the_road_gives_minus_one_and_terminates():
-    env = _on_stadium()
-    env.car.reset(50.0, 3.9, math.pi / 2, speed=5.0)  # 3.9 m off, heading out
-    _, reward, terminated, truncated, info = env.step([0.0, 1.0, -1.0])
-    assert reward == -1.0 and terminated and not truncated and info["failure"] is True
-    # on a random track, full throttle straight ahead leaves the road at the first bend
+def test_road_the_track_direction_is_the_chord_over_the_next_half_metre(monkeypatch):
+    radius = 5.0  # m, a circle (counter-clockwise): the chord turns 0.25 m / radius from the tangent
+    theta = np.arange(0.0, 2 * math.pi, 0.05 / radius)
+    env, _ = _road_env(countryroad.Track(np.stack([radius * np.cos(theta), radius * np.sin(theta)], 1)), monkeypatch)
+    env.car.reset(radius * math.cos(1.0), radius * math.sin(1.0), 1.0 + math.pi / 2, speed=3.0)
+    _, reward, terminated, _, info = env.step(ROAD_RELEASED)
+    car = env.car
+    phi = math.atan2(car.y, car.x)  # the closest point's angle; the chord's direction is phi + pi/2 + 0.25 / radius
+    direction = phi + math.pi / 2 + 0.25 / radius
+    v_f = car.vx_world * math.cos(direction) + car.vy_world * math.sin(direction)
+    assert not terminated and info["speed"] == pytest.approx(v_f, rel=1e-4) and reward == pytest.approx(0.01 * v_f, rel=1e-4)
+    assert info["speed"] < 0.999 * math.hypot(car.vx_world, car.vy_world)  # not the tangent
+
+
+def test_road_a_hit_cone_costs_02_once_and_leaves_the_observation(monkeypatch):
+    env, _ = _road_env(_road_straight(), monkeypatch)
+    env.car.reset(500.0, 0.0, 0.0)
+    far = np.flatnonzero(np.abs(env.track.cones[:, 0] - 500.0) > 200)
+    hit = [(1.905 + 0.29, 0.0), (1.905 + 0.2, 0.74 + 0.2), (-1.0, -0.74 - 0.29)]  # within 0.3 m of the box
+    miss = [(1.905 + 0.31, 0.0), (1.905 + 0.22, 0.74 + 0.22), (-1.0, -0.74 - 0.31)]
+    for k, (ex, ey) in zip(far, hit + miss):
+        _road_place_cone(env, k, ex, ey)
+    observation, reward, terminated, _, info = env.step(ROAD_RELEASED)
+    assert reward == pytest.approx(-0.2 * 3, abs=1e-12) and info["cones_hit"] == 3 and not terminated
+    assert not env.cone_alive[far[:3]].any() and env.cone_alive[far[3:6]].all()
+    xy = {(round(x * 60, 2), round(y * 60, 2)) for x, y in observation["objects"][:, 1:3].tolist()}
+    assert not {(round(x, 2), round(y, 2)) for x, y in hit} & xy
+    assert {(round(x, 2), round(y, 2)) for x, y in miss} <= xy
+    for _ in range(3):
+        _, reward, _, _, info = env.step(ROAD_RELEASED)
+        assert reward == 0.0 and info["cones_hit"] == 3
+
+
+def test_road_leaving_the_road_gives_exactly_minus_one_and_terminates(monkeypatch):
+    for offset, fails in ((3.99, False), (4.01, True), (-4.01, True)):
+        env, _ = _road_env(_road_straight(), monkeypatch)
+        env.car.reset(500.0, offset, 0.0)
+        _, reward, terminated, truncated, info = env.step(ROAD_RELEASED)
+        assert terminated == fails == info["failure"] and not truncated
+        assert reward == (-1.0 if fails else pytest.approx(-0.2 * info["cones_hit"]))
+    # on random tracks, straight full throttle leaves the road, ending in exactly -1
     env = CountryRoadEnv()
     env.reset(seed=1)
     rewards = []
@@ -1865,170 +2567,104 @@ def test_leaving_the_road_gives_minus_one_and_terminates():
         rewards.append(reward)
         if terminated or truncated:
             break
-    assert terminated and rewards[-1] == -1.0 and min(rewards[:-1]) > -1.0 and info["failure"]
+    assert terminated and not truncated and rewards[-1] == -1.0 and min(rewards[:-1]) > -1.0 and info["failure"]
 
 
-def test_a_cone_is_counted_once_and_disappears():
-    env = _on_stadium()
-    track = env.track
-    k = int(np.flatnonzero(track.cone_left & (np.abs(track.cones[:, 1] - 3.5) < 1e-9) & (track.cones[:, 0] > 100))[0])
-    cone = track.cones[k]
-    env.car.reset(cone[0], cone[1] - 0.5, 0.0)  # parked over the cone, 3 m off the centre line
-    observation, reward, terminated, _, info = env.step([0.0, -1.0, 1.0])
-    assert reward == pytest.approx(-0.2) and info["cones_hit"] == 1 and not terminated
-    assert not env.cone_alive[k] and env.cone_alive.sum() == len(track.cones) - 1
-    seen = observation["objects"][observation["objects"][:, 0] == 1.0, 1:3] * env.position_scale
-    assert np.min(np.hypot(seen[:, 0] - 0.0, seen[:, 1] - 0.5)) > 1.0  # it is gone from view
-    for _ in range(3):
-        _, reward, _, _, info = env.step([0.0, -1.0, 1.0])
-        assert reward == 0.0 and info["cones_hit"] == 1
-
-
-def test_fast_cones_are_not_skipped():
-    env = _on_stadium()
-    env.car.reset(50.0, 3.0, 0.0, speed=45.0)  # 4.5 m per step, along the left row of cones
-    for _ in range(4):
-        _, reward, _, _, info = env.step([0.0, 0.0, -1.0])
-    assert info["cones_hit"] >= 3
-
-
-def test_truncation_time_limit_and_idle():
+def test_road_released_pedals_truncate_on_the_51st_idle_step_with_return_0():
     env = CountryRoadEnv()
-    env.reset(seed=0)
-    for step in range(1, 51):
-        _, reward, terminated, truncated, info = env.step([0.0, -1.0, -1.0])
-        assert reward == 0.0 and not terminated and truncated == (step == 50)  # 5 s idle
-    env = CountryRoadEnv(idle_time=None, time_limit=3.0)
-    env.reset(seed=0)
-    for step in range(1, 31):
-        _, _, terminated, truncated, _ = env.step([0.0, -1.0, -1.0])
-        assert not terminated and truncated == (step == 30)
+    for seed in range(3):
+        env.reset(seed=seed)
+        for step in range(1, 52):
+            _, reward, terminated, truncated, _ = env.step(ROAD_RELEASED)
+            assert reward == 0.0 and not terminated and truncated == (step == 51)
     env = CountryRoadEnv(idle_time=None)
     env.reset(seed=0)
-    for _ in range(100):
-        assert not any(env.step([0.0, -1.0, -1.0])[2:4])
+    assert not any(any(env.step(ROAD_RELEASED)[2:4]) for _ in range(200))
 
 
-# --------------------------------------------------------------------------------------------
-# observation, actions, keywords
-# --------------------------------------------------------------------------------------------
-
-def test_observation_layout():
+def test_road_idle_counts_consecutive_slow_steps():
     env = CountryRoadEnv()
-    observation, _ = env.reset(seed=4)
-    rng = np.random.default_rng(0)
-    for _ in range(40):
-        observation, _, terminated, truncated, _ = env.step(rng.uniform([-0.3, 0.0, -1.0], [0.3, 1.0, -0.5]))
-        if terminated or truncated:
+    env.reset(seed=5)
+    actions = [ROAD_RELEASED] * 30 + [[0.0, 1.0, -1.0]] * 3 + [[0.0, -1.0, 1.0]] * 200
+    idle_run = 0
+    for step, action in enumerate(actions, 1):
+        x0, y0 = env.car.x, env.car.y
+        _, _, terminated, truncated, _ = env.step(action)
+        idle_run = idle_run + 1 if math.hypot(env.car.x - x0, env.car.y - y0) / 0.1 < 0.1 else 0
+        assert not terminated and truncated == (idle_run == 51), step
+        if truncated:
             break
-        assert observation["state"].shape == (4,) and observation["objects"].shape == (100, 5)
-        assert observation["state"].dtype == observation["objects"].dtype == np.float32
-        assert env.observation_space.contains(observation)
-        car = env.car
-        expected = np.array([car.vx / 51.87, car.vy / 51.87, car.yaw_rate / math.pi, car.steer / 0.52])
-        assert np.allclose(observation["state"], expected, rtol=1e-3, atol=1e-6)
-        objects = observation["objects"]
-        present = objects[:, 0]
-        assert set(np.unique(present)) <= {0.0, 1.0}
-        k = int(present.sum())
-        assert np.all(present[:k] == 1.0) and np.all(objects[k:] == 0.0)
-        # every alive cone in the box, in the ego frame, nearest first
-        c, s = math.cos(car.yaw), math.sin(car.yaw)
-        rel = env.track.cones - [car.x, car.y]
-        ex, ey = rel[:, 0] * c + rel[:, 1] * s, rel[:, 1] * c - rel[:, 0] * s
-        box = env.cone_alive & (ex > -15) & (ex < 45) & (np.abs(ey) < 30)
-        assert k == box.sum() and 15 <= k <= 60
-        xy = objects[:k, 1:3] * 45.0
-        assert np.all(np.diff(np.hypot(xy[:, 0], xy[:, 1])) >= -1e-4)
-        order = np.argsort(np.hypot(ex[box], ey[box]), kind="stable")
-        assert np.allclose(xy, np.stack([ex[box], ey[box]], 1)[order], atol=1e-3)
-        assert np.array_equal(objects[:k, 3], env.track.cone_left[box][order].astype(np.float32))
-        assert np.all(objects[:k, 3] + objects[:k, 4] == 1.0)
-        # left cones are on the car's left while it drives along the road
-        if abs(car.yaw_rate) < 0.2:
-            near = np.abs(xy[:, 0]) < 5
-            assert np.all((xy[near, 1] > 0) == (objects[:k][near, 3] == 1.0))
+    assert truncated and step > 51  # the moving steps reset the count
 
 
-def test_too_many_cones_keeps_the_nearest_and_warns_once():
-    env = CountryRoadEnv(max_objects=8)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        observation, _ = env.reset(seed=2)
-        env.step([0.0, 0.5, -1.0])
-    assert len([w for w in caught if "max_objects" in str(w.message)]) == 1
-    objects = observation["objects"]
-    assert objects.shape == (8, 5) and np.all(objects[:, 0] == 1.0)
-    rel = env.track.cones - env.track.centre[0]
-    nearest = np.sort(np.hypot(rel[:, 0], rel[:, 1]))[:8]
-    assert np.allclose(np.hypot(objects[:, 1], objects[:, 2]) * 45.0, nearest, atol=1e-3)
+def test_road_zero_action_lasts_600_steps_with_return_089(monkeypatch):
+    for env in (CountryRoadEnv(), _road_env(_road_straight(), monkeypatch)[0]):
+        env.reset(seed=0)
+        total = 0.0
+        for step in range(1, 601):
+            _, reward, terminated, truncated, _ = env.step([0.0, 0.0, 0.0])
+            total += reward
+            assert not terminated and truncated == (step == 600)
+        assert total == pytest.approx(0.89, abs=0.01)
+    env = CountryRoadEnv(time_limit=3.0, idle_time=None)
+    env.reset(seed=0)
+    assert [any(env.step(ROAD_RELEASED)[2:4]) for _ in range(30)] == [False] * 29 + [True]
 
 
-def test_actions_validated_and_clipped():
+# --------------------------------------------------------------------------------------------
+# API
+# --------------------------------------------------------------------------------------------
+
+def test_road_bad_actions_raise_and_out_of_range_is_clipped():
     env = CountryRoadEnv()
     env.reset(seed=0)
-    with pytest.raises(ValueError, match="shape"):
-        env.step([0.0, 1.0])
-    with pytest.raises(ValueError, match="shape"):
-        env.step(np.zeros((1, 3)))
-    with pytest.raises(ValueError, match="nan"):
-        env.step([0.0, float("nan"), 0.0])
-    with pytest.raises(ValueError, match="inf"):
-        env.step([float("inf"), 0.0, 0.0])
-    a, b = CountryRoadEnv(), CountryRoadEnv()
-    a.reset(seed=5)
-    b.reset(seed=5)
-    for _ in range(20):
-        first, second = a.step([7.0, 3.0, -9.0]), b.step([1.0, 1.0, -1.0])
+    for bad in ([0.0, 1.0], np.zeros((1, 3)), [0.0, float("nan"), 0.0], [float("inf"), 0.0, 0.0], ["a", 0, 0]):
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+    a, b, c = CountryRoadEnv(), CountryRoadEnv(), CountryRoadEnv()
+    for env in (a, b, c):
+        env.reset(seed=5)
+    for _ in range(20):  # beyond [-1, 1] clips; +-0.9 is already the dead zone's full pedal
+        first, second, third = a.step([7.0, 3.0, -9.0]), b.step([1.0, 1.0, -1.0]), c.step([1.0, 0.9, -0.9])
         assert np.array_equal(first[0]["state"], second[0]["state"]) and first[1] == second[1]
-    # the pedal dead zones: a = -0.9 (pedal 0) and a = 0.9 (pedal 1)
-    c, d = CountryRoadEnv(), CountryRoadEnv()
-    c.reset(seed=5)
-    d.reset(seed=5)
-    for _ in range(10):
-        assert np.array_equal(c.step([0.0, 0.9, -0.9])[0]["state"], d.step([0.0, 1.0, -1.0])[0]["state"])
+        assert np.array_equal(third[0]["state"], second[0]["state"])
 
 
-def test_keywords_validated_and_honoured():
+def test_road_keywords_and_reset_options_are_validated():
     with pytest.raises(TypeError, match="road_widht"):
         CountryRoadEnv(road_widht=6.0)
-    for name, value in (("road_width", -1.0), ("idle_time", "5"), ("substeps", 2.5), ("mass", float("nan")),
-                        ("max_objects", 0), ("cone_spacing", 0.0), ("time_limit", True)):
+    for name, value in (("dt", 0.0), ("dt", float("nan")), ("time_limit", True), ("idle_time", "5"),
+                        ("idle_speed", -0.1), ("n_objects", 0), ("n_objects", 2.5), ("yaw_rate_scale", 0.0),
+                        ("left_first", "yes"), ("render_mode", "ascii")):
         with pytest.raises(ValueError, match=name):
             CountryRoadEnv(**{name: value})
-    with pytest.raises(ValueError, match="render_mode"):
-        CountryRoadEnv(render_mode="ascii")
-    env = CountryRoadEnv(mass=1500.0, road_width=12.0, cone_width=11.0, cone_spacing=2.5, engine_power=30e3)
-    env.reset(seed=0)
-    assert env.car.mass == 1500.0 and abs(env.car.top_speed - (2 * 30e3 / 0.86) ** (1 / 3)) < 1e-9
-    dist, _, _ = _segment_distance(env.track.cones, env.track.centre, env.track.tangent, env.track.seg_length)
-    assert abs(np.median(dist) - 5.5) < 0.05 and len(env.track.cones) > 300
-    env.car.reset(env.track.centre[0, 0], env.track.centre[0, 1], 0.0)
-    env.car.x += 5.9 * env.track.normal[0, 0]
-    env.car.y += 5.9 * env.track.normal[0, 1]
-    assert not env.step([0.0, -1.0, 1.0])[2]  # 5.9 m off is still on a 12 m road
+    with pytest.raises(ValueError, match="100000"):
+        CountryRoadEnv(dt=1e-4)  # 600,000 steps
+    CountryRoadEnv(dt=0.2, time_limit=20000.0)  # exactly 100,000 steps is accepted
+    env = CountryRoadEnv()
+    with pytest.raises(ValueError, match="accepts no options"):
+        env.reset(options={"track": None})
+    env.reset(options={})
+    env.reset(options=None)
 
 
-def test_deterministic_per_seed():
+def test_road_same_seed_same_episode():
     def episode(seed):
         env = gymnasium.make("lffds/CountryRoad-v0")
         rng = np.random.default_rng(99)
         observation, _ = env.reset(seed=seed)
-        trace = [observation["objects"].tobytes(), env.unwrapped.track.centre.tobytes()]
-        for k in range(150):
-            observation, reward, terminated, truncated, info = env.step(rng.uniform([-1, 0, -1], [1, 1, -0.5]))
+        trace = [observation["objects"].tobytes()]
+        for _ in range(200):
+            observation, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 3))
             trace += [observation["state"].tobytes(), observation["objects"].tobytes(), reward, info["progress"]]
             if terminated or truncated:
-                observation, _ = env.reset()
-                trace.append(env.unwrapped.track.centre.tobytes())
+                trace.append(env.reset()[0]["objects"].tobytes())
         return trace
 
-    assert episode(11) == episode(11)
-    assert episode(11)[1] != episode(12)[1]
+    assert episode(11) == episode(11) and episode(11)[0] != episode(12)[0]
 
 
-def test_passes_gymnasium_env_checker_without_warnings():
-    from gymnasium.utils.env_checker import check_env
+def test_road_env_checker_passes_without_warnings():
     env = gymnasium.make("lffds/CountryRoad-v0").unwrapped
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -2036,34 +2672,31 @@ def test_passes_gymnasium_env_checker_without_warnings():
     assert [str(w.message) for w in caught] == []
 
 
-def test_exposes_car_and_registration():
+def test_road_registration_and_the_car():
     env = gymnasium.make("lffds/CountryRoad-v0")
     env.reset(seed=0)
+    env.step([0.3, 1.0, -1.0])
     car = env.unwrapped.car
-    for name in ("x", "y", "yaw", "steer", "speed", "vx", "vy", "yaw_rate", "omega_front", "omega_rear"):
-        assert isinstance(getattr(car, name), float)
-    start, direction = env.unwrapped.track.centre[0], env.unwrapped.track.tangent[0]
-    assert (car.x, car.y) == tuple(start) and car.yaw == pytest.approx(math.atan2(direction[1], direction[0]))
-    assert car.speed == 0.0
-    assert "Reward" in CountryRoadEnv.__doc__ and "eq. (7)" in CountryRoadEnv.__doc__
+    assert isinstance(car, countryroad.SimpleModel)
+    for name in ("x", "y", "yaw", "steer", "speed", "yaw_rate", "vx_world", "vy_world", "seen_vx", "seen_vy"):
+        assert isinstance(getattr(car, name), float), name
+    assert car.speed == pytest.approx(_road_body_velocity(car)[0]) and car.speed > 0
+    doc = CountryRoadEnv.__doc__
+    sections = ["Description", "Action Space", "Observation Space", "Rewards", "Starting State", "Episode End",
+                "Arguments"]
+    assert [line.strip()[3:] for line in doc.splitlines() if line.strip().startswith("## ")] == sections
 
 
-# --------------------------------------------------------------------------------------------
-# rendering and command line
-# --------------------------------------------------------------------------------------------
-
-def test_render_rgb_array_and_human():
+def test_road_render_rgb_array_and_human():
     env = CountryRoadEnv(render_mode="rgb_array")
     env.reset(seed=3)
     for _ in range(5):
         env.step([0.0, 1.0, -1.0])
     frame = env.render()
     assert frame.shape == (600, 600, 3) and frame.dtype == np.uint8
-    colours = {tuple(c) for c in frame.reshape(-1, 3)[::7]}
-    assert {(95, 95, 100), (70, 125, 60)} <= colours  # road band and grass
-    assert (200, 30, 30) in {tuple(c) for c in frame[290:310, 290:310].reshape(-1, 3)}  # the car, in the middle
-    flat = frame.reshape(-1, 3)
-    assert np.any(np.all(flat == (40, 90, 255), 1)) and np.any(np.all(flat == (255, 210, 0), 1))  # both cone colours
+    colours = {tuple(c) for c in frame.reshape(-1, 3)[::5]}
+    assert {(95, 95, 100), (70, 125, 60), (40, 90, 255), (255, 210, 0)} <= colours  # road, grass, both cone types
+    assert (200, 30, 30) in {tuple(c) for c in frame[295:305, 295:305].reshape(-1, 3)}  # the car, in the middle
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert CountryRoadEnv().render() is None
@@ -2074,22 +2707,15 @@ def test_render_rgb_array_and_human():
     human.close()
 
 
-def test_keyboard_drive_loop():
-    import pygame
-    env = CountryRoadEnv(render_mode="human")
-    countryroad.drive(env, max_steps=3)
-    assert env.steps == 3
-    pygame.event.post(pygame.event.Event(pygame.QUIT))
-    countryroad.drive(env, max_steps=3)
-    assert env.steps == 0  # quit at once, after the reset
-    env.close()
+def test_road_keyboard_play_loop():
+    countryroad.play(max_steps=3)
 
 
-def test_command_line_bench_and_tracks():
-    rate, steps, episodes = countryroad.bench(seconds=0.3)
-    assert rate > 0 and steps >= 100 and episodes >= 1
-    result = subprocess.run([sys.executable, countryroad.__file__, "--bench", "--seconds", "0.3"],
-                            capture_output=True, text=True, timeout=60)
+def test_road_command_line_bench_and_tracks():
+    steps, episodes, wall, track_ms = countryroad.bench(seconds=0.2)
+    assert steps >= 1000 and wall >= 0.2 and track_ms > 0
+    result = subprocess.run([sys.executable, countryroad.__file__, "--bench", "--seconds", "0.2"],
+                            capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert re.fullmatch(r"bench: steps_per_s=\d+", result.stdout.strip().splitlines()[-1])
     with tempfile.TemporaryDirectory() as folder:
