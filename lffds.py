@@ -1,17 +1,21 @@
 """lffds: Learned Fourier Features + Deep Sets for automotive RL, with a compact SAC.
 
-A readable, fast re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases
-for Deep Set Feature Extractors in Automotive Reinforcement Learning" (ITSC 2023). Top to
-bottom this file holds: the configuration (every hyper-parameter, with the paper's defaults),
-the environments, the feature extractors (LFF layer eq. (4)-(5), Deep Sets eq. (3)), Soft
-Actor-Critic with Ornstein-Uhlenbeck exploration noise, the replay buffer, the training loop
-with evaluation and checkpoints, the benchmark, and the command line.
+A readable, fast re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature
+Extractors in Automotive Reinforcement Learning" (ITSC 2023). Top to bottom, the method: the configuration (every
+hyper-parameter with the paper's default, one table of the per-env facts), the feature extractors (the LFF layer of
+eq. (4)-(5) and Deep Sets of eq. (3), then the baselines Flat, CNN, Positional+DS, SIREN+DS), Soft Actor-Critic with
+Ornstein-Uhlenbeck noise, the replay buffer, training (evaluation, run folder, checkpoints, the loop), the command
+line and main(). The method ends there; the appendix after it is not the method: the highway-env adapter, the
+benchmark and the experiments (tables, figures). Parking and Country Road are parking.py and countryroad.py;
+importing lffds registers their gymnasium ids `lffds/Parking-v0` and `lffds/CountryRoad-v0`.
 
-    python lffds.py --env parking                 # train LFF-DS on Parking, the paper's settings
+    python lffds.py --env parking                             # train LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
-    python lffds.py --env parking --bench         # env steps/s, SAC updates/s, replay bytes
-    python lffds.py --eval runs/parking-lffds-s0/agent.pt
-    python lffds.py --help                        # every option with its default
+    python lffds.py --resume --out runs/parking-lffds-s0      # continue a stopped run
+    python lffds.py --eval runs/parking-lffds-s0/agent.pt --video parking.gif
+    python lffds.py --env parking --bench                     # env steps/s, SAC updates/s, replay bytes
+    python lffds.py --report runs --out report                # Tables II, IV, V and Fig. 4-6 of the runs
+    python lffds.py --help                                    # every option with its default
 """
 import argparse
 import contextlib
@@ -38,14 +42,52 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import countryroad  # registers lffds/CountryRoad-v0; numpy and gymnasium only
+import parking  # registers lffds/Parking-v0
+
 ENVS = ("parking", "countryroad", "highway")
 EXTRACTORS = ("lffds", "ds", "flat", "cnn", "positional", "siren")
 DEVICES = ("auto", "cpu", "cuda")
+CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": DEVICES}
 
 
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
 # Configuration: one place for every setting; the command line is generated from it.
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
+
+# Table III: the networks of the cone tasks (Parking, Country Road) and of Highway. CNN: convs (out channels, kernel
+# (rows, cols), stride (rows, cols)) + ReLU, no padding, then Flatten, FC(cnn_fc) + ReLU; rows run along y, columns
+# along x, so highway's 1 x 7 kernels slide along the road.
+CONES_ARCH = dict(phi=(64, 32, 128), rho=(128, 128), flat=(512, 256), state_fc=None, cnn_fc=256,
+                  conv=((32, (8, 8), (4, 4)), (64, (4, 4), (2, 2)), (64, (3, 3), (1, 1))))
+HIGHWAY_ARCH = dict(phi=(128, 64, 256), rho=(256, 256), flat=(256, 256), state_fc=64, cnn_fc=256,
+                    conv=((32, (1, 7), (1, 3)), (16, (1, 7), (1, 3)), (16, (2, 3), (1, 2))))
+
+
+class EnvFacts(typing.NamedTuple):
+    """What differs between the tasks: Config's per-env defaults and the extractors' sizes."""
+
+    arch: dict  # Table III's networks
+    b_cut: float  # LFF cut-off frequency of eq. (5) (Section V-A)
+    box: tuple  # m, the object sensor's box (x_lo, x_hi, y_lo, y_hi)
+    scale: tuple  # m, what the object table's x and y columns are divided by
+    grid_cell: float  # m, the CNN's occupancy-grid cell
+    grid_max: tuple  # object columns whose per-cell maximum is a CNN channel (occupancy)
+    grid_nearest: tuple  # object columns copied from the cell's nearest object (signed features)
+    ou: bool  # Ornstein-Uhlenbeck action noise
+    eval_episodes: int  # episodes per evaluation
+    final_eval_episodes: int | None  # episodes of the final evaluation; None: eval_episodes
+
+
+# One row per task, in the order of EnvFacts' columns. CNN channels: the cone envs' is_left, is_right columns give the
+# original's images (Parking (2, 60, 60), every cone in channel 0; Country Road (2, 70, 75), one channel per cone
+# type); highway: presence, then dx, dy, dv_x, dv_y of the nearest vehicle.
+ENV_FACTS = {
+    "parking":     EnvFacts(CONES_ARCH, 30.0, (-30, 30, -30, 30), (30, 30), 1.0, (3, 4), (), False, 100, None),
+    "countryroad": EnvFacts(CONES_ARCH, 30.0, (-15, 60, -35, 35), (60, 60), 1.0, (3, 4), (), True, 100, None),
+    "highway":     EnvFacts(HIGHWAY_ARCH, 3.0, (-80, 80, -20, 20), (80, 20), 3.0, (0,), (1, 2, 3, 4), False, 200, 500),
+}
+
 
 def _opt(default, help):
     return field(default=default, metadata={"help": help})
@@ -57,8 +99,8 @@ class Config:
     extractor: str = _opt("lffds", "feature extractor: " + ", ".join(EXTRACTORS))
     steps: int = _opt(1_000_000, "environment steps to train (one gradient step each)")
     seed: int = _opt(0, "seed of the networks, the replay sampling and the training env")
-    b_cut: float | None = _opt(None, "LFF cut-off frequency of eq. (5); default 30, highway 3")
-    grid_cell: float | None = _opt(None, "CNN occupancy-grid cell in m; default 1, highway 3")
+    b_cut: float | None = _opt(None, "LFF cut-off frequency of eq. (5)")
+    grid_cell: float | None = _opt(None, "CNN occupancy-grid cell in m, with --extractor cnn")
     gamma: float = _opt(0.95, "discount factor")
     lr: float = _opt(3e-4, "Adam learning rate of actor, critics and entropy coefficient")
     batch_size: int = _opt(256, "transitions per gradient step")
@@ -67,13 +109,13 @@ class Config:
     learning_starts: int = _opt(100, "initial steps of uniform random actions, no updates")
     hidden: tuple[int, ...] = _opt((256, 256), "hidden sizes of the actor and critic heads")
     init_alpha: float = _opt(1.0, "initial entropy coefficient (tuned towards -dim(A))")
-    ou: bool | None = _opt(None, "Ornstein-Uhlenbeck action noise; default on for countryroad")
+    ou: bool | None = _opt(None, "Ornstein-Uhlenbeck action noise")
     ou_sigma: float = _opt(0.2, "OU noise sigma")
     ou_theta: float = _opt(0.15, "OU noise theta")
     ou_dt: float = _opt(0.1, "OU noise time step")
     eval_every: int = _opt(100_000, "environment steps between evaluations")
-    eval_episodes: int | None = _opt(None, "episodes per evaluation; default 100, highway 200")
-    final_eval_episodes: int | None = _opt(None, "episodes of the final one; highway 500")
+    eval_episodes: int | None = _opt(None, "episodes per evaluation")
+    final_eval_episodes: int | None = _opt(None, "episodes of the final evaluation")
     eval_seed: int = _opt(0, "seed of the first evaluation episode (+1 each); 0 = the original's")
     checkpoint_every: int = _opt(10_000, "steps between checkpoints (taken at episode ends)")
     save_buffer: bool = _opt(False, "store the replay buffer in checkpoints (large)")
@@ -83,40 +125,29 @@ class Config:
     env_kw: tuple[str, ...] = _opt((), "environment keyword override KEY=VALUE (repeatable)")
 
     def resolved(self):
-        """The config with every per-env default filled in and every value checked."""
-        c = dataclasses.replace(self)
-        _check_choice("env", c.env, ENVS)
-        _check_choice("extractor", c.extractor, EXTRACTORS)
-        _check_choice("device", c.device, DEVICES)
-        highway = c.env == "highway"
-        if c.b_cut is None:
-            c.b_cut = arch_for(c.env)["b_cut"]
-        if c.ou is None:
-            c.ou = c.env == "countryroad"
-        if c.eval_episodes is None:
-            c.eval_episodes = 200 if highway else 100
+        """The config with the per-env defaults of ENV_FACTS filled in. Refuses unknown names, and values that
+        cannot run or would fail hours in (a crash, non-finite actions)."""
+        c = dataclasses.replace(self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw))
+        for name, choices in CHOICES.items():
+            _check_choice(name, getattr(c, name), choices)
+        facts = ENV_FACTS[c.env]
+        for name in ("b_cut", "ou", "eval_episodes"):
+            if getattr(c, name) is None:
+                setattr(c, name, getattr(facts, name))
         if c.final_eval_episodes is None:
-            c.final_eval_episodes = 500 if highway else c.eval_episodes
-        if c.out is None:
-            c.out = os.path.join("runs", f"{c.env}-{c.extractor}-s{c.seed}")
-        c.hidden = tuple(int(h) for h in c.hidden)
-        c.env_kw = tuple(c.env_kw)
-        for name in ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
-                     "final_eval_episodes", "checkpoint_every"):
-            _check(name, getattr(c, name), getattr(c, name) > 0, "a positive integer")
-        if c.grid_cell is not None:
-            _check("grid_cell", c.grid_cell, c.extractor == "cnn", "only with --extractor cnn")
-            _check("grid_cell", c.grid_cell, math.isfinite(c.grid_cell) and c.grid_cell > 0,
-                   "a positive number of metres")
-        for name in ("b_cut", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"):
-            value = getattr(c, name)
-            _check(name, value, 0 < value < float(np.finfo(np.float32).max), "a positive float32 number")
-        _check("gamma", c.gamma, 0 < c.gamma <= 1, "a number in (0, 1]")
-        _check("tau", c.tau, 0 < c.tau <= 1, "a number in (0, 1]")
-        for name in ("learning_starts", "seed", "eval_seed"):
-            _check(name, getattr(c, name), getattr(c, name) >= 0, "an integer >= 0")
-        _check("hidden", c.hidden, len(c.hidden) > 0 and min(c.hidden) > 0, "positive sizes")
-        _check("threads", c.threads, c.threads is None or c.threads > 0, "a positive integer")
+            c.final_eval_episodes = facts.final_eval_episodes or c.eval_episodes
+        c.out = c.out or os.path.join("runs", f"{c.env}-{c.extractor}-s{c.seed}")
+        _check("grid_cell", c.grid_cell, c.grid_cell is None or c.extractor == "cnn", "only with --extractor cnn")
+        for names, ok, accepted in (
+                (("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "final_eval_episodes",
+                  "checkpoint_every", "threads"), lambda v: v > 0, "a positive integer"),
+                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),
+                 lambda v: 0 < v < float(np.finfo(np.float32).max), "a positive float32 number"),
+                (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
+                (("learning_starts", "seed", "eval_seed"), lambda v: v >= 0, "an integer >= 0")):
+            for name in names:
+                _check(name, getattr(c, name), getattr(c, name) is None or ok(getattr(c, name)), accepted)
+        _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
         env_overrides(c)
         return c
 
@@ -143,334 +174,16 @@ def env_overrides(cfg):
     return overrides
 
 
-# ---------------------------------------------------------------------------------------------
-# Environments
-# ---------------------------------------------------------------------------------------------
-
 def make_env(env_name, render_mode=None, **overrides):
-    """The paper's three tasks, each a gymnasium env with the observation of interfaces.md."""
+    """The paper's three tasks as gymnasium envs with the set observation {state, objects}."""
     _check_choice("env", env_name, ENVS)
-    if env_name == "parking":
-        from parking import ParkingEnv
-        return ParkingEnv(render_mode=render_mode, **overrides)
-    if env_name == "countryroad":
-        from countryroad import CountryRoadEnv
-        return CountryRoadEnv(render_mode=render_mode, **overrides)
-    return HighwayEnv(render_mode=render_mode, **overrides)
+    env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv, "highway": HighwayEnv}
+    return env_class[env_name](render_mode=render_mode, **overrides)
 
 
-# Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented.
-# highway-env moves the traffic (IDM drivers with lane changes) and the ego (kinematic bicycle);
-# the adapter sets the original's configuration, maps the action, builds the paper's set
-# observation in numpy (highway-env's own Kinematics observation goes through pandas) and
-# computes eq. (6). highway_env is imported only when the env is made.
-
-HIGHWAY_CONFIG = {
-    "lanes_count": 4,
-    "vehicles_count": 50,
-    "vehicles_density": 3,
-    "simulation_frequency": 10,  # Hz
-    "policy_frequency": 10,  # Hz
-    "duration": 40,  # s
-    "offroad_terminal": True,
-    "action": {
-        "type": "ContinuousAction",
-        "longitudinal": True,
-        "lateral": True,
-        "acceleration_range": (-6.0, 6.0),  # m/s^2
-        "steering_range": (-math.pi / 20, math.pi / 20),  # rad
-    },
-    # The original's observation; HighwayEnv builds its own (same ranges) and replaces this one.
-    "observation": {
-        "type": "Kinematics",
-        "vehicles_count": 100,
-        "features": ["presence", "x", "y", "vx", "vy"],
-        "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]},
-    },
-}
-"""The original implementation's highway-env configuration (reference highway.md)."""
-
-# highway-env's cheapest observation: a dict of no attributes. We never read it.
-HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}
-
-# highway-env's reward (`HighwaySim._reward`) with the original's settings: -1 per collision plus
-# 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s, 0, 1), times 0 off the road.
-HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2,
-                           "right_lane_reward": 0.0, "reward_speed_range": [5.0, 30.0],
-                           "normalize_reward": False}
-
-# highway-env config keys that would do nothing here, or change the original's reward.
-HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}
-HIGHWAY_REWARDS = ("original", "eq6")
-
-
-class HighwayEnv(gymnasium.Env):
-    """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
-
-    ## Description
-    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, lanes 4 m apart, y growing
-    towards higher lane indices) with 50 IDM vehicles; the agent drives the ego through traffic
-    as fast as it can without crashing or leaving the road. `self.sim` is highway-env's env and
-    `self.vehicle` the ego (`position` m, `heading` rad, `speed` m/s).
-
-    ## Action Space
-    `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong
-    shape or a non-finite value raises ValueError.
-
-    | index | meaning | mapping |
-    |---|---|---|
-    | 0 | longitudinal acceleration | a > 0: 0.5 a 6 m/s^2 (half the positive range, as the original); a <= 0: 6 a m/s^2 |
-    | 1 | steering angle, applied at once | s pi/20 rad, positive towards higher y |
-
-    ## Observation Space
-    `Dict(state=Box((4,)), objects=Box((N, 5)))`, float32, world frame, divided by the original's
-    ranges: x 80 m, y 20 m, v_x 30 m/s, v_y 15 m/s (velocity = speed times heading direction).
-
-    | key | index | meaning |
-    |---|---|---|
-    | state | 0, 1 | ego x clipped to [-1, 1] (reads 1: the ego starts ~180 m down the road), ego y |
-    | state | 2, 3 | ego v_x, v_y (not clipped: the reward keeps paying above 30 m/s) |
-    | objects | i, 0 | presence, exactly 1.0 or 0.0 |
-    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego, not clipped |
-
-    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (the original's Kinematics
-    default), dx > -2 car lengths (-10 m); `see_behind=True` also shows the vehicles behind
-    within 80 m. Present rows first, nearest first (Euclidean; ties keep the simulator's order),
-    then zero rows. N = vehicles_count + controlled_vehicles - 1 = 50 (one slot per other
-    vehicle); if more objects are seen, the nearest N are kept and a warning is given once.
-
-    ## Rewards
-    `reward="original"` (default, the code behind Table II): highway-env's reward with
-    collision -1, 0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, and 0 on
-    a step off the road. Not reproduced: the original wrapper's -0.2 on steps "dangerously close"
-    to another vehicle, whose definition is not known to us. `reward="eq6"` (the paper's text):
-    r = -1 on a failing step, else 0.4 v_x / 30 m/s with v_x the velocity along the lane (not
-    clipped, negative when driving backwards).
-
-    ## Starting State
-    highway-env's random traffic; the ego in a random lane, its speed then set to 15 m/s (the
-    default 25 m/s start tends to crash at once). Same seed, same episode, bit for bit.
-
-    ## Episode End
-    Terminated on a collision or off the road (more than half a lane outside the outer lanes;
-    with `offroad_terminal=False` leaving the road ends nothing): `info["failure"]` True.
-    Truncated after duration x policy_frequency = 400 steps (40 s). Info: `failure`, `speed`
-    (v_x along the lane, m/s), `crashed`, `offroad`.
-
-    ## Arguments
-    `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`:
-    `render_mode` None, "rgb_array" or "human"; other keywords override highway-env's config
-    (HIGHWAY_CONFIG and its other defaults, e.g. `vehicles_count`, `duration`); an unknown key
-    raises ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the
-    reward keys would change what this env computes and raise ValueError.
-    """
-
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
-
-    V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
-    INITIAL_SPEED = 15.0  # m/s, ego speed after reset
-    POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
-
-    def __init__(self, render_mode=None, reward="original", see_behind=False, **config_overrides):
-        from highway_env.envs.highway_env import HighwayEnv as HighwaySim
-
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r}: expected None, 'rgb_array' or 'human'")
-        if reward not in HIGHWAY_REWARDS:
-            raise ValueError(f"reward={reward!r}: expected one of {', '.join(HIGHWAY_REWARDS)}")
-        if not isinstance(see_behind, bool):
-            raise ValueError(f"see_behind={see_behind!r}: expected true or false")
-        self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
-        self.config = highway_config(HighwaySim.default_config(), config_overrides)
-        sim_config = dict(self.config, observation=HIGHWAY_NULL_OBSERVATION)
-        self.sim = HighwaySim(config=sim_config, render_mode=render_mode)
-        self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
-
-        r = HIGHWAY_CONFIG["observation"]["features_range"]
-        self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
-        self.scale = 1.0 / self.feature_range
-        self.slots = max(1, self.config["vehicles_count"] + self.config["controlled_vehicles"] - 1)
-        self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
-        self.steps = 0
-        self.warned_overflow = False
-
-        self.observation_space = gymnasium.spaces.Dict({
-            "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
-            "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 5), np.float32),
-        })
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
-
-    @property
-    def np_random(self):
-        """The simulator's generator, which draws the traffic of every reset (seeded by reset)."""
-        return self.sim.np_random
-
-    @property
-    def vehicle(self):
-        """The ego vehicle (highway-env `Vehicle`)."""
-        return self.sim.vehicle
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if options:
-            raise ValueError(f"options={options!r}: HighwayEnv.reset accepts no options")
-        self.sim.reset(seed=seed)
-        self.sim.vehicle.speed = self.INITIAL_SPEED
-        self.steps = 0
-        return self.observe(), {"speed": self.forward_speed()}
-
-    def step(self, action):
-        accel, steer = highway_check_action(action)
-        if accel > 0.0:
-            accel *= self.POSITIVE_ACCEL_SCALE
-        _, sim_reward, _, _, _ = self.sim.step(np.array([accel, steer]))
-        self.steps += 1
-
-        ego = self.sim.vehicle
-        offroad = not ego.on_road
-        failure = bool(ego.crashed or (self.config["offroad_terminal"] and offroad))
-        v_x = self.forward_speed()
-        if self.reward == "eq6":
-            reward = -1.0 if failure else 0.4 * v_x / self.V_MAX  # eq. (6)
-        else:
-            reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
-        truncated = self.steps >= self.max_steps
-        info = {"failure": failure, "speed": v_x, "crashed": bool(ego.crashed), "offroad": offroad}
-        return self.observe(), reward, failure, truncated, info
-
-    def forward_speed(self):
-        """The ego's velocity along the lane direction at its position, m/s (v_x of eq. (6))."""
-        ego = self.sim.vehicle
-        lane = ego.lane
-        lane_heading = lane.heading_at(lane.local_coordinates(ego.position)[0])  # rad
-        return float(ego.speed * math.cos(ego.heading - lane_heading))
-
-    def observe(self):
-        """The observation dict (see the class docstring), from the simulator's vehicles."""
-        ego = self.sim.vehicle
-        road = self.sim.road
-        ex, ey = ego.position
-        evx, evy = ego.speed * math.cos(ego.heading), ego.speed * math.sin(ego.heading)
-        state = np.array([min(1.0, max(-1.0, ex * self.scale[0])),
-                          ey * self.scale[1], evx * self.scale[2], evy * self.scale[3]], np.float32)
-
-        objects = np.zeros((self.slots, 5), np.float32)
-        others = [v for v in road.vehicles if v is not ego] + road.objects
-        if others:
-            kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in others])
-            rel = np.empty((len(others), 4))
-            rel[:, 0] = kin[:, 0] - ex
-            rel[:, 1] = kin[:, 1] - ey
-            rel[:, 2] = kin[:, 2] * np.cos(kin[:, 3]) - evx
-            rel[:, 3] = kin[:, 2] * np.sin(kin[:, 3]) - evy
-            seen = np.abs(rel[:, 0]) < self.feature_range[0]
-            if not self.see_behind:  # as Kinematics' see_behind=False (straight road: lane distance = dx)
-                seen &= rel[:, 0] > -2.0 * ego.LENGTH
-            rel = rel[seen]
-            order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")
-            if len(order) > self.slots:
-                if not self.warned_overflow:
-                    warnings.warn(f"{len(order)} vehicles within {self.feature_range[0]:g} m but only "
-                                  f"{self.slots} slots; keeping the nearest", stacklevel=2)
-                    self.warned_overflow = True
-                order = order[:self.slots]
-            objects[:len(order), 0] = 1.0
-            objects[:len(order), 1:] = rel[order] * self.scale
-        return {"state": state, "objects": objects}
-
-    def render(self):
-        if self.render_mode is None:
-            return None
-        if self.render_mode == "rgb_array" and self.sim.viewer is None:
-            from highway_env.envs.common.graphics import EnvViewer
-
-            self.sim.viewer = EnvViewer(self.sim)
-            # highway-env stops drawing under SDL's dummy video driver, which offscreen
-            # drawing does not need: without this, headless frames come back black.
-            self.sim.viewer.enabled = True
-        return self.sim.render()
-
-    def close(self):
-        self.sim.close()
-
-
-def highway_config(sim_defaults, overrides):
-    """HIGHWAY_CONFIG with `overrides` applied, validated against highway-env's config keys."""
-    config = copy.deepcopy(sim_defaults)
-    config.update(copy.deepcopy(HIGHWAY_CONFIG), **copy.deepcopy(HIGHWAY_ORIGINAL_REWARD))
-    for key, value in overrides.items():
-        if key in HIGHWAY_OWN_KEYS:
-            raise ValueError(f"config key {key!r} cannot be overridden: HighwayEnv computes its "
-                             "own observation and the original's reward or eq. (6) (see its docstring)")
-        if key not in sim_defaults:
-            accepted = ", ".join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))
-            raise ValueError(f"unknown highway config key {key!r}; accepted: {accepted}")
-        if key == "action":
-            value = dict(config["action"], **value)
-            if (value.get("type") != "ContinuousAction" or not value.get("longitudinal", True)
-                    or not value.get("lateral", True)):
-                raise ValueError(f"action={value!r}; the action must stay a ContinuousAction "
-                                 "with longitudinal and lateral control")
-        config[key] = value
-    return config
-
-
-def highway_check_action(action):
-    """(accel, steer) as floats in [-1, 1]; ValueError on a wrong shape or a non-finite value."""
-    a = np.asarray(action, dtype=np.float64)
-    if a.shape != (2,):
-        raise ValueError(f"action {action!r} has shape {a.shape}; expected (2,) = (accel, steer)")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"action {action!r} is not finite; expected (accel, steer) in [-1, 1]")
-    a = np.clip(a, -1.0, 1.0)
-    return float(a[0]), float(a[1])
-
-
-# ---------------------------------------------------------------------------------------------
-# Feature extractors
-# ---------------------------------------------------------------------------------------------
-
-ARCH = {  # Table III (b_cut: Section V-A); "cones" is Country Road and Parking
-    "cones": dict(phi=(64, 32, 128), rho=(128, 128), flat=(512, 256), state_fc=None, b_cut=30.0),
-    "highway": dict(phi=(128, 64, 256), rho=(256, 256), flat=(256, 256), state_fc=64, b_cut=3.0),
-}
-
-SENSOR = {  # the object sensor's box in metres and the scales its positions are divided by
-    "parking": dict(x=(-30.0, 30.0), y=(-30.0, 30.0), scale=(30.0, 30.0)),
-    "countryroad": dict(x=(-15.0, 60.0), y=(-35.0, 35.0), scale=(60.0, 60.0)),
-    "highway": dict(x=(-80.0, 80.0), y=(-20.0, 20.0), scale=(80.0, 20.0)),
-}
-
-
-def arch_key(env_name):
-    """The column of Table III an env uses: "highway", or "cones" (Country Road and Parking)."""
-    return "highway" if env_name == "highway" else "cones"
-
-
-def arch_for(env_name):
-    return ARCH[arch_key(env_name)]
-
-
-# Table III. Conv2D(out channels, kernel (rows, cols), stride (rows, cols)), each + ReLU, no
-# padding; then Flatten, FC(fc) + ReLU. Rows run along y, columns along x (see CNNExtractor), so
-# highway's 1 x 7 kernels slide along the road.
-CNN_ARCH = {
-    "cones": dict(conv=((32, (8, 8), (4, 4)), (64, (4, 4), (2, 2)), (64, (3, 3), (1, 1))), fc=256),
-    "highway": dict(conv=((32, (1, 7), (1, 3)), (16, (1, 7), (1, 3)), (16, (2, 3), (1, 2))), fc=256),
-}
-
-# Occupancy grid of each env (agent.md, "CNN"). cell in m. `max_cols`: object-table columns
-# whose per-cell maximum is a channel (occupancy: a cell holding cones of both types shows
-# both). `nearest_cols`: columns copied from the nearest object in the cell (signed features,
-# which neither a sum nor a maximum of two vehicles would describe). The cone envs give the
-# original's images: Parking (2, 60, 60) with every cone in channel 0, Country Road (2, 70, 75)
-# with one channel per cone type.
-GRID = {
-    "parking": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),  # cone type 1, type 2
-    "countryroad": dict(cell=1.0, max_cols=(3, 4), nearest_cols=()),
-    "highway": dict(cell=3.0, max_cols=(0,), nearest_cols=(1, 2, 3, 4)),  # presence; dx, dy, dv_x, dv_y
-}
-
+# ---------------------------------------------------------------------------------------------------------------------
+# Feature extractors: LFF and Deep Sets, then the baselines
+# ---------------------------------------------------------------------------------------------------------------------
 
 def mlp(in_features, sizes):
     """FC + ReLU layers of the given widths (Table III: every layer but LFF uses ReLU)."""
@@ -495,48 +208,6 @@ class LFF(nn.Module):
 
     def forward(self, x):
         return torch.sin(math.pi * self.linear(x))
-
-
-class PositionalEncoding(nn.Module):
-    """Fixed axis-aligned sinusoidal encoding of each feature, no trainable parameters (Tancik
-    et al. 2020, with sigma = b_cut). Positional+DS of Table V replaces LFF-DS's LFF layer by it.
-
-    PE(x) = (sin(pi f_k x_i), cos(pi f_k x_i)) with K frequencies f_k = b_cut^(k / (K - 1)),
-    log-spaced from 1 to b_cut: the band of LFF's initial spectrum (eq. (5)), in LFF's phase
-    convention. Ordered by frequency k, then sin before cos, then feature i; the first
-    out_features are kept (the last frequency may be partial), so the width equals LFF's.
-    """
-
-    def __init__(self, in_features, out_features, b_cut):
-        super().__init__()
-        self.in_features, self.out_features = in_features, out_features
-        n_freq = math.ceil(out_features / (2 * in_features))
-        exponents = torch.arange(n_freq, dtype=torch.float64) / max(n_freq - 1, 1)
-        self.register_buffer("freqs", (b_cut ** exponents).float())
-
-    def forward(self, x):
-        phase = math.pi * x.unsqueeze(-2) * self.freqs.to(x.dtype).unsqueeze(-1)  # (..., K, F) rad
-        return torch.cat([phase.sin(), phase.cos()], dim=-1).flatten(-2)[..., : self.out_features]
-
-
-class SirenLayer(nn.Module):
-    """Sine layer sin(omega_0 (W x + b)) with SIREN's initialisation (Sitzmann et al. 2020).
-    SIREN+DS of Table V builds all of phi from these, at LFF-DS's widths.
-
-    Init: first layer W ~ U(-1/in, 1/in); later layers W ~ U(-sqrt(6/in)/omega_0, +sqrt(6/in)/omega_0),
-    keeping pre-activations of unit order at every depth; b keeps nn.Linear's default, as SIREN's
-    reference code does.
-    """
-
-    def __init__(self, in_features: int, out_features: int, omega_0: float = 30.0, is_first: bool = False):
-        super().__init__()
-        self.omega_0 = omega_0
-        self.linear = nn.Linear(in_features, out_features)
-        bound = 1.0 / in_features if is_first else math.sqrt(6.0 / in_features) / omega_0
-        nn.init.uniform_(self.linear.weight, -bound, bound)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.sin(self.omega_0 * self.linear(x))
 
 
 class DeepSets(nn.Module):
@@ -592,133 +263,67 @@ class SumOfReLU(torch.autograd.Function):
         return grad_h @ weight, grad_h.t() @ x, grad_h.sum(0), None
 
 
-def make_phi(name: str, in_features: int, sizes, b_cut: float) -> tuple[nn.Module, int]:
-    """Item encoder phi of a Deep Sets variant and its output width (Tables III and V).
-
-    Every variant has the layer widths `sizes` and differs only in how the first layer lifts the
-    features: LFF (lffds, no activation after it), FC + ReLU (ds), fixed PositionalEncoding
-    (positional), or SIREN layers throughout (siren). b_cut sets the band of LFF's initial
-    spectrum (lffds) and of the positional encoding's frequencies (positional).
-    """
-    first, rest = sizes[0], tuple(sizes[1:])
-    if name == "lffds":
-        phi = nn.Sequential(LFF(in_features, first, b_cut), *mlp(first, rest))
-    elif name == "ds":
-        phi = mlp(in_features, sizes)
-    elif name == "positional":
-        phi = nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
-    elif name == "siren":
-        widths = (in_features, *sizes)
-        phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
-    else:
-        raise ValueError(f"no Deep Sets item encoder named {name!r}")
-    return phi, sizes[-1]
-
-
-def _table_dims(observation_space) -> tuple[int, int, int]:
-    """(S, N, F) of a Dict space holding "state" (S,) and "objects" (N, 1 + F)."""
-    try:
-        state_shape, objects_shape = observation_space["state"].shape, observation_space["objects"].shape
-    except (KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"observation_space must be a Dict with Box 'state' and 'objects', got {observation_space!r}") from e
-    if len(state_shape) != 1 or len(objects_shape) != 2 or objects_shape[1] < 2:
-        raise ValueError(f"expected state (S,) and objects (N, 1 + F) with F >= 1, got {state_shape} and {objects_shape}")
-    return state_shape[0], objects_shape[0], objects_shape[1] - 1
-
-
 class FlatExtractor(nn.Module):
-    """MLP (FC + ReLU layers `sizes`) on the flattened object table, presence flags included,
-    concatenated with state'; the Flat row of Table II (Table III: FC(512), FC(256) / FC(256), FC(256)).
+    """Flat of Table II: FC + ReLU layers `sizes` on the flattened object table, presence flags included, in the env's
+    row order (nearest first, the fixed ordering Flat depends on), concatenated with state' as in DeepSets."""
 
-    The object table enters in the environment's row order (nearest first), the fixed ordering
-    the paper says Flat depends on. state' is the state itself, or FC(state_fc) + ReLU of it
-    (highway: 64), exactly as in the Deep Sets extractor, so only the object encoder differs.
-    out_dim = sizes[-1] + (state_fc or S).
-    """
-
-    def __init__(self, observation_space, sizes, state_fc: int | None = None):
+    def __init__(self, observation_space, sizes, state_fc=None):
         super().__init__()
-        state_dim, n_slots, n_features = _table_dims(observation_space)
-        self.net = mlp(n_slots * (1 + n_features), sizes)
+        state_dim = observation_space["state"].shape[0]
+        self.net = mlp(math.prod(observation_space["objects"].shape), sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
         self.out_dim = sizes[-1] + (state_fc or state_dim)
 
-    def forward(self, obs: dict) -> torch.Tensor:
+    def forward(self, obs):
         return torch.cat([self.net(obs["objects"].flatten(1)), self.state_net(obs["state"])], dim=-1)
 
 
-def _conv_out(size: int, kernel: int, stride: int) -> int:
-    return (size - kernel) // stride + 1
-
-
-def _smallest_input(conv, axis: int) -> int:
-    """Fewest cells along `axis` (0 rows, 1 columns) for which the no-padding stack yields >= 1."""
-    size = 1
-    for _, kernel, stride in reversed(conv):
-        size = (size - 1) * stride[axis] + kernel[axis]
-    return size
-
-
 class CNNExtractor(nn.Module):
-    """CNN (Table III convolutions, no padding, Flatten, FC(256) + ReLU) on an occupancy grid of
-    the objects, concatenated with state'; the CNN row of Table II.
+    """CNN of Table II: Table III's convolutions, Flatten, FC(256) + ReLU on an occupancy grid of the objects,
+    concatenated with state' as in DeepSets.
 
-    Grid, built inside forward from the object table (grid()): the sensor box in metres
-    (SENSOR[env]) cut into square cells of `cell` m (default GRID[env]: 1 m on parking and
-    countryroad, 3 m on highway; `--grid-cell` overrides it). Axes: grid[b, c, i, j], row i
-    covers y in [y_lo + i cell, y_lo + (i + 1) cell), column j covers x in [x_lo + j cell, ...),
-    ego frame, so i grows to the car's left and j forward. H = ceil((y_hi - y_lo) / cell),
-    W = ceil((x_hi - x_lo) / cell); an object at exactly x_hi or y_hi falls in the last cell,
-    one outside the box is dropped. Channels: parking and countryroad one per cone colour
-    (is_left, is_right; 1 where a cone of that colour lies, 60 x 60 cells); highway presence
-    plus (dx, dy, dv_x, dv_y) of the nearest vehicle in the cell (14 x 54 cells). Any number of
-    objects may share a cell. state' as in FlatExtractor. out_dim = 256 + (state_fc or S).
+    The grid (`grid()`, built in forward) cuts the env's sensor box (ENV_FACTS) into square cells of `cell` m (default
+    the env's grid_cell). grid[b, c, i, j]: row i covers y in [y_lo + i cell, y_lo + (i + 1) cell), column j covers x
+    likewise, ego frame, so i grows to the left and j forward. An object at exactly x_hi or y_hi falls in the last
+    cell, one outside the box is dropped; any number may share a cell. Channels: the per-cell maximum of the env's
+    grid_max columns, then its grid_nearest columns of the cell's nearest object.
     """
 
-    def __init__(self, observation_space, env_name: str, cell: float | None = None):
+    def __init__(self, observation_space, env_name, cell=None):
         super().__init__()
-        key = arch_key(env_name)
-        state_dim, _, n_features = _table_dims(observation_space)
-        grid = GRID[env_name]
-        self.max_cols, self.nearest_cols = grid["max_cols"], grid["nearest_cols"]
-        if max(self.max_cols + self.nearest_cols) > n_features:
-            raise ValueError(f"{env_name} CNN reads object columns {self.max_cols + self.nearest_cols}, "
-                             f"but the observation has only {1 + n_features} columns")
-        self.cell = grid["cell"] if cell is None else float(cell)  # m
-        if not (math.isfinite(self.cell) and self.cell > 0):
-            raise ValueError(f"grid cell must be a positive number of metres, got {cell!r}")
-        sensor = SENSOR[env_name]
-        self.x_lo, self.x_hi = sensor["x"]  # m
-        self.y_lo, self.y_hi = sensor["y"]  # m
-        self.scale_x, self.scale_y = sensor["scale"]  # m per normalised unit
+        facts, state_dim = ENV_FACTS[env_name], observation_space["state"].shape[0]
+        self.max_cols, self.nearest_cols = facts.grid_max, facts.grid_nearest
+        self.cell = facts.grid_cell if cell is None else float(cell)  # m
+        self.x_lo, self.x_hi, self.y_lo, self.y_hi = facts.box  # m
+        self.scale_x, self.scale_y = facts.scale  # m per normalised unit
         # round() keeps e.g. 60 m / 1 m at 60 cells despite float error.
         self.height = math.ceil(round((self.y_hi - self.y_lo) / self.cell, 9))
         self.width = math.ceil(round((self.x_hi - self.x_lo) / self.cell, 9))
 
-        conv, layers = CNN_ARCH[key]["conv"], []
+        arch, layers = facts.arch, []
         rows, cols, channels = self.height, self.width, len(self.max_cols) + len(self.nearest_cols)
-        min_rows, min_cols = _smallest_input(conv, 0), _smallest_input(conv, 1)
-        if rows < min_rows or cols < min_cols:
-            raise ValueError(
-                f"grid cell {self.cell} m gives a {rows} x {cols} (y x x) grid on {env_name}, but the "
-                f"Table III convolutions need at least {min_rows} x {min_cols} cells: use a cell of at most "
-                f"{min((self.y_hi - self.y_lo) / min_rows, (self.x_hi - self.x_lo) / min_cols):.4g} m")
-        for out_channels, kernel, stride in conv:
+        need = (1, 1)  # the fewest (rows, cols) for which the stack gives one output
+        for _, kernel, stride in reversed(arch["conv"]):
+            need = tuple((n - 1) * s + k for n, k, s in zip(need, kernel, stride))
+        if rows < need[0] or cols < need[1]:
+            raise ValueError(f"grid cell {self.cell} m gives a {rows} x {cols} (y x x) grid on {env_name}, but the "
+                             f"Table III convolutions need at least {need[0]} x {need[1]} cells: use a cell of at most "
+                             f"{min((self.y_hi - self.y_lo) / need[0], (self.x_hi - self.x_lo) / need[1]):.4g} m")
+        for out_channels, kernel, stride in arch["conv"]:
             layers += [nn.Conv2d(channels, out_channels, kernel, stride), nn.ReLU()]
-            rows, cols, channels = _conv_out(rows, kernel[0], stride[0]), _conv_out(cols, kernel[1], stride[1]), out_channels
-        fc, state_fc = CNN_ARCH[key]["fc"], ARCH[key]["state_fc"]
-        self.net = nn.Sequential(*layers, nn.Flatten(), *mlp(channels * rows * cols, (fc,)))
-        self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
-        self.out_dim = fc + (state_fc or state_dim)
+            rows, cols = (rows - kernel[0]) // stride[0] + 1, (cols - kernel[1]) // stride[1] + 1
+            channels = out_channels
+        self.net = nn.Sequential(*layers, nn.Flatten(), *mlp(channels * rows * cols, (arch["cnn_fc"],)))
+        self.state_net = mlp(state_dim, (arch["state_fc"],)) if arch["state_fc"] else nn.Identity()
+        self.out_dim = arch["cnn_fc"] + (arch["state_fc"] or state_dim)
 
-    def grid(self, objects: torch.Tensor) -> torch.Tensor:
+    def grid(self, objects):
         """Occupancy grid (B, C, H, W) of an object table (B, N, 1 + F), on its device and dtype."""
         batch, n_slots, _ = objects.shape
         cells = self.height * self.width
         x = objects[..., 1] * self.scale_x  # m, ego frame
         y = objects[..., 2] * self.scale_y  # m
-        inside = ((objects[..., 0] > 0.5) & (x >= self.x_lo) & (x <= self.x_hi)
-                  & (y >= self.y_lo) & (y <= self.y_hi))
+        inside = (objects[..., 0] > 0.5) & (x >= self.x_lo) & (x <= self.x_hi) & (y >= self.y_lo) & (y <= self.y_hi)
         col = ((x - self.x_lo) / self.cell).floor().clamp(0, self.width - 1).long()
         row = ((y - self.y_lo) / self.cell).floor().clamp(0, self.height - 1).long()
         batch_offset = torch.arange(batch, device=objects.device).unsqueeze(1) * cells
@@ -735,7 +340,8 @@ class CNNExtractor(nn.Module):
             # ties), take each cell's lowest rank, write only the winners' features.
             distance = torch.where(inside, torch.hypot(x, y), torch.inf)  # m
             order = distance.argsort(dim=1)
-            rank = torch.empty_like(order).scatter_(1, order, torch.arange(n_slots, device=objects.device).expand(batch, -1))
+            ranks = torch.arange(n_slots, device=objects.device).expand(batch, -1)
+            rank = torch.empty_like(order).scatter_(1, order, ranks)
             best = torch.full((batch * cells + 1,), n_slots, dtype=rank.dtype, device=objects.device)
             best.scatter_reduce_(0, target.reshape(-1), rank.reshape(-1), "amin")
             winner = inside & (best.gather(0, target.reshape(-1)).view_as(rank) == rank)
@@ -743,37 +349,89 @@ class CNNExtractor(nn.Module):
             flat[:, n_max:].index_put_((torch.where(winner, target, batch * cells).reshape(-1),), values)
         return flat[:-1].reshape(batch, self.height, self.width, -1).permute(0, 3, 1, 2)
 
-    def forward(self, obs: dict) -> torch.Tensor:
+    def forward(self, obs):
         return torch.cat([self.net(self.grid(obs["objects"])), self.state_net(obs["state"])], dim=-1)
+
+
+class PositionalEncoding(nn.Module):
+    """Positional+DS of Table V puts this fixed, parameter-free sinusoidal encoding of each feature in place of
+    LFF-DS's LFF layer (Tancik et al. 2020 with sigma = b_cut):
+
+    PE(x) = (sin(pi f_k x_i), cos(pi f_k x_i)) with K frequencies f_k = b_cut^(k / (K - 1)), log-spaced from 1 to
+    b_cut (the band of LFF's initial spectrum, eq. (5), in LFF's phase convention). Ordered by frequency k, then sin
+    before cos, then feature i; the first out_features are kept (the last frequency may be partial).
+    """
+
+    def __init__(self, in_features, out_features, b_cut):
+        super().__init__()
+        self.in_features, self.out_features = in_features, out_features
+        n_freq = math.ceil(out_features / (2 * in_features))
+        exponents = torch.arange(n_freq, dtype=torch.float64) / max(n_freq - 1, 1)
+        self.register_buffer("freqs", (b_cut ** exponents).float())
+
+    def forward(self, x):
+        phase = math.pi * x.unsqueeze(-2) * self.freqs.to(x.dtype).unsqueeze(-1)  # (..., K, F) rad
+        return torch.cat([phase.sin(), phase.cos()], dim=-1).flatten(-2)[..., : self.out_features]
+
+
+class SirenLayer(nn.Module):
+    """Sine layer sin(omega_0 (W x + b)) of SIREN (Sitzmann et al. 2020); SIREN+DS of Table V builds all of phi from
+    them. W ~ U(-1/in, 1/in) in the first layer, U(-sqrt(6/in)/omega_0, sqrt(6/in)/omega_0) after it; b as nn.Linear."""
+
+    def __init__(self, in_features, out_features, omega_0=30.0, is_first=False):
+        super().__init__()
+        self.omega_0 = omega_0
+        self.linear = nn.Linear(in_features, out_features)
+        # keeps the pre-activations of unit order at every depth
+        bound = 1.0 / in_features if is_first else math.sqrt(6.0 / in_features) / omega_0
+        nn.init.uniform_(self.linear.weight, -bound, bound)
+
+    def forward(self, x):
+        return torch.sin(self.omega_0 * self.linear(x))
+
+
+def make_phi(name, in_features, sizes, b_cut):
+    """Item encoder phi of a Deep Sets variant and its output width (Tables III and V): layers of the widths `sizes`,
+    the first one LFF (lffds, no activation after it), FC + ReLU (ds) or the PositionalEncoding (positional); SIREN
+    layers throughout (siren). b_cut sets the band of LFF's initial spectrum and of the positional encoding."""
+    first, rest = sizes[0], tuple(sizes[1:])
+    if name == "lffds":
+        phi = nn.Sequential(LFF(in_features, first, b_cut), *mlp(first, rest))
+    elif name == "ds":
+        phi = mlp(in_features, sizes)
+    elif name == "positional":
+        phi = nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
+    elif name == "siren":
+        widths = (in_features, *sizes)
+        phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
+    else:
+        raise ValueError(f"no Deep Sets item encoder named {name!r}")
+    return phi, sizes[-1]
 
 
 def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None):
     """The feature extractor `name` for `env_name`'s observation space, Table III's sizes."""
     _check_choice("extractor", name, EXTRACTORS)
     _check_choice("env", env_name, ENVS)
-    arch = arch_for(env_name)
-    state_dim = observation_space["state"].shape[0]
-    n_features = observation_space["objects"].shape[1] - 1
-    if b_cut is None:
-        b_cut = arch["b_cut"]
+    facts = ENV_FACTS[env_name]
+    arch = facts.arch
     if name == "flat":
         return FlatExtractor(observation_space, arch["flat"], arch["state_fc"])
     if name == "cnn":
         return CNNExtractor(observation_space, env_name, grid_cell)
-    phi, phi_out = make_phi(name, n_features, arch["phi"], b_cut)
-    return DeepSets(phi, phi_out, arch["rho"], state_dim, arch["state_fc"])
+    phi, phi_out = make_phi(name, observation_space["objects"].shape[1] - 1, arch["phi"],
+                            facts.b_cut if b_cut is None else b_cut)
+    return DeepSets(phi, phi_out, arch["rho"], observation_space["state"].shape[0], arch["state_fc"])
 
 
 def count_parameters(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
-
-
-# ---------------------------------------------------------------------------------------------
-# Soft Actor-Critic (Haarnoja et al. 2018), with the settings of Stable-Baselines3 that the
-# original used where the paper is silent.
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
+# Soft Actor-Critic (Haarnoja et al. 2018) and Ornstein-Uhlenbeck noise, with the settings of Stable-Baselines3 (the
+# original's) where the paper is silent
+# ---------------------------------------------------------------------------------------------------------------------
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -810,9 +468,8 @@ class Critic(nn.Module):
     def __init__(self, extractor, action_dim, hidden):
         super().__init__()
         self.extractor = extractor
-        self.q = nn.ModuleList(
-            nn.Sequential(mlp(extractor.out_dim + action_dim, hidden), nn.Linear(hidden[-1], 1))
-            for _ in range(2))
+        self.q = nn.ModuleList(nn.Sequential(mlp(extractor.out_dim + action_dim, hidden), nn.Linear(hidden[-1], 1))
+                               for _ in range(2))
 
     def heads(self, features, action):
         """(2, B): both Q values of the actions, from already extracted features."""
@@ -823,18 +480,16 @@ class Critic(nn.Module):
         return self.heads(self.extractor(obs), action)
 
 
-class frozen:
-    """Context: build the graph without the module's parameters (no gradient reaches them)."""
-
-    def __init__(self, module):
-        self.params = [p for p in module.parameters() if p.requires_grad]
-
-    def __enter__(self):
-        for p in self.params:
-            p.requires_grad_(False)
-
-    def __exit__(self, *exc):
-        for p in self.params:
+@contextlib.contextmanager
+def frozen(module):
+    """Build the graph without the module's parameters: no gradient reaches them."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
             p.requires_grad_(True)
 
 
@@ -915,11 +570,8 @@ def soft_update(target, source, tau):
 
 
 class OUNoise:
-    """Ornstein-Uhlenbeck noise dx = theta (mu - x) dt + sigma dW, Euler-Maruyama, as SB3's.
-
-    Its stationary variance is sigma^2 / (2 theta) (exactly sigma^2 dt / (1 - (1 - theta dt)^2)
-    for the discrete recursion); reset to mu at every episode start.
-    """
+    """Ornstein-Uhlenbeck noise dx = theta (mu - x) dt + sigma dW, Euler-Maruyama as SB3's; reset to mu. Stationary
+    variance sigma^2 / (2 theta) (exactly sigma^2 dt / (1 - (1 - theta dt)^2) for the discrete recursion)."""
 
     def __init__(self, dim, rng, mu=0.0, sigma=0.2, theta=0.15, dt=0.1):
         self.dim, self.rng = dim, rng
@@ -935,24 +587,23 @@ class OUNoise:
         return self.x
 
 
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
 # Replay buffer: every observation stored once
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
 
 class ReplayBuffer:
     """A ring of observation slots; transition i goes from slot i to slot i + 1.
 
-    The observation after a step is stored once, as the start of the next transition. Only an
-    episode's final observation needs a slot of its own (it starts no transition), so the ring
-    has 1 % more slots than transitions, plus two. valid[i] marks the slots that start one.
+    The observation after a step is stored once, as the start of the next transition. Only an episode's final
+    observation needs a slot of its own (it starts no transition), so the ring has 1 % more slots than transitions,
+    plus two. valid[i] marks the slots that start one.
     """
 
     def __init__(self, capacity, observation_space, action_dim, seed=0):
         self.slots = capacity + capacity // 100 + 2
         self.capacity = capacity
         self.keys = tuple(observation_space.spaces)
-        self.obs = {k: np.zeros((self.slots,) + observation_space[k].shape, np.float32)
-                    for k in self.keys}
+        self.obs = {k: np.zeros((self.slots,) + observation_space[k].shape, np.float32) for k in self.keys}
         self.action = np.zeros((self.slots, action_dim), np.float32)
         self.reward = np.zeros(self.slots, np.float32)
         self.terminated = np.zeros(self.slots, np.float32)
@@ -960,10 +611,13 @@ class ReplayBuffer:
         self.pos, self.filled, self.episode_start = 0, 0, True
         self.rng = np.random.default_rng(seed)
 
+    def _arrays(self):
+        return {**{"obs." + k: v for k, v in self.obs.items()}, "action": self.action, "reward": self.reward,
+                "terminated": self.terminated, "valid": self.valid}
+
     @property
     def nbytes(self):
-        arrays = list(self.obs.values()) + [self.action, self.reward, self.terminated, self.valid]
-        return sum(a.nbytes for a in arrays)
+        return sum(a.nbytes for a in self._arrays().values())
 
     def __len__(self):
         return int(self.valid.sum())
@@ -971,7 +625,7 @@ class ReplayBuffer:
     def _write_obs(self, slot, obs):
         for k in self.keys:
             self.obs[k][slot] = obs[k]
-        self.valid[slot] = False      # a fresh slot starts no transition until its action arrives
+        self.valid[slot] = False  # a fresh slot starts no transition until its action arrives
 
     def add(self, obs, action, reward, terminated, next_obs, episode_end):
         """Store one step; `episode_end` = terminated or truncated."""
@@ -988,15 +642,13 @@ class ReplayBuffer:
         self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
 
     def end_episode(self):
-        """End the stored episode here (training stopped mid-episode): the next add starts a
-        new one, and the last observation keeps its slot as the end of the last transition."""
+        """End the stored episode here (training stopped mid-episode): the next add starts a new one, and the last
+        observation keeps its slot as the end of the last transition."""
         if not self.episode_start:
             self.pos, self.episode_start = (self.pos + 1) % self.slots, True
 
     def sample_indices(self, n):
         """n slot indices of stored transitions, uniformly, with replacement."""
-        if not self.valid.any():
-            raise ValueError("the replay buffer holds no transition yet")
         idx = np.empty(0, np.int64)
         while idx.size < n:
             draw = self.rng.integers(0, self.filled, size=2 * n)
@@ -1020,27 +672,17 @@ class ReplayBuffer:
 
     def state_dict(self, with_data):
         state = {"pos": self.pos, "filled": self.filled, "episode_start": self.episode_start,
-                 "slots": self.slots, "rng": rng_state(self.rng)}
-        if with_data:
-            state["data"] = {name: torch.from_numpy(array[:self.filled])  # the rest is zeros
-                             for name, array in self._arrays()}
+                 "rng": rng_state(self.rng)}
+        if with_data:  # the slots past `filled` are zeros
+            state["data"] = {name: torch.from_numpy(array[:self.filled]) for name, array in self._arrays().items()}
         return state
 
     def load_state_dict(self, state):
-        if state["slots"] != self.slots:
-            raise ValueError(f"checkpoint buffer has {state['slots']} slots, this one {self.slots}")
         set_rng_state(self.rng, state["rng"])
-        if "data" in state:
-            self.pos, self.filled = state["pos"], state["filled"]
-            self.episode_start = state["episode_start"]
-            for name, array in self._arrays():
+        if "data" in state:  # without the data the buffer refills from an empty ring
+            self.pos, self.filled, self.episode_start = state["pos"], state["filled"], state["episode_start"]
+            for name, array in self._arrays().items():
                 array[:self.filled] = state["data"][name].numpy()
-        # Without the data the buffer refills from an empty ring.
-
-    def _arrays(self):
-        yield from (("obs." + k, v) for k, v in self.obs.items())
-        yield from (("action", self.action), ("reward", self.reward),
-                    ("terminated", self.terminated), ("valid", self.valid))
 
 
 def trim_objects(obs):
@@ -1075,14 +717,16 @@ def set_rng_state(rng, state):
     rng.bit_generator.state = json.loads(state)
 
 
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
 # Training: evaluation, run folder, checkpoints, the loop
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
 
-EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean",
-               "dx", "dy", "dyaw", "r_pose", "returns")
+EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean", "dx", "dy", "dyaw",
+               "r_pose", "returns")
 TRAIN_HEADER = ("step", "episode", "return", "length", "failure")
-EVAL_WAVE = 100          # evaluation episodes run in lockstep, one batched forward per step
+EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward per step
+RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")  # may change on --resume
+FILE_KINDS = ("lffds-checkpoint", "lffds-agent")
 
 
 def pick_device(name):
@@ -1094,7 +738,7 @@ def pick_device(name):
 
 
 class Episode:
-    """What one episode returned: its return, length, failure, mean speed and final pose."""
+    """What one episode returned: its return, length, summed speed and last info (failure, final pose)."""
 
     def __init__(self):
         self.ret, self.length, self.speed_sum, self.info = 0.0, 0, 0.0, {}
@@ -1108,28 +752,22 @@ class Episode:
 
 def summarise(step, episodes):
     """One evals.csv row: mean and per-episode returns, failure rate, mean speed, final pose."""
-    returns = np.array([e.ret for e in episodes])
-    last = [e.info for e in episodes]
-    row = {"step": step, "episodes": len(episodes), "return_mean": returns.mean(),
-           "return_std": returns.std(), "failure_rate": np.mean([bool(i.get("failure")) for i in last]),
-           "speed_mean": "", "dx": "", "dy": "", "dyaw": "", "r_pose": "",
-           "returns": " ".join(f"{r:.6g}" for r in returns)}
+    returns, last = np.array([e.ret for e in episodes]), [e.info for e in episodes]
+    row = {"step": step, "episodes": len(episodes), "return_mean": returns.mean(), "return_std": returns.std(),
+           "failure_rate": np.mean([bool(i.get("failure")) for i in last]), "speed_mean": "", "dx": "", "dy": "",
+           "dyaw": "", "r_pose": "", "returns": " ".join(f"{r:.6g}" for r in returns)}
     if "speed" in last[0]:
         row["speed_mean"] = np.mean([e.speed_sum / e.length for e in episodes])
     if "pose_error" in last[0]:  # Table IV: errors of the final pose, absolute, averaged
-        errors = np.abs(np.array([i["pose_error"] for i in last], dtype=float))
-        row["dx"], row["dy"], row["dyaw"] = errors.mean(0)
+        row["dx"], row["dy"], row["dyaw"] = np.abs(np.array([i["pose_error"] for i in last], dtype=float)).mean(0)
         row["r_pose"] = np.mean([i["r_pose"] for i in last])
     return row
 
 
 @torch.no_grad()
 def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
-    """n_episodes deterministic episodes (the mean action) on seeds first_seed, first_seed + 1, ...
-
-    Up to len(envs) episodes run in lockstep with one batched forward per step. With `frames`
-    (a list), the first env's rendered frames are appended to it.
-    """
+    """n_episodes deterministic episodes (the mean action) on seeds first_seed, first_seed + 1, ..., up to len(envs)
+    in lockstep with one batched forward per step. With `frames` (a list), the first env's frames go to it."""
     agent.eval()
     episodes = []
     for first in range(0, n_episodes, len(envs)):
@@ -1140,8 +778,7 @@ def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
         while alive:
             if frames is not None and first == 0 and 0 in alive:
                 frames.append(wave[0].render())
-            batch = to_torch(stack_obs([obs[i] for i in alive]), device)
-            actions = agent.act(batch, deterministic=True).cpu().numpy()
+            actions = agent.act(to_torch(stack_obs([obs[i] for i in alive]), device), deterministic=True).cpu().numpy()
             still = []
             for i, action in zip(alive, actions):
                 obs[i], reward, terminated, truncated, info = wave[i].step(action)
@@ -1161,22 +798,24 @@ class Run:
 
     def __init__(self, folder):
         self.folder = folder
-        self.config, self.evals, self.train, self.checkpoint, self.agent = (
-            os.path.join(folder, name) for name in self.FILES)
+        self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
 
     def check_new(self):
         """A new run never replaces a folder that holds any run's file, finished or not."""
         held = [name for name in self.FILES if os.path.lexists(os.path.join(self.folder, name))]
         if held:
-            raise ValueError(f"{self.folder} holds a run ({', '.join(held)}): continue it with "
-                             "--resume, or choose another --out")
+            raise ValueError(f"{self.folder} holds a run ({', '.join(held)}): continue it with --resume, or choose "
+                             "another --out")
 
     def start(self, cfg, step, eval_step):
-        """config.json with the current settings (the target steps too), and the CSVs cut to the
-        rows the checkpoint has seen: those a killed run wrote after it will be written again."""
+        """config.json with the current settings (the target steps too), and the CSVs cut to the rows the checkpoint
+        has seen: those a killed run wrote after it will be written again."""
         write_atomic(self.config, json.dumps(config_dict(cfg), indent=2).encode())
-        truncate_csv(self.train, TRAIN_HEADER, step)
-        truncate_csv(self.evals, EVAL_HEADER, eval_step)
+        for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
+            rows = csv_rows(path)[1:] if os.path.exists(path) else []
+            text = io.StringIO()
+            csv.writer(text).writerows([header, *(r for r in rows if len(r) == len(header) and int(r[0]) <= last_step)])
+            write_atomic(path, text.getvalue().encode())
 
     def append(self, path, row):
         with open(path, "a", newline="") as f:
@@ -1184,26 +823,14 @@ class Run:
 
 
 def csv_rows(path):
-    """The rows of a CSV that this program appends to, less blank lines and a torn last line
-    (its writer was killed mid-row)."""
+    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed
+    mid-row)."""
     try:
         with open(path, newline="") as f:
             text = f.read()
         return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
     except (UnicodeDecodeError, csv.Error) as e:
         raise ValueError(f"{path}: not a CSV file of this program ({e})") from None
-
-
-def truncate_csv(path, header, last_step):
-    """Rewrite `path` as `header` and its complete rows of steps up to last_step (or create it)."""
-    rows = csv_rows(path)[1:] if os.path.exists(path) else []
-    try:
-        keep = [row for row in rows if len(row) == len(header) and int(row[0]) <= last_step]
-    except ValueError:
-        raise ValueError(f"{path}: a row's step is not an integer") from None
-    text = io.StringIO()
-    csv.writer(text).writerows([header, *keep])
-    write_atomic(path, text.getvalue().encode())
 
 
 def config_dict(cfg):
@@ -1216,11 +843,6 @@ def config_from_dict(values, source="the command line"):
         return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
     except TypeError as e:
         raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
-
-
-# Settings that may change when a run is resumed; every other one is the run's own.
-RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")
-FILE_KINDS = ("lffds-checkpoint", "lffds-agent")
 
 
 def write_atomic(path, *chunks):
@@ -1244,8 +866,8 @@ def save_atomic(state, path, kind):
 
 
 def load_file(path, kinds=FILE_KINDS):
-    """The state save_atomic wrote to `path`, once its kind, length and SHA-256 check out; else a
-    one-line ValueError naming the file. torch.load(weights_only=True): loading never runs code."""
+    """The state save_atomic wrote to `path`, once its kind, length and SHA-256 check out; else a one-line ValueError
+    naming the file. torch.load(weights_only=True): loading never runs code."""
     try:
         with open(path, "rb") as f:
             header, payload = f.readline(1024), f.read()
@@ -1282,16 +904,14 @@ class Trainer:
             self.run.check_new()
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
-        self.eval_envs = [make_env(cfg.env, **overrides)
-                          for _ in range(min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes)))]
-        space = self.env.observation_space
-        self.action_dim = self.env.action_space.shape[0]
+        n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
+        self.eval_envs = [make_env(cfg.env, **overrides) for _ in range(n_eval)]
+        space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
         torch.manual_seed(cfg.seed)
         self.agent = SAC(cfg, space, self.action_dim).to(self.device)
         self.buffer = ReplayBuffer(cfg.buffer_size, space, self.action_dim, seed=cfg.seed)
         self.rng = np.random.default_rng(cfg.seed + 1)  # random actions and OU noise
-        self.noise = (OUNoise(self.action_dim, self.rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt)
-                      if cfg.ou else None)
+        self.noise = OUNoise(self.action_dim, self.rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt) if cfg.ou else None
         self.step, self.episodes, self.last_eval, self.eval_step = 0, 0, None, 0
         self.last_checkpoint = None  # the step of the checkpoint on disk
         self.warmup_end = cfg.learning_starts  # random actions before it, updates after it
@@ -1304,16 +924,15 @@ class Trainer:
         else:
             self.resume(checkpoint)
 
-    # -- checkpoints ---------------------------------------------------------------------------
+    # -- checkpoints -------------------------------------------------------------------------------------------------
     def state_dict(self):
         rng = {"torch": torch.get_rng_state(), "numpy": rng_state(self.rng),
                "env": rng_state(self.env.unwrapped.np_random)}
         if torch.cuda.is_available():
             rng["cuda"] = torch.cuda.get_rng_state_all()
         return {"config": config_dict(self.cfg), "step": self.step, "episodes": self.episodes,
-                "last_eval": self.last_eval, "eval_step": self.eval_step,
-                "warmup_end": self.warmup_end, "action_dim": self.action_dim,
-                "model": self.agent.state_dict(),
+                "last_eval": self.last_eval, "eval_step": self.eval_step, "warmup_end": self.warmup_end,
+                "action_dim": self.action_dim, "model": self.agent.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in self.agent.optimizers().items()},
                 "buffer": self.buffer.state_dict(self.cfg.save_buffer), "rng": rng}
 
@@ -1336,19 +955,19 @@ class Trainer:
         if "cuda" in state["rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
         set_rng_state(self.rng, state["rng"]["numpy"])
-        # At step 0 the run starts as a new one does; saved at an episode end, the env's RNG
-        # continues exactly; saved mid-episode (a stop signal, a run's end), a new episode starts.
+        # At step 0 the run starts as a new one does; saved at an episode end, the env's RNG continues exactly; saved
+        # mid-episode (a stop signal, a run's end), a new episode starts.
         self.obs, _ = self.env.reset(seed=self.cfg.seed)
         if self.step:
             set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
             self.obs, _ = self.env.reset()
         if self.step and "data" not in state["buffer"]:
             self.warmup_end = self.step + self.cfg.learning_starts
-            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} "
-                  "steps of random actions refill it before the updates go on", file=sys.stderr)
+            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
+                  "actions refill it before the updates go on", file=sys.stderr)
         self.run.start(self.cfg, self.step, self.eval_step)
 
-    # -- the loop --------------------------------------------------------------------------------
+    # -- the loop ----------------------------------------------------------------------------------------------------
     def policy_action(self):
         if self.step < self.warmup_end:
             return self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
@@ -1359,11 +978,10 @@ class Trainer:
         return action
 
     def train(self):
-        """Train up to cfg.steps. SIGINT or SIGTERM stops it after the current step with a
-        checkpoint (an evaluation at once; it is redone on resume). Returns the last evaluation's
-        mean return, or None when stopped before the end."""
-        cfg, episode = self.cfg, Episode()
-        progress = Progress(cfg.steps, self.step)
+        """Train up to cfg.steps. SIGINT or SIGTERM stops it after the current step with a checkpoint (an evaluation
+        at once; it is redone on resume). Returns the last evaluation's mean return, or None when stopped before."""
+        cfg, episode, progress = self.cfg, Episode(), Progress(self.cfg.steps, self.step)
+        progress.show(self.step, self.last_eval, self.episodes)
         handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             while not self.stop:
@@ -1379,18 +997,16 @@ class Trainer:
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
                 if not (np.isfinite(reward) and all(np.isfinite(v).all() for v in next_obs.values())):
                     raise self.diverged("observation or reward")
-                self.buffer.add(self.obs, action, reward, terminated, next_obs,
-                                terminated or truncated)
+                self.buffer.add(self.obs, action, reward, terminated, next_obs, terminated or truncated)
                 episode.add(reward, info)
                 self.step += 1
                 # 4. one gradient step on a sampled batch
                 if self.step > self.warmup_end:
-                    self.losses = self.agent.update(self.buffer.sample(cfg.batch_size, self.device,
-                                                                        self.agent.trim))
+                    self.losses = self.agent.update(self.buffer.sample(cfg.batch_size, self.device, self.agent.trim))
                 if terminated or truncated:
                     self.episodes += 1
-                    self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}",
-                                                     episode.length, int(bool(info.get("failure")))))
+                    self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}", episode.length,
+                                                     int(bool(info.get("failure")))))
                     episode = Episode()
                     if self.step - self.last_checkpoint >= cfg.checkpoint_every:
                         self.save()
@@ -1403,23 +1019,21 @@ class Trainer:
             self.save()
             finished = self.step >= cfg.steps and not self.eval_due()
             if finished:
-                save_atomic({"config": config_dict(cfg), "step": self.step,
-                             "action_dim": self.action_dim, "model": self.agent.state_dict()},
-                            self.run.agent, "lffds-agent")
+                save_atomic({"config": config_dict(cfg), "step": self.step, "action_dim": self.action_dim,
+                             "model": self.agent.state_dict()}, self.run.agent, "lffds-agent")
         finally:
-            progress.close()
             for s, handler in handlers.items():
                 signal.signal(s, handler)
         if finished:
             return self.last_eval
         redo = ", its evaluation is redone on resume" if self.eval_due() else ""
-        print(f"{self.stop}: stopped at step {self.step:,}{redo}; saved {self.run.checkpoint}; "
-              f"continue with: python lffds.py --resume --out {cfg.out}", file=sys.stderr)
+        print(f"{self.stop}: stopped at step {self.step:,}{redo}; saved {self.run.checkpoint}; continue with: "
+              f"python lffds.py --resume --out {cfg.out}", file=sys.stderr)
         return None
 
     def on_signal(self, signum, frame):
-        """Stop after this step; an evaluation (no state to keep) at once. A second signal only
-        repeats the request, so a checkpoint being written is written whole."""
+        """Stop after this step; an evaluation (no state to keep) at once. A second signal only repeats the request,
+        so a checkpoint being written is written whole."""
         self.stop = signal.Signals(signum).name
         if self.evaluating:
             self.evaluating = False
@@ -1436,16 +1050,14 @@ class Trainer:
         self.evaluating = True
         row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
         self.evaluating = False
-        self.run.append(self.run.evals, [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}"
-                                         for k in EVAL_HEADER])
+        self.run.append(self.run.evals, [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
         self.last_eval, self.eval_step = float(row["return_mean"]), self.step
 
-    # -- divergence ------------------------------------------------------------------------------
+    # -- divergence --------------------------------------------------------------------------------------------------
     def check_finite(self):
-        """Raise unless the last update's losses and the parameters are finite. One host sync,
-        so only before a checkpoint or an evaluation; the actions are checked at every step."""
-        values = [torch.as_tensor(v) for v in (self.losses or {}).values()]
-        values += list(self.agent.parameters())
+        """Raise unless the last update's losses and the parameters are finite. One host sync, so only before a
+        checkpoint or an evaluation; the actions are checked at every step."""
+        values = [torch.as_tensor(v) for v in (self.losses or {}).values()] + list(self.agent.parameters())
         if not torch.stack([torch.isfinite(v).all() for v in values]).all():
             raise self.diverged("loss or weight")
 
@@ -1456,46 +1068,31 @@ class Trainer:
                  else f"a setting too large: b_cut={c.b_cut:g}, init_alpha={c.init_alpha:g}, lr={c.lr:g}")
         kept = ("nothing was saved" if self.last_checkpoint is None else
                 f"{self.run.checkpoint} keeps step {self.last_checkpoint:,}, the last good state")
-        return FloatingPointError(f"non-finite {what} at step {self.step:,}, likely from {cause}: "
-                                  f"training stopped; {kept}")
+        return FloatingPointError(f"non-finite {what} at step {self.step:,}, likely from {cause}: training stopped; "
+                                  f"{kept}")
 
 
 class Progress:
-    """One live line: steps, steps/s, ETA, last evaluation return, episodes."""
+    """The rate line on stderr: one as training starts, then one every 60 s (on a tty as in a file)."""
 
     def __init__(self, total, start):
-        self.total, self.start_step = total, start
-        self.t0 = self.shown = time.time()  # the first line once a rate can be measured
-        self.tty = sys.stderr.isatty()
+        self.total, self.start_step, self.t0, self.shown = total, start, time.time(), -math.inf
 
-    def show(self, step, last_eval, episodes, force=False):
+    def show(self, step, last_eval, episodes):
         now = time.time()
-        if not force and now - self.shown < (1.0 if self.tty else 60.0):
+        if now - self.shown < 60.0:
             return
         self.shown = now
         rate = (step - self.start_step) / max(now - self.t0, 1e-9)
-        eta = (self.total - step) / rate if rate > 0 else float("inf")
+        eta = f"{(self.total - step) / rate / 60:,.0f} min" if rate > 0 else "?"
         ev = "-" if last_eval is None else f"{last_eval:.2f}"
-        line = (f"step {step:,}/{self.total:,} | {rate:.1f} steps/s | ETA {format_time(eta)} | "
-                f"eval {ev} | episodes {episodes:,}")
-        print(("\r" + line + "   ") if self.tty else line, end="" if self.tty else "\n",
+        print(f"step {step:,}/{self.total:,} | {rate:.1f} steps/s | ETA {eta} | eval {ev} | episodes {episodes:,}",
               file=sys.stderr, flush=True)
-
-    def close(self):
-        if self.tty:
-            print(file=sys.stderr)
-
-
-def format_time(seconds):
-    if not math.isfinite(seconds):
-        return "?"
-    h, rest = divmod(int(seconds), 3600)
-    return f"{h}h{rest // 60:02d}m" if h else f"{rest // 60}m{rest % 60:02d}s"
 
 
 def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
-    """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords,
-    other fields replaced by `changes`) and its env."""
+    """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords, other fields replaced by
+    `changes`) and its env."""
     state = load_file(path)
     saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
@@ -1505,13 +1102,434 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     return agent.to(device), cfg, env
 
 
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------------------------------
+
+COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors")
+SETTINGS = tuple(f.name for f in dataclasses.fields(Config))
+OPTIONS = {  # the options each command reads besides its own; training reads every setting
+    None: SETTINGS, "resume": SETTINGS, "bench": SETTINGS + ("bench_seconds",),
+    "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video", "render"),
+    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": ()}
+
+
+def flag(name):
+    return "--" + name.replace("_", "-")
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except None ones (their help says what they fall back to)."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog="lffds.py", description=__doc__.split("\n\n")[0], formatter_class=_Help)
+    settings = parser.add_argument_group("settings (paper defaults)")
+    for f in dataclasses.fields(Config):
+        kind = f.type  # X, X | None or tuple[X, ...]
+        if isinstance(kind, types.UnionType):
+            kind = next(a for a in typing.get_args(kind) if a is not type(None))
+        help = f.metadata["help"]
+        if f.name in EnvFacts._fields:  # the per-env default, from ENV_FACTS
+            per_env = (f"{env} {getattr(facts, f.name)}" for env, facts in ENV_FACTS.items())
+            help += f" (default: {', '.join(per_env)})".replace("None", "as --eval-episodes")
+        if kind is bool:
+            settings.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, default=f.default, help=help)
+        elif kind == tuple[str, ...]:
+            settings.add_argument(flag(f.name), action="append", default=None, metavar="KEY=VALUE", help=help)
+        elif typing.get_origin(kind) is tuple:
+            settings.add_argument(flag(f.name), nargs="+", type=typing.get_args(kind)[0], default=f.default, help=help)
+        else:
+            settings.add_argument(flag(f.name), type=kind, default=f.default, help=help, choices=CHOICES.get(f.name))
+    commands = parser.add_argument_group("commands (default: train)")
+    commands.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint, "
+                          f"with its settings; only {', '.join(flag(k) for k in RESUMABLE if k != 'out')} "
+                          "may change")
+    commands.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a saved agent (checkpoint.pt or agent.pt) on "
+                          "its env with its settings; --env must match, --env-kw adds to its env keywords, "
+                          "--eval-episodes, --eval-seed, --device, --threads replace its own")
+    commands.add_argument("--bench", action="store_true",
+                          help="measure env steps/s, SAC updates/s, replay bytes per transition")
+    commands.add_argument("--bench-seconds", type=float, default=10.0, help="with --bench: its duration")
+    commands.add_argument("--list-extractors", action="store_true", help="print each extractor's parameters per env")
+    commands.add_argument("--video", metavar="GIF", help="with --eval: record the first episode as an animated gif")
+    commands.add_argument("--render", action="store_true", help="with --eval: show the episodes in a window")
+    commands.add_argument("--report", nargs="+", metavar="RUNS_DIR", help="tables (report.md) and figures of the runs "
+                          "below these folders, written to --out (default: report)")
+    commands.add_argument("--n-boot", type=int, default=50_000, help="with --report: bootstrap resamples per cell")
+    commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT", help="Fig. 7: the item encoder phi of "
+                          "agents on a grid of object positions, saved to --out (default: activations.png)")
+    return parser
+
+
+def parse_command_line(parser, argv):
+    """(args, given): every option, defaults filled in, and only those the command line gave."""
+    defaults = vars(parser.parse_args([]))
+    unset = object()  # no default can be it: tells an option given its default from an omitted one
+    parsed = parser.parse_args(argv, argparse.Namespace(
+        **{k: unset for k in defaults if k != "env_kw"}))  # env_kw appends: its default is None
+    given = {k: v for k, v in vars(parsed).items() if v is not unset and v is not None}
+    return argparse.Namespace(**{**defaults, **given}), given
+
+
+def resume_config(settings):
+    """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE ones given in
+    `settings`; a given setting of any other kind must equal the saved one."""
+    folder = settings.get("out") or config_from_dict(settings).resolved().out
+    path = Run(folder).checkpoint
+    state = load_file(path, ("lffds-checkpoint",))
+    saved = state["config"]
+    differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
+              if k not in RESUMABLE and saved.get(k) != v]
+    if differ:
+        raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
+                         f"{', '.join(map(flag, RESUMABLE))} may change")
+    resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
+    cfg = config_from_dict({**saved, **resumable, "out": folder}, path).resolved()
+    if state["step"] > cfg.steps:
+        raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
+    return cfg, state
+
+
+def list_extractors():
+    for env_name in ENVS:
+        env = make_env(env_name)
+        counts = (f"{name} {count_parameters(make_extractor(name, env.observation_space, env_name)):,}"
+                  for name in EXTRACTORS)
+        print(f"{env_name}: {', '.join(counts)}")
+        env.close()
+
+
+def eval_command(args, given):
+    """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
+    if args.render and args.video:
+        raise ValueError("--render and --video cannot be combined: a window or a gif")
+    render_mode = "human" if args.render else "rgb_array" if args.video else None
+    changes = {k: given[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given}
+    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
+    if given.get("env", cfg.env) != cfg.env:
+        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given['env']} does not match")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = pick_device(cfg.device)
+    agent.to(device)
+    n, frames, envs = cfg.eval_episodes, [] if args.video else None, [env]
+    if render_mode is None:  # episodes in lockstep, as in training
+        envs += [make_env(cfg.env, **env_overrides(cfg)) for _ in range(min(n, EVAL_WAVE) - 1)]
+    row = evaluate(agent, envs, n, cfg.eval_seed, device, frames=frames)
+    if args.video:
+        from PIL import Image  # Pillow comes with matplotlib
+
+        images = [Image.fromarray(frame) for frame in frames]
+        images[0].save(args.video, save_all=True, append_images=images[1:], loop=0,
+                       duration=round(1000 / env.metadata.get("render_fps", 10)))
+        print(f"{args.video}: {len(frames)} frames of the first episode")
+    print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: return "
+          f"{row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate {row['failure_rate']:.2f}"
+          + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
+          + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| {row['dyaw']:.2f} deg r_pose "
+             f"{row['r_pose']:.3f}" if row["dx"] != "" else ""))
+    return row
+
+
+def run_command(args, given):
+    commands = [c for c in COMMANDS if c in given]
+    if len(commands) > 1:
+        raise ValueError(f"{' and '.join(map(flag, commands))}: one command at a time")
+    command = commands[0] if commands else None
+    stray = [flag(k) for k in given if k not in COMMANDS and k not in OPTIONS[command]]
+    if stray:
+        raise ValueError(f"{', '.join(stray)}: not an option of {flag(command) if command else 'training'}")
+    if command == "list_extractors":
+        return list_extractors()
+    if command == "eval":
+        return eval_command(args, given)
+    if command == "report":
+        text = report(args.report, args.out or "report", n_boot=args.n_boot)
+        print(text)
+        return text
+    if command == "activations":
+        return activations_command(args.activations, args.out or "activations.png")
+    settings = {k: v for k, v in given.items() if k in SETTINGS}
+    if command == "bench":
+        return bench(config_from_dict(settings), args.bench_seconds)
+    cfg, state = resume_config(settings) if command == "resume" else (config_from_dict(settings), None)
+    if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
+        print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains it "
+              "on", file=sys.stderr)
+        return None
+    trainer = Trainer(cfg, state)
+    cfg = trainer.cfg
+    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
+          + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
+    result = trainer.train()
+    if result is None:  # stopped by a signal: the shell's code for an interrupt
+        sys.exit(130)
+    return result
+
+
+def main(argv=None):
+    parser = build_parser()
+    args, given = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+    try:
+        return run_command(args, given)
+    except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    except FloatingPointError as e:  # a diverged run
+        parser.exit(1, f"{parser.prog}: {e}\n")
+    except KeyboardInterrupt:  # outside training: nothing to save
+        sys.exit(130)
+
+
+# =====================================================================================================================
+# === Appendix: not the method ===
+# The highway-env adapter, the benchmark and the experiments (report tables, figures, Fig. 7).
+# =====================================================================================================================
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
+# (IDM drivers with lane changes) and the ego (kinematic bicycle); the adapter sets the original's configuration, maps
+# the action, builds the paper's set observation in numpy (highway-env's own Kinematics observation goes through
+# pandas) and gives the original's reward or eq. (6). highway_env is imported only when the env is made.
+# ---------------------------------------------------------------------------------------------------------------------
+
+HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
+    "lanes_count": 4, "vehicles_count": 50, "vehicles_density": 3, "offroad_terminal": True,
+    "simulation_frequency": 10, "policy_frequency": 10, "duration": 40,  # Hz, Hz, s
+    "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True,
+               "acceleration_range": (-6.0, 6.0), "steering_range": (-math.pi / 20, math.pi / 20)},  # m/s^2, rad
+    # The original's observation; HighwayEnv builds its own (same ranges) and replaces this one.
+    "observation": {"type": "Kinematics", "vehicles_count": 100, "features": ["presence", "x", "y", "vx", "vy"],
+                    "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]}},
+}
+HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}  # highway-env's cheapest; never read
+# highway-env's reward (`HighwaySim._reward`) with the original's settings: -1 per collision plus
+# 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s, 0, 1), times 0 off the road.
+HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "right_lane_reward": 0.0,
+                           "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
+# highway-env config keys that would do nothing here, or change the original's reward.
+HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}
+HIGHWAY_REWARDS = ("original", "eq6")
+
+
+def highway_config(sim_defaults, overrides):
+    """HIGHWAY_CONFIG with `overrides` applied, validated against highway-env's config keys."""
+    config = copy.deepcopy(sim_defaults)
+    config.update(copy.deepcopy(HIGHWAY_CONFIG), **copy.deepcopy(HIGHWAY_ORIGINAL_REWARD))
+    for key, value in overrides.items():
+        if key in HIGHWAY_OWN_KEYS:
+            raise ValueError(f"{key}={value!r}: expected no such key, HighwayEnv computes its own observation and "
+                             "reward (the original's or eq. (6))")
+        if key not in sim_defaults:
+            raise ValueError(f"{key}={value!r}: expected a highway-env config key, one of "
+                             f"{', '.join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))}")
+        if key == "action":
+            value = dict(config["action"], **value)
+            if value.get("type") != "ContinuousAction" or not (value.get("longitudinal") and value.get("lateral")):
+                raise ValueError(f"action={value!r}: expected a ContinuousAction with longitudinal and lateral control")
+        config[key] = value
+    return config
+
+
+class HighwayEnv(gymnasium.Env):
+    """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
+
+    ## Description
+    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, lanes 4 m apart, y growing towards higher lane
+    indices) with 50 IDM vehicles; the agent drives the ego through traffic as fast as it can without crashing or
+    leaving the road. `self.sim` is highway-env's env, `self.vehicle` the ego (`position` m, `heading` rad,
+    `speed` m/s).
+
+    ## Action Space
+    `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong shape or a non-finite
+    value raises ValueError.
+
+    | index | meaning | mapping |
+    |---|---|---|
+    | 0 | longitudinal acceleration | a > 0: 0.5 a 6 m/s^2 (half the positive range, as the original); else 6 a m/s^2 |
+    | 1 | steering angle, applied at once | s pi/20 rad, positive towards higher y |
+
+    ## Observation Space
+    `Dict(state=Box((4,)), objects=Box((N, 5)))`, float32, world frame, divided by the original's ranges: x 80 m,
+    y 20 m, v_x 30 m/s, v_y 15 m/s (velocity = speed times heading direction).
+
+    | key | index | meaning |
+    |---|---|---|
+    | state | 0, 1 | ego x clipped to [-1, 1] (reads 1: the ego starts ~180 m down the road), ego y |
+    | state | 2, 3 | ego v_x, v_y (not clipped: the reward keeps paying above 30 m/s) |
+    | objects | i, 0 | presence, exactly 1.0 or 0.0 |
+    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego, not clipped |
+
+    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (the original's Kinematics default),
+    dx > -2 car lengths (-10 m); `see_behind=True` also shows the vehicles behind within 80 m. Present rows first,
+    nearest first (Euclidean; ties keep the simulator's order), then zero rows. N = vehicles_count +
+    controlled_vehicles - 1 = 50 (one slot per other vehicle); if more are seen, the nearest N are kept, with one
+    warning.
+
+    ## Rewards
+    `reward="original"` (default, the code behind Table II): highway-env's reward with collision -1,
+    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, and 0 on a step off the road. Not
+    reproduced: the original wrapper's -0.2 on steps "dangerously close" to another vehicle, whose definition is not
+    known to us. `reward="eq6"` (the paper's text): r = -1 on a failing step, else 0.4 v_x / 30 m/s with v_x the
+    velocity along the lane (not clipped, negative when driving backwards).
+
+    ## Starting State
+    highway-env's random traffic; the ego in a random lane, its speed then set to 15 m/s (the default 25 m/s start
+    tends to crash at once). Same seed, same episode, bit for bit.
+
+    ## Episode End
+    Terminated on a collision or off the road (more than half a lane outside the outer lanes; with
+    `offroad_terminal=False` leaving the road ends nothing): `info["failure"]` True. Truncated after duration x
+    policy_frequency = 400 steps (40 s). info: `failure`, `speed` (v_x along the lane, m/s), `crashed`, `offroad`.
+
+    ## Arguments
+    `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
+    "human"; other keywords override highway-env's config (HIGHWAY_CONFIG and its other defaults, e.g.
+    `vehicles_count`, `duration`); an unknown key raises ValueError. `action` must stay a two-axis ContinuousAction;
+    `observation` and the reward keys would change what this env computes and raise ValueError.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
+    INITIAL_SPEED = 15.0  # m/s, ego speed after reset
+    POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
+
+    def __init__(self, render_mode=None, reward="original", see_behind=False, **config):
+        from highway_env.envs.highway_env import HighwayEnv as HighwaySim
+
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}: expected None, 'rgb_array' or 'human'")
+        if reward not in HIGHWAY_REWARDS:
+            raise ValueError(f"reward={reward!r}: expected one of {', '.join(HIGHWAY_REWARDS)}")
+        if not isinstance(see_behind, bool):
+            raise ValueError(f"see_behind={see_behind!r}: expected True or False")
+        self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
+        self.config = highway_config(HighwaySim.default_config(), config)
+        self.sim = HighwaySim(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION), render_mode=render_mode)
+        self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
+
+        r = HIGHWAY_CONFIG["observation"]["features_range"]
+        self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
+        self.scale = 1.0 / self.feature_range
+        self.slots = max(1, self.config["vehicles_count"] + self.config["controlled_vehicles"] - 1)
+        self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
+        self.steps, self.warned_overflow = 0, False
+        self.observation_space = gymnasium.spaces.Dict({
+            "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
+            "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 5), np.float32),
+        })
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    @property
+    def np_random(self):
+        """The simulator's generator, which draws the traffic of every reset (seeded by reset)."""
+        return self.sim.np_random
+
+    @property
+    def vehicle(self):
+        """The ego vehicle (highway-env `Vehicle`)."""
+        return self.sim.vehicle
+
+    def reset(self, *, seed=None, options=None):
+        if options:
+            raise ValueError(f"options={options!r}: HighwayEnv.reset accepts no options")
+        super().reset(seed=seed)
+        self.sim.reset(seed=seed)
+        self.sim.vehicle.speed = self.INITIAL_SPEED
+        self.steps = 0
+        return self._observe(), self._info()
+
+    def step(self, action):
+        accel, steer = self._check_action(action)
+        if accel > 0.0:
+            accel *= self.POSITIVE_ACCEL_SCALE
+        _, sim_reward, _, _, _ = self.sim.step(np.array([accel, steer]))
+        self.steps += 1
+        info = self._info()
+        if self.reward == "eq6":
+            reward = -1.0 if info["failure"] else 0.4 * info["speed"] / self.V_MAX  # eq. (6)
+        else:
+            reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
+        return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
+
+    def _check_action(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action={action!r}: expected two numbers (accel, steer), shape (2,), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action={action!r}: expected finite values in [-1, 1]")
+        a = np.clip(a, -1.0, 1.0)
+        return float(a[0]), float(a[1])
+
+    def _observe(self):
+        """The observation dict (see the class docstring), from the simulator's vehicles."""
+        ego = self.sim.vehicle
+        road = self.sim.road
+        ex, ey = ego.position
+        evx, evy = ego.speed * math.cos(ego.heading), ego.speed * math.sin(ego.heading)
+        state = np.array([min(1.0, max(-1.0, ex * self.scale[0])),
+                          ey * self.scale[1], evx * self.scale[2], evy * self.scale[3]], np.float32)
+
+        objects = np.zeros((self.slots, 5), np.float32)
+        others = [v for v in road.vehicles if v is not ego] + road.objects
+        if others:
+            kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in others])
+            rel = np.empty((len(others), 4))
+            rel[:, 0] = kin[:, 0] - ex
+            rel[:, 1] = kin[:, 1] - ey
+            rel[:, 2] = kin[:, 2] * np.cos(kin[:, 3]) - evx
+            rel[:, 3] = kin[:, 2] * np.sin(kin[:, 3]) - evy
+            seen = np.abs(rel[:, 0]) < self.feature_range[0]
+            if not self.see_behind:  # as Kinematics' see_behind=False (straight road: lane distance = dx)
+                seen &= rel[:, 0] > -2.0 * ego.LENGTH
+            rel = rel[seen]
+            order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")
+            if len(order) > self.slots:
+                if not self.warned_overflow:
+                    warnings.warn(f"more vehicles seen than slots={self.slots}; keeping the nearest", stacklevel=2)
+                    self.warned_overflow = True
+                order = order[:self.slots]
+            objects[:len(order), 0] = 1.0
+            objects[:len(order), 1:] = rel[order] * self.scale
+        return {"state": state, "objects": objects}
+
+    def _info(self):
+        """failure, speed (the ego's velocity along the lane at its position, m/s: v_x of eq. (6)), crashed, offroad."""
+        ego = self.sim.vehicle
+        offroad = not ego.on_road
+        lane_heading = ego.lane.heading_at(ego.lane.local_coordinates(ego.position)[0])  # rad
+        return {"failure": bool(ego.crashed or (self.config["offroad_terminal"] and offroad)),
+                "speed": float(ego.speed * math.cos(ego.heading - lane_heading)),
+                "crashed": bool(ego.crashed), "offroad": offroad}
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn('HighwayEnv.render() called without a render_mode; pass "rgb_array" or "human"')
+            return None
+        if self.render_mode == "rgb_array" and self.sim.viewer is None:
+            from highway_env.envs.common.graphics import EnvViewer
+
+            self.sim.viewer = EnvViewer(self.sim)
+            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing does not need:
+            # without this, headless frames come back black.
+            self.sim.viewer.enabled = True
+        return self.sim.render()
+
+    def close(self):
+        self.sim.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------------
 # Benchmark
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
 
 def bench(cfg, seconds=10.0):
-    """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture
-    and batch on real observations of the env, and replay bytes per transition."""
+    """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
+    observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -1537,9 +1555,10 @@ def bench(cfg, seconds=10.0):
 
     torch.manual_seed(cfg.seed)
     agent = SAC(cfg, env.observation_space, action_dim).to(device)
+    cuda = device.type == "cuda"
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
     for _ in range(3):  # warm-up
         agent.update(buffer.sample(cfg.batch_size, device, agent.trim))
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2:
@@ -1547,53 +1566,37 @@ def bench(cfg, seconds=10.0):
         n += 1
     sync()
     update_rate = n / (time.perf_counter() - t0)
-    memory = (f", {torch.cuda.max_memory_allocated(device) / 2**20:,.0f} MiB GPU memory at most"
-              if device.type == "cuda" else "")
-    print(f"SAC {cfg.extractor} on {device}, batch {cfg.batch_size}, "
-          f"{torch.get_num_threads()} threads: {update_rate:.1f} updates/s{memory}")
+    memory = f", at most {torch.cuda.max_memory_allocated(device) / 2**20:,.0f} MiB GPU memory" if cuda else ""
+    print(f"SAC {cfg.extractor} on {device}, batch {cfg.batch_size}, {torch.get_num_threads()} threads: "
+          f"{update_rate:.1f} updates/s{memory}")
     env_ms, update_ms = 1e3 / env_rate, 1e3 / update_rate
     print(f"training step: env {env_ms:.3f} ms + update {update_ms:.2f} ms; the update is "
           f"{100 * update_ms / (env_ms + update_ms):.1f} % of a step")
     full = ReplayBuffer(1_000_000, env.observation_space, action_dim)  # pages stay untouched
     per_transition = full.nbytes / full.capacity
-    print(f"replay: {per_transition:,.0f} bytes per transition, "
-          f"{full.nbytes / 1e9:.2f} GB for 1,000,000 transitions")
+    print(f"replay: {per_transition:,.0f} bytes per transition, {full.nbytes / 1e9:.2f} GB for 1,000,000 transitions")
     print(f"bench: env={cfg.env} updates_per_s={update_rate:.2f} env_steps_per_s={env_rate:.0f} "
           f"buffer_bytes_per_transition={per_transition:.0f}")
     return update_rate, env_rate, per_transition
 
 
-# ---------------------------------------------------------------------------------------------
-# Experiments: IQM over runs with stratified-bootstrap CIs, Tables II, IV, V, Fig. 4-7
-# ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------------------------
+# Experiments: IQM over runs with stratified-bootstrap CIs (Agarwal et al. 2021); Tables II, IV, V; Fig. 4-7
+# ---------------------------------------------------------------------------------------------------------------------
 
-REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}
-"""Environment name -> column title, in the column order of Table II."""
-REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS",
-                 "siren": "SIREN+DS", "lffds": "LFF-DS"}
-"""Extractor name -> row title, in the row order of the tables."""
-TABLE2_ROWS = ("cnn", "flat", "ds", "lffds")
-TABLE5_ROWS = ("ds", "positional", "siren", "lffds")
+REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}  # Table II's columns
+REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS", "siren": "SIREN+DS",
+                 "lffds": "LFF-DS"}  # the tables' rows, in order
+TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2), ("dyaw", "Δyaw [deg] ↓", 2),
                   ("r_pose", "r_pose ↑", 3))
-REQUIRED_EVAL_VALUES = ("step", "episodes", "return_mean", "failure_rate")
-"""evals.csv columns that may not be empty (the others are empty where an env lacks them)."""
-BOOT_CHUNK_ELEMENTS = 1 << 22
-"""Resampled scores drawn at once (32 MiB of float64): bounds memory for many runs."""
 
 
-# --- statistics: IQM and the stratified bootstrap (Agarwal et al. 2021) -----------------------------------------------------------------------------
-
-def iqm(scores, axis=-1):
-    """Interquartile mean along `axis`: rliable's 25 % trimmed mean, which cuts floor(0.25 n)
-    scores from each end (n = 10 keeps the middle 6; n < 4 trims nothing) and averages the rest.
-    Vectorised, so the bootstrap calls it once on a (resamples, n) array."""
-    x = np.moveaxis(np.asarray(scores, dtype=float), axis, -1)
+def iqm(scores):
+    """Interquartile mean over the last axis: rliable's 25 % trimmed mean, which cuts floor(n / 4) scores from each end
+    (n = 10 keeps the middle 6; n < 4 trims nothing)."""
+    x = np.asarray(scores, dtype=float)
     n = x.shape[-1]
-    if n == 0:
-        raise ValueError(f"iqm needs at least one score along axis {axis}, got shape {x.shape}")
-    if np.isnan(x).any():
-        raise ValueError("iqm got NaN scores; drop missing values before aggregating")
     k = n // 4  # floor(0.25 n) as scipy.stats.trim_mean, which rliable calls
     if k:
         x = np.partition(x, (k, n - k - 1), axis=-1)  # only the two cut points need ordering
@@ -1601,165 +1604,63 @@ def iqm(scores, axis=-1):
 
 
 def mean_task_iqm(scores_per_task):
-    """Aggregate over tasks: the mean of each task's IQM (with one task, that task's IQM).
-    Each entry has shape (..., n_task); the result has the shape of the leading dims."""
+    """The aggregate over tasks: the mean of each task's IQM (arrays of shape (..., n_task))."""
     return np.mean([iqm(s) for s in scores_per_task], axis=0)
 
 
-def stratified_bootstrap_ci(scores_per_task, statistic=mean_task_iqm, n_boot=50_000, ci=0.95,
-                            seed=0):
-    """Point value and percentile confidence interval of an aggregate over tasks.
-
-    scores_per_task: one 1-D array of run scores per task (tasks may have different run counts).
-    statistic: maps a list of per-task arrays of shape (..., n_task) to an array of the leading
-    shape (e.g. `mean_task_iqm`; `lambda t: iqm(np.concatenate(t, -1))` pools the runs).
-    Each resample draws every task's runs with replacement from that task only (stratified),
-    all resamples at once; the interval is the central `ci` of the bootstrap distribution
-    (rliable's percentile interval). Returns (point, low, high) as floats.
-    """
-    tasks = [np.asarray(s, dtype=float) for s in scores_per_task]
-    if not tasks:
-        raise ValueError("stratified_bootstrap_ci needs at least one task, got none")
-    for i, t in enumerate(tasks):
-        if t.ndim != 1 or t.size == 0:
-            raise ValueError(f"task {i}: expected a non-empty 1-D array of run scores, got shape {t.shape}")
-        if not np.isfinite(t).all():
-            raise ValueError(f"task {i}: scores must be finite, got {t}")
-    if not 0.0 < ci < 1.0:
-        raise ValueError(f"ci must lie in (0, 1), got {ci}")
-    if int(n_boot) != n_boot or n_boot < 1:
-        raise ValueError(f"n_boot must be a positive integer, got {n_boot}")
-    n_boot = int(n_boot)
-    point = np.asarray(statistic(tasks))
-    if point.ndim != 0:
-        raise ValueError(f"statistic must map the per-task 1-D arrays to a scalar, got shape {point.shape}")
+def stratified_bootstrap_ci(scores_per_task, n_boot=50_000, ci=0.95, seed=0):
+    """(point, low, high): mean_task_iqm of the per-task run scores and the central `ci` of its bootstrap distribution
+    (rliable's percentile interval). Stratified: each resample draws every task's runs from that task alone."""
     rng = np.random.default_rng(seed)
-    chunk = max(1, BOOT_CHUNK_ELEMENTS // sum(t.size for t in tasks))
-    boot = np.empty(n_boot)
-    for start in range(0, n_boot, chunk):
-        m = min(chunk, n_boot - start)
-        resampled = [t[rng.integers(0, t.size, size=(m, t.size))] for t in tasks]
-        values = np.asarray(statistic(resampled))
-        if values.shape != (m,):
-            raise ValueError(f"statistic must map per-task arrays of shape (resamples, n_task) to "
-                             f"shape (resamples,) = ({m},), got {values.shape}")
-        boot[start:start + m] = values
+    tasks = [np.asarray(s, dtype=float) for s in scores_per_task]
+    boot = mean_task_iqm([t[rng.integers(0, t.size, size=(n_boot, t.size))] for t in tasks])
     low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
-    return float(point), float(low), float(high)
+    return float(mean_task_iqm(tasks)), float(low), float(high)
 
-
-# --- run folders ----------------------------------------------------------------------------
 
 def load_runs(paths):
-    """Read run folders. `paths`: one path or a list; each is a run folder (holds config.json)
-    or a folder searched recursively for run folders. Returns one dict per run:
-    {"path", "config", "env", "extractor", "seed", "steps", "b_cut", "evals"}, where "evals"
-    maps each evals.csv column to an array over evaluations ("returns": a list of per-episode
-    return arrays; empty cells are NaN). Runs of the same env, extractor, seed and b_cut (a run
-    copied, or given twice) count once, as the furthest evaluated one, with a warning."""
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    runs, seen = [], set()
-    for root in map(Path, paths):
-        if not root.is_dir():
-            raise FileNotFoundError(f"runs folder {root} does not exist or is not a folder")
-        if (root / "config.json").is_file():
-            configs = [root / "config.json"]
-        else:
-            configs = sorted(root.rglob("config.json"))
+    """The runs in `paths` (run folders, or folders searched for them): one dict per run with its path, config, env,
+    extractor, seed, steps, b_cut and evals (evals.csv's columns as arrays, empty cells NaN). A run found twice (the
+    same env, extractor, seed and b_cut: a copy) counts once, as the furthest evaluated, with a warning."""
+    folders = {}
+    for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
+        configs = [root / "config.json"] if (root / "config.json").is_file() else sorted(root.rglob("config.json"))
         if not configs:
-            raise FileNotFoundError(f"no runs in {root}: no config.json in it or below it "
-                                    f"(expected a run folder or a folder of run folders)")
-        for config_path in configs:
-            run_dir = config_path.parent.resolve()
-            if run_dir not in seen:
-                seen.add(run_dir)
-                runs.append(_load_run(config_path.parent))
+            raise FileNotFoundError(f"no runs in {root}: no config.json in it or below it")
+        folders.update((path.parent.resolve(), None) for path in configs)
     by_key = {}
-    for run in runs:
+    for run in map(_load_run, folders):
         by_key.setdefault((run["env"], run["extractor"], run["seed"], run["b_cut"]), []).append(run)
     kept = []
     for (env, extractor, seed, b_cut), same in by_key.items():
         kept.append(max(same, key=lambda r: r["evals"]["step"][-1] if r["evals"]["step"].size else -1))
         if len(same) > 1:
             print(f"warning: {len(same)} runs of {env}/{extractor} seed {seed} (b_cut {b_cut}): "
-                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {kept[-1]['path']}",
-                  file=sys.stderr)
+                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {kept[-1]['path']}", file=sys.stderr)
     return kept
 
 
-def _load_run(run_dir):
-    config_path = run_dir / "config.json"
+def _load_run(folder):
+    path = folder / "config.json"
     try:
-        config = json.loads(config_path.read_text())
-    except ValueError as err:  # not JSON, or not text
-        raise ValueError(f"{config_path}: not valid JSON ({err})") from None
-    if not isinstance(config, dict):
-        raise ValueError(f"{config_path}: expected a JSON object, got {type(config).__name__}")
-    missing = [k for k in ("env", "extractor", "seed", "steps", "b_cut") if k not in config]
-    if missing:
-        raise ValueError(f"{config_path}: missing keys {missing}")
-    if config["env"] not in REPORT_ENVS:
-        raise ValueError(f"{config_path}: env {config['env']!r} is not one of {list(REPORT_ENVS)}")
-    if config["extractor"] not in REPORT_AGENTS:
-        raise ValueError(f"{config_path}: extractor {config['extractor']!r} is not one of "
-                         f"{list(REPORT_AGENTS)}")
-    if not isinstance(config["seed"], int):
-        raise ValueError(f"{config_path}: seed must be an integer, got {config['seed']!r}")
-    if not isinstance(config["steps"], int) or config["steps"] < 1:
-        raise ValueError(f"{config_path}: steps must be a positive integer, got {config['steps']!r}")
-    b_cut = config["b_cut"]
-    if b_cut is not None and (not isinstance(b_cut, (int, float)) or not b_cut > 0):
-        raise ValueError(f"{config_path}: b_cut must be a positive number or null, got {b_cut!r}")
-    return {"path": run_dir, "config": config, "env": config["env"],
-            "extractor": config["extractor"], "seed": config["seed"], "steps": config["steps"],
-            "b_cut": None if b_cut is None else float(b_cut),
-            "evals": _load_evals(run_dir / "evals.csv")}
+        config = json.loads(path.read_text())
+    except ValueError as e:  # not JSON, or not text
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    get = config.get if isinstance(config, dict) else {}.get
+    if get("env") not in ENVS or get("extractor") not in EXTRACTORS:
+        raise ValueError(f"{path}: env={get('env')!r}, extractor={get('extractor')!r}: expected an lffds run's config")
+    path = folder / "evals.csv"
+    header, *rows = csv_rows(path) or [EVAL_HEADER]
+    try:
+        evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
+                 for i, c in enumerate(header) if c != "returns"}
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    evals["step"] = evals["step"].astype(np.int64)
+    b_cut = None if config["b_cut"] is None else float(config["b_cut"])
+    return {"path": folder, "config": config, "env": config["env"], "extractor": config["extractor"],
+            "seed": config["seed"], "steps": config["steps"], "b_cut": b_cut, "evals": evals}
 
-
-def _load_evals(path):
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing (every run folder needs evals.csv)")
-    rows = csv_rows(path)
-    if not rows:
-        raise ValueError(f"{path}: empty file, expected the header {','.join(EVAL_HEADER)}")
-    header = [h.strip() for h in rows[0]]
-    missing = [c for c in EVAL_HEADER if c not in header]
-    if missing:
-        raise ValueError(f"{path}: header lacks columns {missing}; expected {','.join(EVAL_HEADER)}")
-    col = {c: header.index(c) for c in EVAL_HEADER}
-    evals = {c: [] for c in EVAL_HEADER}
-    for line, row in enumerate(rows[1:], start=2):
-        if len(row) != len(header):
-            raise ValueError(f"{path} line {line}: {len(row)} fields, the header has {len(header)}")
-        try:
-            for c in EVAL_HEADER[:-1]:
-                text = row[col[c]].strip()
-                if not text and c in REQUIRED_EVAL_VALUES:
-                    raise ValueError(f"column {c} is empty")
-                value = float(text) if text else math.nan
-                if c in REQUIRED_EVAL_VALUES and not math.isfinite(value):
-                    raise ValueError(f"column {c} is {text!r}, expected a finite number")
-                evals[c].append(value)
-            returns = np.array(row[col["returns"]].split(), dtype=float)
-        except ValueError as err:
-            raise ValueError(f"{path} line {line}: {err}") from None
-        if returns.size != evals["episodes"][-1]:
-            raise ValueError(f"{path} line {line}: {returns.size} returns for "
-                             f"episodes={evals['episodes'][-1]:g}")
-        evals["returns"].append(returns)
-    for c in EVAL_HEADER[:-1]:
-        evals[c] = np.array(evals[c], dtype=float)
-    for c in ("step", "episodes"):
-        if (evals[c] != np.round(evals[c])).any():
-            raise ValueError(f"{path}: column {c} must hold integers, got {evals[c]}")
-        evals[c] = evals[c].astype(np.int64)
-    if (np.diff(evals["step"]) <= 0).any():
-        raise ValueError(f"{path}: steps must increase from row to row, got {evals['step']}")
-    return evals
-
-
-# --- aggregation ----------------------------------------------------------------------------
 
 def _group_runs(runs):
     """Agents per env: one group per extractor, split by b_cut where its runs use several."""
@@ -1771,115 +1672,81 @@ def _group_runs(runs):
         b_cuts = sorted({r["b_cut"] for r in pair_runs}, key=lambda b: -math.inf if b is None else b)
         split = len(b_cuts) > 1
         for b_cut in b_cuts if split else [None]:
-            members = [r for r in pair_runs if not split or r["b_cut"] == b_cut]
             label = REPORT_AGENTS[extractor]
             if split:
                 label += " (b_cut=null)" if b_cut is None else f" (b_cut={b_cut:g})"
-            order = (list(REPORT_AGENTS).index(extractor), -math.inf if b_cut is None else b_cut)
-            groups.append({"env": env, "extractor": extractor, "b_cut": b_cut, "split": split,
-                           "label": label, "order": order, "runs": members})
-    groups.sort(key=lambda g: (list(REPORT_ENVS).index(g["env"]), g["order"]))
-    return groups
+            groups.append({"env": env, "extractor": extractor, "b_cut": b_cut, "split": split, "label": label,
+                           "order": (list(REPORT_AGENTS).index(extractor), -math.inf if b_cut is None else b_cut),
+                           "runs": [r for r in pair_runs if not split or r["b_cut"] == b_cut]})
+    return sorted(groups, key=lambda g: (list(REPORT_ENVS).index(g["env"]), g["order"]))
 
 
-def _cell(values, steps, n_boot, seed):
-    """IQM over runs with its CI, the run count and the evaluation steps behind it."""
-    point, low, high = stratified_bootstrap_ci([np.array(values)], mean_task_iqm, n_boot, seed=seed)
-    return {"point": point, "low": low, "high": high, "n": len(values),
-            "steps": (min(steps), max(steps))}
-
-
-def _final_cell(runs, metric, n_boot, seed):
-    """Each run's last evaluation (runs whose last value of `metric` is empty are left out)."""
-    values = [r["evals"][metric][-1] for r in runs if math.isfinite(r["evals"][metric][-1])]
-    steps = [r["evals"]["step"][-1] for r in runs if math.isfinite(r["evals"][metric][-1])]
-    return _cell(values, steps, n_boot, seed) if values else None
-
-
-def _early_cell(runs, metric, fraction, n_boot, seed):
-    """Each run's first evaluation at or after `fraction` of its planned steps (Fig. 6)."""
-    values, steps = [], []
-    for r in runs:
-        reached = np.flatnonzero(r["evals"]["step"] >= fraction * r["steps"])
-        if reached.size and math.isfinite(r["evals"][metric][reached[0]]):
-            values.append(r["evals"][metric][reached[0]])
-            steps.append(r["evals"]["step"][reached[0]])
-    return _cell(values, steps, n_boot, seed) if values else None
+def _cell(pairs, n_boot, seed):
+    """IQM over runs [CI], the run count and the evaluation steps behind it, from the runs' (step, value) pairs; runs
+    whose value is empty are left out (None when none is left)."""
+    pairs = [(s, v) for s, v in pairs if math.isfinite(v)]
+    if not pairs:
+        return None
+    steps, values = zip(*pairs)
+    point, low, high = stratified_bootstrap_ci([values], n_boot, seed=seed)
+    return {"point": point, "low": low, "high": high, "n": len(values), "steps": (int(min(steps)), int(max(steps)))}
 
 
 def _curve(runs, metric, n_boot, seed):
     """IQM and CI at each evaluation step over the runs that have that step."""
     curve = []
     for step in sorted({int(s) for r in runs for s in r["evals"]["step"]}):
-        values = []
-        for r in runs:
-            hit = np.flatnonzero(r["evals"]["step"] == step)
-            if hit.size and math.isfinite(r["evals"][metric][hit[0]]):
-                values.append(r["evals"][metric][hit[0]])
-        if values:
-            curve.append((step, _cell(values, [step] * len(values), n_boot, seed)))
+        cell = _cell([(step, r["evals"][metric][i]) for r in runs
+                      for i in np.flatnonzero(r["evals"]["step"] == step)[:1]], n_boot, seed)
+        if cell:
+            curve.append((step, cell))
     return curve
 
-
-# --- text -----------------------------------------------------------------------------------
 
 def _steps_label(low, high=None):
     """Environment steps as 100k, 1M, 1.5M; a range as 600k-1M."""
     def one(s):
         if s >= 1_000_000 and s % 100_000 == 0:
             return f"{s / 1e6:g}M"
-        if s >= 1_000 and s % 100 == 0:
-            return f"{s / 1e3:g}k"
-        return str(s)
+        return f"{s / 1e3:g}k" if s >= 1_000 and s % 100 == 0 else str(s)
     return one(low) if high is None or high == low else f"{one(low)}-{one(high)}"
 
 
-def _format(cell, decimals, with_steps=True):
+def _format(cell, d, with_steps=True):
     if cell is None:
         return "-"
-    d = decimals
     where = f"n={cell['n']}, {_steps_label(*cell['steps'])}" if with_steps else f"n={cell['n']}"
     return f"{cell['point']:.{d}f} [{cell['low']:.{d}f}, {cell['high']:.{d}f}] ({where})"
 
 
 def _markdown_table(header, rows):
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                     + ["| " + " | ".join(row) + " |" for row in rows])
 
 
 def _agent_table(groups, extractors, decimals):
     """Rows: agents of `extractors` with data; columns: envs with data (Tables II and V)."""
     chosen = [g for g in groups if g["extractor"] in extractors and g["final"]["return_mean"]]
     envs = [e for e in REPORT_ENVS if any(g["env"] == e for g in chosen)]
+    cells = {(g["label"], g["env"]): _format(g["final"]["return_mean"], decimals) for g in chosen}
     labels = sorted({g["label"]: g["order"] for g in chosen}.items(), key=lambda kv: kv[1])
-    rows = []
-    for label, _ in labels:
-        row = [label]
-        for env in envs:
-            match = [g for g in chosen if g["env"] == env and g["label"] == label]
-            row.append(_format(match[0]["final"]["return_mean"], decimals) if match else "-")
-        rows.append(row)
+    rows = [[label] + [cells.get((label, env), "-") for env in envs] for label, _ in labels]
     return _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows) if rows else None
 
 
 def _curve_table(groups, metric, decimals):
     """Rows: evaluation steps; columns: agents; cells: IQM [CI] (n) of `metric` at that step."""
     steps = sorted({s for g in groups for s, _ in g["curve"][metric]})
-    rows = [[_steps_label(step)]
-            + [_format(dict(g["curve"][metric]).get(step), decimals, with_steps=False)
-               for g in groups] for step in steps]
+    rows = [[_steps_label(step)] + [_format(dict(g["curve"][metric]).get(step), decimals, with_steps=False)
+                                    for g in groups] for step in steps]
     return _markdown_table(["Step"] + [g["label"] for g in groups], rows)
 
 
-# --- report ---------------------------------------------------------------------------------
-
 def report(paths, out_dir, n_boot=50_000, seed=0):
-    """Aggregate the runs under `paths` into Tables II, IV, V and the data of Fig. 4-6, write
-    them to out_dir/report.md with the figures fig4_return.png, fig5_countryroad.png (with
-    Country Road runs) and fig6_bcut.png (with runs of one extractor at several b_cut), and
-    return the Markdown text. Cells: IQM over runs [95 % CI] (n runs, evaluation step(s));
-    n_boot and seed set the bootstrap of every cell."""
+    """Aggregate the runs under `paths` into Tables II, IV, V and the data of Fig. 4-6, write them to out_dir/report.md
+    with the figures fig4_return.png, fig5_countryroad.png (with Country Road runs) and fig6_bcut.png (with runs of one
+    extractor at several b_cut), and return the Markdown text. Cells: IQM over runs [95 % CI] (n runs, evaluation
+    step(s)); n_boot and seed set the bootstrap of every cell."""
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
@@ -1889,27 +1756,25 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     groups = _group_runs(evaluated)
     for g in groups:
         metrics = ["return_mean"] + [m for m, _, _ in TABLE4_METRICS] * (g["env"] == "parking")
-        g["final"] = {m: _final_cell(g["runs"], m, n_boot, seed) for m in metrics}
+        g["final"] = {m: _cell([(r["evals"]["step"][-1], r["evals"][m][-1]) for r in g["runs"]], n_boot, seed)
+                      for m in metrics}  # each run's last evaluation
         metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] == "countryroad")
         g["curve"] = {m: _curve(g["runs"], m, n_boot, seed) for m in metrics}
     colours = {label: f"C{i % 10}" for i, label in
                enumerate(dict.fromkeys(g["label"] for g in sorted(groups, key=lambda g: g["order"])))}
 
-    text = ["# Results", "",
-            f"{len(evaluated)} runs. Cells: IQM over runs [95 % percentile interval of a "
-            f"stratified bootstrap, {n_boot} resamples, seed {seed}] (n = runs, evaluation "
-            f"step(s) behind the cell; final = each run's last evaluation)."]
+    text = ["# Results", "", f"{len(evaluated)} runs. Cells: IQM over runs [95 % percentile interval of a stratified "
+            f"bootstrap, {n_boot} resamples, seed {seed}] (n = runs, evaluation step(s) behind the cell; final = each "
+            "run's last evaluation)."]
     skipped = [r for r in runs if not r["evals"]["step"].size]
     if skipped:
         text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
     table2 = _agent_table(groups, TABLE2_ROWS, 2)
     if table2:
         text += ["", "## Table II: final evaluation return", "", table2]
-    pose_agents = [g for g in groups if g["env"] == "parking"
-                   and any(g["final"][m] for m, _, _ in TABLE4_METRICS)]
+    pose_agents = [g for g in groups if g["env"] == "parking" and any(g["final"][m] for m, _, _ in TABLE4_METRICS)]
     if pose_agents:
-        rows = [[title] + [_format(g["final"][m], d) for g in pose_agents]
-                for m, title, d in TABLE4_METRICS]
+        rows = [[title] + [_format(g["final"][m], d) for g in pose_agents] for m, title, d in TABLE4_METRICS]
         text += ["", "## Table IV: final pose on Parking", "",
                  _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
     table5 = _agent_table(groups, TABLE5_ROWS, 2)
@@ -1929,33 +1794,28 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     road = [g for g in groups if g["env"] == "countryroad"]
     if road:
         panels = []
-        for metric, title, d in (("failure_rate", "failure rate", 3),
-                                 ("speed_mean", "mean velocity [m/s]", 2)):
-            text += ["", f"## Fig. 5 data: {title} over training, Country Road", "",
-                     _curve_table(road, metric, d)]
+        for metric, title, d in (("failure_rate", "failure rate", 3), ("speed_mean", "mean velocity [m/s]", 2)):
+            text += ["", f"## Fig. 5 data: {title} over training, Country Road", "", _curve_table(road, metric, d)]
             panels.append(("Country Road", title, [(g["label"], g["curve"][metric]) for g in road]))
         _plot_curve_panels(panels, colours, out_dir / "fig5_countryroad.png")
         figures.append("fig5_countryroad.png")
 
     sweeps = [g for g in groups if g["split"] and g["b_cut"] is not None]
     if sweeps:
-        for g in sweeps:
-            g["early"] = _early_cell(g["runs"], "return_mean", 0.1, n_boot, seed)
+        for g in sweeps:  # each run's first evaluation after 10 % of its planned steps
+            g["early"] = _cell([(r["evals"]["step"][i], r["evals"]["return_mean"][i]) for r in g["runs"]
+                                for i in np.flatnonzero(r["evals"]["step"] >= 0.1 * r["steps"])[:1]], n_boot, seed)
         rows = [[REPORT_ENVS[g["env"]], REPORT_AGENTS[g["extractor"]], f"{g['b_cut']:g}",
                  _format(g["final"]["return_mean"], 2), _format(g["early"], 2)] for g in sweeps]
-        text += ["", "## Fig. 6 data: final return over b_cut", "",
-                 _markdown_table(["Env", "Agent", "b_cut", "final return",
-                                  "return after 10 % of the steps"], rows)]
+        text += ["", "## Fig. 6 data: final return over b_cut", "", _markdown_table(
+            ["Env", "Agent", "b_cut", "final return", "return after 10 % of the steps"], rows)]
         _plot_bcut(sweeps, out_dir / "fig6_bcut.png")
         figures.append("fig6_bcut.png")
 
-    text += ["", "Figures: " + ", ".join(figures), ""]
-    markdown = "\n".join(text)
+    markdown = "\n".join(text + ["", "Figures: " + ", ".join(figures), ""])
     (out_dir / "report.md").write_text(markdown, encoding="utf-8")
     return markdown
 
-
-# --- figures --------------------------------------------------------------------------------
 
 def _plot_curve_panels(panels, colours, out_png):
     """Side by side panels (title, ylabel, [(label, curve)]): IQM line with its CI band."""
@@ -1965,11 +1825,10 @@ def _plot_curve_panels(panels, colours, out_png):
     fig = Figure(figsize=(4.5 * len(panels), 3.6), layout="constrained")
     for ax, (title, ylabel, lines) in zip(np.atleast_1d(fig.subplots(1, len(panels))), panels):
         for label, curve in lines:
-            steps = np.array([s for s, _ in curve])
-            cells = [c for _, c in curve]
+            steps, cells = np.array([s for s, _ in curve]), [c for _, c in curve]
             ax.plot(steps, [c["point"] for c in cells], color=colours[label], label=label)
-            ax.fill_between(steps, [c["low"] for c in cells], [c["high"] for c in cells],
-                            color=colours[label], alpha=0.25, linewidth=0)
+            ax.fill_between(steps, [c["low"] for c in cells], [c["high"] for c in cells], color=colours[label],
+                            alpha=0.25, linewidth=0)
         ax.set(title=title, xlabel="environment steps", ylabel=ylabel)
         ax.xaxis.set_major_formatter(FuncFormatter(lambda s, _: _steps_label(int(s))))
         ax.grid(alpha=0.3)
@@ -1989,14 +1848,10 @@ def _plot_bcut(sweeps, out_png):
             for cells, style, when in (([g["final"]["return_mean"] for g in members], "o-", "final"),
                                        ([g["early"] for g in members], "s--", "after 10 % of steps")):
                 points = [(g["b_cut"], c) for g, c in zip(members, cells) if c is not None]
-                if not points:
-                    continue
-                b = np.array([p for p, _ in points])
-                y = np.array([c["point"] for _, c in points])
-                err = np.array([[c["point"] - c["low"] for _, c in points],
-                                [c["high"] - c["point"] for _, c in points]])
-                ax.errorbar(b, y, yerr=err, fmt=style, capsize=3,
-                            label=f"{REPORT_AGENTS[extractor]}, {when}")
+                if points:
+                    b, y = [p for p, _ in points], [c["point"] for _, c in points]
+                    err = [[c["point"] - c["low"] for _, c in points], [c["high"] - c["point"] for _, c in points]]
+                    ax.errorbar(b, y, yerr=err, fmt=style, capsize=3, label=f"{REPORT_AGENTS[extractor]}, {when}")
         ax.set_xscale("log")
         ax.set(title=REPORT_ENVS[env], xlabel="b_cut", ylabel="evaluation return (IQM)")
         ax.grid(alpha=0.3)
@@ -2005,52 +1860,27 @@ def _plot_bcut(sweeps, out_png):
 
 
 def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
-    """Fig. 7: the item encoder phi alone on a grid of single-object positions.
-
-    extent: (x_min, x_max, y_min, y_max) in metres, vehicle frame (x forward, y left).
-    features_fn: maps an (M, 2) array of (x, y) in metres to phi's (M, F) normalised input rows.
-    Returns (index, magnitude), both (resolution, resolution): row i is x = linspace(x_min,
-    x_max)[i], column j is y = linspace(y_min, y_max)[j]; index = which of phi's first
-    n_features outputs is largest there, magnitude = that output's value.
-    """
-    x_min, x_max, y_min, y_max = (float(v) for v in extent)
-    if not (x_min < x_max and y_min < y_max):
-        raise ValueError(f"extent must be (x_min, x_max, y_min, y_max) with min < max, got {extent}")
-    if int(resolution) != resolution or resolution < 2:
-        raise ValueError(f"resolution must be an integer >= 2, got {resolution}")
-    resolution = int(resolution)
-    gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution),
-                         np.linspace(y_min, y_max, resolution), indexing="ij")
-    xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    features = np.asarray(features_fn(xy), dtype=np.float32)
-    if features.ndim != 2 or features.shape[0] != xy.shape[0]:
-        raise ValueError(f"features_fn must map ({xy.shape[0]}, 2) positions to ({xy.shape[0]}, F) "
-                         f"rows, got shape {features.shape}")
-    param = next(phi.parameters(), None)
-    dtype, device = (torch.float32, "cpu") if param is None else (param.dtype, param.device)
-    with torch.no_grad():  # 2^16 rows at a time bounds the hidden activations' memory
-        out = torch.cat([phi(torch.as_tensor(chunk, dtype=dtype, device=device))
-                         for chunk in np.array_split(features, -(-len(features) // 65536))])
-    if out.ndim != 2 or out.shape[0] != xy.shape[0] or not 1 <= n_features <= out.shape[1]:
-        raise ValueError(f"phi must map (M, F) to (M, D) with D >= n_features = {n_features}, "
-                         f"got output shape {tuple(out.shape)}")
-    magnitude, index = out[:, :n_features].max(dim=1)
-    shape = (resolution, resolution)
-    return (index.cpu().numpy().astype(np.int64).reshape(shape),
-            magnitude.cpu().numpy().astype(float).reshape(shape))
+    """Fig. 7: the item encoder phi alone on a grid of single-object positions over extent (x_min, x_max, y_min, y_max)
+    m, vehicle frame (x forward, y left). features_fn maps (M, 2) positions (x, y) m to phi's (M, F) input rows.
+    Returns (index, magnitude), both (resolution, resolution): row i is x = linspace(x_min, x_max)[i], column j is
+    y = linspace(y_min, y_max)[j]; index = which of phi's first n_features outputs is largest, magnitude its value."""
+    x_min, x_max, y_min, y_max = extent
+    gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution), np.linspace(y_min, y_max, resolution), indexing="ij")
+    features = np.asarray(features_fn(np.stack([gx.ravel(), gy.ravel()], axis=1)), np.float32)
+    with torch.no_grad():
+        magnitude, index = phi(torch.as_tensor(features))[:, :n_features].max(dim=1)
+    return index.numpy().reshape(gx.shape), magnitude.numpy().astype(float).reshape(gx.shape)
 
 
 def plot_activations(grids, extent, out_png):
-    """Fig. 7: one panel per {label: (index, magnitude)} from activation_grid, side by side,
-    seen from above with x forward pointing up and y (left) pointing left; colour = feature
-    index, brightness = magnitude relative to the panel's largest. Returns the Figure."""
+    """Fig. 7: one panel per {label: (index, magnitude)} from activation_grid, side by side, seen from above with x
+    forward pointing up and y (left) pointing left; colour = feature index, brightness = magnitude relative to the
+    panel's largest. Returns the Figure."""
     from matplotlib import colormaps
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import BoundaryNorm
     from matplotlib.figure import Figure
 
-    if not grids:
-        raise ValueError("plot_activations needs at least one {label: (index, magnitude)} grid")
     x_min, x_max, y_min, y_max = (float(v) for v in extent)
     n_colours = max(int(index.max()) + 1 for index, _ in grids.values())
     cmap = colormaps["tab20"] if n_colours <= 20 else colormaps["turbo"].resampled(n_colours)
@@ -2060,139 +1890,19 @@ def plot_activations(grids, extent, out_png):
     for ax, (label, (index, magnitude)) in zip(axes, grids.items()):
         peak = magnitude.max()
         brightness = np.clip(magnitude / peak, 0.0, 1.0) if peak > 0 else np.zeros_like(magnitude)
-        rgb = cmap(index)[..., :3] * brightness[..., None]
         # image columns run over y, rows over x; the y axis is then flipped so +y is left
-        ax.imshow(rgb, origin="lower", extent=(y_min, y_max, x_min, x_max), aspect="equal",
-                  interpolation="nearest")
+        ax.imshow(cmap(index)[..., :3] * brightness[..., None], origin="lower", extent=(y_min, y_max, x_min, x_max),
+                  aspect="equal", interpolation="nearest")
         ax.set_xlim(y_max, y_min)
         ax.set_ylim(x_min, x_max)
         for tip, colour in (((0.0, arrow), "red"), ((arrow, 0.0), "limegreen")):
-            ax.annotate("", xy=tip, xytext=(0.0, 0.0),
-                        arrowprops={"color": colour, "width": 2.0, "headwidth": 7.0})
+            ax.annotate("", xy=tip, xytext=(0.0, 0.0), arrowprops={"color": colour, "width": 2.0, "headwidth": 7.0})
         ax.set(title=label, xlabel="y [m] (left)", ylabel="x [m] (forward)")
-    fig.colorbar(ScalarMappable(norm=BoundaryNorm(np.arange(n_colours + 1) - 0.5, n_colours),
-                                cmap=cmap), ax=list(axes), label="index of the strongest feature",
+    fig.colorbar(ScalarMappable(norm=BoundaryNorm(np.arange(n_colours + 1) - 0.5, n_colours), cmap=cmap),
+                 ax=list(axes), label="index of the strongest feature",
                  ticks=range(0, n_colours, max(1, n_colours // 10)))
     fig.savefig(out_png, dpi=120)
     return fig
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------------------------
-
-def _field_type(f):
-    """The argparse type of a Config field: X for X, X | None and tuple[X, ...]."""
-    t = f.type
-    if isinstance(t, types.UnionType):
-        t = next(a for a in typing.get_args(t) if a is not type(None))
-    if typing.get_origin(t) is tuple:
-        return tuple, typing.get_args(t)[0]
-    return t, t
-
-
-class _Help(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows each option's default, except None ones (their help says what they fall back to)."""
-
-    def _get_help_string(self, action):
-        if action.default is None:
-            return action.help
-        return super()._get_help_string(action)
-
-
-CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": DEVICES}
-
-
-def build_parser():
-    parser = argparse.ArgumentParser(
-        prog="lffds.py", description=__doc__.split("\n\n")[0], formatter_class=_Help)
-    settings = parser.add_argument_group("settings (paper defaults)")
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        kind, item = _field_type(f)
-        help = f.metadata["help"]
-        if kind is bool:
-            settings.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                                  help=help)
-        elif kind is tuple and item is str:
-            settings.add_argument(flag, action="append", default=None, metavar="KEY=VALUE",
-                                  help=help)
-        elif kind is tuple:
-            settings.add_argument(flag, nargs="+", type=item, default=f.default, help=help)
-        else:
-            settings.add_argument(flag, type=kind, default=f.default, help=help,
-                                  choices=CHOICES.get(f.name))
-    commands = parser.add_argument_group("commands (default: train)")
-    commands.add_argument("--resume", action="store_true",
-                          help="continue the run in --out from its checkpoint, with its settings "
-                               "(--steps, --device, --threads, --checkpoint-every may change)")
-    commands.add_argument("--eval", metavar="CHECKPOINT",
-                          help="evaluate a saved agent (checkpoint.pt or agent.pt) on its env, "
-                               "with --env-kw, --eval-seed, --eval-episodes if given")
-    commands.add_argument("--bench", action="store_true",
-                          help="measure env steps/s, SAC updates/s, replay bytes per transition")
-    commands.add_argument("--bench-seconds", type=float, default=10.0,
-                          help="duration of --bench")
-    commands.add_argument("--list-extractors", action="store_true",
-                          help="print each extractor's parameter count per env")
-    commands.add_argument("--video", metavar="GIF",
-                          help="with --eval: record the first episode as an animated gif")
-    commands.add_argument("--render", action="store_true",
-                          help="with --eval: show the episodes in a window")
-    commands.add_argument("--report", nargs="+", metavar="RUNS_DIR",
-                          help="tables (report.md) and figures of the runs below these folders, "
-                               "written to --out (default: report)")
-    commands.add_argument("--n-boot", type=int, default=50_000,
-                          help="with --report: bootstrap resamples per cell")
-    commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT",
-                          help="Fig. 7: the item encoder phi of one or two agents on a grid of "
-                               "object positions, saved to --out (default: activations.png)")
-    return parser
-
-
-def list_extractors():
-    for env_name in ENVS:
-        env = make_env(env_name)
-        counts = ", ".join(f"{name} {count_parameters(make_extractor(name, env.observation_space, env_name)):,}"
-                           for name in EXTRACTORS)
-        print(f"{env_name}: {counts}")
-        env.close()
-
-
-def eval_command(args, given):
-    """--eval: the saved agent on its env with its settings, changed by the --env-kw (added to its
-    env keywords), --eval-seed, --eval-episodes, --device and --threads given; --env must match."""
-    if args.render and args.video:
-        raise ValueError("--render and --video cannot be combined: a window or a gif")
-    render_mode = "human" if args.render else "rgb_array" if args.video else None
-    changes = {k: given[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given}
-    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
-    if given.get("env", cfg.env) != cfg.env:
-        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given['env']} does not match")
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = pick_device(cfg.device)
-    agent.to(device)
-    n, frames, envs = cfg.eval_episodes, [] if args.video else None, [env]
-    if render_mode is None:  # episodes in lockstep, as in training
-        envs += [make_env(cfg.env, **env_overrides(cfg)) for _ in range(min(n, EVAL_WAVE) - 1)]
-    row = evaluate(agent, envs, n, cfg.eval_seed, device, frames=frames)
-    if args.video:
-        save_gif(frames, args.video, fps=env.metadata.get("render_fps", 10))
-        print(f"{args.video}: {len(frames)} frames of the first episode")
-    print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: return "
-          f"{row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate {row['failure_rate']:.2f}"
-          + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
-          + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| "
-             f"{row['dyaw']:.2f} deg r_pose {row['r_pose']:.3f}" if row["dx"] != "" else ""))
-    return row
-
-
-def save_gif(frames, path, fps):
-    from PIL import Image  # Pillow comes with matplotlib
-
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
 
 
 def activations_command(paths, out):
@@ -2202,9 +1912,7 @@ def activations_command(paths, out):
         agent, cfg, env = load_agent(path)
         if not isinstance(agent.actor.extractor, DeepSets):
             raise ValueError(f"{path}: extractor {cfg.extractor!r} has no item encoder phi")
-        sensor = SENSOR[cfg.env]
-        sx, sy = sensor["scale"]
-        box = sensor["x"] + sensor["y"]
+        (sx, sy), box = ENV_FACTS[cfg.env].scale, ENV_FACTS[cfg.env].box
         if extent not in (None, box):
             raise ValueError(f"{path}: agents of different envs cannot share one figure")
         extent = box
@@ -2222,98 +1930,6 @@ def activations_command(paths, out):
         grids[label] = activation_grid(agent.actor.extractor.phi, features, extent)
     plot_activations(grids, extent, out)
     print(f"{out}: item-encoder activations of {', '.join(grids)}")
-
-
-COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors")
-SETTINGS = tuple(f.name for f in dataclasses.fields(Config))
-OPTIONS = {  # the options each command reads besides its own; training reads every setting
-    None: SETTINGS, "resume": SETTINGS, "bench": SETTINGS + ("bench_seconds",),
-    "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video", "render"),
-    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": ()}
-
-
-def flag(name):
-    return "--" + name.replace("_", "-")
-
-
-def parse_command_line(parser, argv):
-    """(args, given): every option, defaults filled in, and only those the command line gave."""
-    defaults = vars(parser.parse_args([]))
-    unset = object()  # no default can be it: tells an option given its default from an omitted one
-    parsed = parser.parse_args(argv, argparse.Namespace(
-        **{k: unset for k in defaults if k != "env_kw"}))  # env_kw appends: its default is None
-    given = {k: v for k, v in vars(parsed).items() if v is not unset and v is not None}
-    return argparse.Namespace(**{**defaults, **given}), given
-
-
-def resume_config(settings):
-    """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE
-    ones given in `settings`; a given setting of any other kind must equal the saved one."""
-    folder = settings.get("out") or config_from_dict(settings).resolved().out
-    path = Run(folder).checkpoint
-    state = load_file(path, ("lffds-checkpoint",))
-    saved = state["config"]
-    differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
-              if k not in RESUMABLE and saved.get(k) != v]
-    if differ:
-        raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume "
-                         f"only {', '.join(map(flag, RESUMABLE))} may change")
-    resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
-    cfg = config_from_dict({**saved, **resumable, "out": folder}, path).resolved()
-    if state["step"] > cfg.steps:
-        raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
-    return cfg, state
-
-
-def run_command(args, given):
-    commands = [c for c in COMMANDS if c in given]
-    if len(commands) > 1:
-        raise ValueError(f"{' and '.join(map(flag, commands))}: one command at a time")
-    command = commands[0] if commands else None
-    stray = [flag(k) for k in given if k not in COMMANDS and k not in OPTIONS[command]]
-    if stray:
-        raise ValueError(f"{', '.join(stray)}: not an option of "
-                         f"{flag(command) if command else 'training'}")
-    if command == "list_extractors":
-        return list_extractors()
-    if command == "eval":
-        return eval_command(args, given)
-    if command == "report":
-        text = report(args.report, args.out or "report", n_boot=args.n_boot)
-        print(text)
-        return text
-    if command == "activations":
-        return activations_command(args.activations, args.out or "activations.png")
-    settings = {k: v for k, v in given.items() if k in SETTINGS}
-    if command == "bench":
-        return bench(config_from_dict(settings), args.bench_seconds)
-    cfg, state = resume_config(settings) if command == "resume" else (config_from_dict(settings), None)
-    if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
-        print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger "
-              "--steps trains it on", file=sys.stderr)
-        return None
-    trainer = Trainer(cfg, state)
-    cfg = trainer.cfg
-    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
-          + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}",
-          file=sys.stderr)
-    result = trainer.train()
-    if result is None:  # stopped by a signal: the shell's code for an interrupt
-        sys.exit(130)
-    return result
-
-
-def main(argv=None):
-    parser = build_parser()
-    args, given = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
-    try:
-        return run_command(args, given)
-    except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    except FloatingPointError as e:  # a diverged run
-        parser.exit(1, f"{parser.prog}: {e}\n")
-    except KeyboardInterrupt:  # outside training: nothing to save
-        sys.exit(130)
 
 
 if __name__ == "__main__":
