@@ -79,7 +79,7 @@ class EnvFacts(typing.NamedTuple):
     final_eval_episodes: int | None  # episodes of the final evaluation; None: eval_episodes
 
 
-# One row per task, in the order of EnvFacts' columns. CNN channels: the cone envs' is_left, is_right columns give the
+# One row per task, in the order of EnvFacts' columns. CNN channels: the cone envs' type 1, type 2 columns give the
 # original's images (Parking (2, 60, 60), every cone in channel 0; Country Road (2, 70, 75), one channel per cone
 # type); highway: presence, then dx, dy, dv_x, dv_y of the nearest vehicle.
 ENV_FACTS = {

@@ -849,6 +849,29 @@ def test_out_dims_follow_table_iii():
         assert extractor("flat", env_name).out_dim == extractor("cnn", env_name).out_dim == baseline_dim
 
 
+@pytest.mark.parametrize("env_name", ["parking", "countryroad"])
+def test_row_order_matters_to_flat_only(env_name):
+    """The cone envs emit rows in the original's array order; nearest first (or any order of the present
+    rows) leaves Deep Sets, LFF-DS and CNN unchanged, and only Flat sees the difference."""
+    env = lffds.make_env(env_name)
+    obs, _ = env.reset(seed=3)
+    k = int(obs["objects"][:, 0].sum())
+    order = np.argsort(np.hypot(obs["objects"][:k, 1], obs["objects"][:k, 2]), kind="stable")  # nearest first
+    assert not np.array_equal(order, np.arange(k))
+    nearest = obs["objects"].copy()
+    nearest[:k] = obs["objects"][order]
+    as_batch = [{"state": torch.as_tensor(obs["state"])[None], "objects": torch.as_tensor(o)[None]}
+                for o in (obs["objects"], nearest)]
+    torch.manual_seed(0)
+    for name in ("lffds", "ds", "cnn", "flat"):
+        net = make_extractor(name, env.observation_space, env_name)
+        a, b = (net(o) for o in as_batch)
+        if name == "flat":
+            assert not torch.allclose(a, b)
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("env_name", ENVS)
 def test_flat_sees_presence_flag(env_name):
     torch.manual_seed(0)
