@@ -757,7 +757,8 @@ def summarise(step, episodes):
            "failure_rate": np.mean([bool(i.get("failure")) for i in last]), "speed_mean": "", "dx": "", "dy": "",
            "dyaw": "", "r_pose": "", "returns": " ".join(f"{r:.6g}" for r in returns)}
     if "speed" in last[0]:
-        row["speed_mean"] = np.mean([e.speed_sum / e.length for e in episodes])
+        # Fig. 5's velocity, as the original measures it: the mean over every step of an episode but its last
+        row["speed_mean"] = np.mean([(e.speed_sum - e.info["speed"]) / max(e.length - 1, 1) for e in episodes])
     if "pose_error" in last[0]:  # Table IV: errors of the final pose, absolute, averaged
         row["dx"], row["dy"], row["dyaw"] = np.abs(np.array([i["pose_error"] for i in last], dtype=float)).mean(0)
         row["r_pose"] = np.mean([i["r_pose"] for i in last])

@@ -244,6 +244,18 @@ def test_fast_update_matches_the_plain_formulation(extractor, monkeypatch):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
 
 
+def test_evaluation_summary_follows_the_originals_definitions():
+    episodes = []
+    for speeds, rewards, failure in (([10.0, 20.0, 90.0], [0.1, 0.2, -1.0], True), ([4.0, 6.0], [0.3, 0.4], False)):
+        e = lffds.Episode()
+        for i, (v, r) in enumerate(zip(speeds, rewards)):
+            e.add(r, {"speed": v, "failure": failure and i == len(speeds) - 1})
+        episodes.append(e)
+    row = lffds.summarise(7, episodes)
+    assert row["return_mean"] == pytest.approx((-0.7 + 0.7) / 2) and row["failure_rate"] == 0.5
+    assert row["speed_mean"] == pytest.approx((15.0 + 4.0) / 2)  # every step but the last, as the original
+
+
 def test_soft_update_is_polyak_average():
     sac, _ = small_sac()
     with torch.no_grad():
