@@ -1085,10 +1085,9 @@ class Progress:
             return
         self.shown = now
         rate = (step - self.start_step) / max(now - self.t0, 1e-9)
-        eta = f"{(self.total - step) / rate / 60:,.0f} min" if rate > 0 else "?"
+        speed = f"{rate:.1f} steps/s | ETA {(self.total - step) / rate / 60:,.0f} min" if rate > 0 else "starting"
         ev = "-" if last_eval is None else f"{last_eval:.2f}"
-        print(f"step {step:,}/{self.total:,} | {rate:.1f} steps/s | ETA {eta} | eval {ev} | episodes {episodes:,}",
-              file=sys.stderr, flush=True)
+        print(f"step {step:,}/{self.total:,} | {speed} | eval {ev} | episodes {episodes:,}", file=sys.stderr, flush=True)
 
 
 def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):

@@ -244,18 +244,6 @@ def test_fast_update_matches_the_plain_formulation(extractor, monkeypatch):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
 
 
-def test_evaluation_summary_follows_the_originals_definitions():
-    episodes = []
-    for speeds, rewards, failure in (([10.0, 20.0, 90.0], [0.1, 0.2, -1.0], True), ([4.0, 6.0], [0.3, 0.4], False)):
-        e = lffds.Episode()
-        for i, (v, r) in enumerate(zip(speeds, rewards)):
-            e.add(r, {"speed": v, "failure": failure and i == len(speeds) - 1})
-        episodes.append(e)
-    row = lffds.summarise(7, episodes)
-    assert row["return_mean"] == pytest.approx((-0.7 + 0.7) / 2) and row["failure_rate"] == 0.5
-    assert row["speed_mean"] == pytest.approx((15.0 + 4.0) / 2)  # every step but the last, as the original
-
-
 def test_soft_update_is_polyak_average():
     sac, _ = small_sac()
     with torch.no_grad():
@@ -359,6 +347,31 @@ def test_replay_buffer_fits_one_million_parking_transitions_in_2_1_gb():
 # ---------------------------------------------------------------------------------------------
 # Training CLI end to end
 # ---------------------------------------------------------------------------------------------
+
+def test_evaluation_summary_follows_the_originals_definitions():
+    episodes = []
+    for speeds, rewards, failure in (([10.0, 20.0, 90.0], [0.1, 0.2, -1.0], True), ([4.0, 6.0], [0.3, 0.4], False)):
+        e = lffds.Episode()
+        for i, (v, r) in enumerate(zip(speeds, rewards)):
+            e.add(r, {"speed": v, "failure": failure and i == len(speeds) - 1})
+        episodes.append(e)
+    row = lffds.summarise(7, episodes)
+    assert row["return_mean"] == pytest.approx((-0.7 + 0.7) / 2) and row["failure_rate"] == 0.5
+    assert row["speed_mean"] == pytest.approx((15.0 + 4.0) / 2)  # every step but the last, as the original
+
+
+def test_rate_line_at_once_then_every_60_s(monkeypatch, capsys):
+    clock = [1000.0]
+    monkeypatch.setattr(lffds.time, "time", lambda: clock[0])
+    progress = lffds.Progress(total=1000, start=0)
+    for t, step in ((0.0, 0), (30.0, 300), (61.0, 610), (90.0, 900), (122.0, 1000)):
+        clock[0] = 1000.0 + t
+        progress.show(step, None, 3)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == "step 0/1,000 | starting | eval - | episodes 3"
+    assert lines[1:] == ["step 610/1,000 | 10.0 steps/s | ETA 1 min | eval - | episodes 3",
+                         "step 1,000/1,000 | 8.2 steps/s | ETA 0 min | eval - | episodes 3"]
+
 
 def run_cli(*args, check=True):
     """lffds.main in this process (no interpreter start-up); (exit code, stdout, stderr)."""
@@ -1641,10 +1654,6 @@ def test_highway_render_rgb_array():
     with pytest.warns(UserWarning, match="without a render_mode"):
         assert make_highway_env(vehicles_count=2).render() is None
 
-
-# =============================================================================================
-# parking.py
-# =============================================================================================
 
 # =============================================================================================
 # parking.py
