@@ -265,7 +265,8 @@ class SumOfReLU(torch.autograd.Function):
 
 class FlatExtractor(nn.Module):
     """Flat of Table II: FC + ReLU layers `sizes` on the flattened object table, presence flags included, in the env's
-    row order (nearest first, the fixed ordering Flat depends on), concatenated with state' as in DeepSets."""
+    row order (the cone envs' array order, Highway's nearest first: the fixed ordering Flat depends on), concatenated
+    with state' as in DeepSets."""
 
     def __init__(self, observation_space, sizes, state_fc=None):
         super().__init__()
@@ -1087,7 +1088,8 @@ class Progress:
         rate = (step - self.start_step) / max(now - self.t0, 1e-9)
         speed = f"{rate:.1f} steps/s | ETA {(self.total - step) / rate / 60:,.0f} min" if rate > 0 else "starting"
         ev = "-" if last_eval is None else f"{last_eval:.2f}"
-        print(f"step {step:,}/{self.total:,} | {speed} | eval {ev} | episodes {episodes:,}", file=sys.stderr, flush=True)
+        print(f"step {step:,}/{self.total:,} | {speed} | eval {ev} | episodes {episodes:,}", file=sys.stderr,
+              flush=True)
 
 
 def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
