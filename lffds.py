@@ -207,7 +207,8 @@ class LFF(nn.Module):
         nn.init.uniform_(self.linear.bias, -1.0, 1.0)
 
     def forward(self, x):
-        return torch.sin(math.pi * self.linear(x))
+        # pi folded into the small weights, not multiplied into the (rows, out) activations
+        return torch.sin(F.linear(x, math.pi * self.linear.weight, math.pi * self.linear.bias))
 
 
 class DeepSets(nn.Module):
@@ -249,7 +250,7 @@ class SumOfReLU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, weight, bias, batch):
-        h = torch.addmm(bias, x, weight.t()).clamp_min_(0.0)
+        h = torch.mm(x, weight.t()).add_(bias).clamp_min_(0.0)  # addmm's bias path is 2x slower here
         ctx.save_for_backward(x, weight, h)
         return h.view(batch, -1, h.shape[1]).sum(1)
 

@@ -72,9 +72,11 @@ def random_obs(batch, n=100, s=2, f=4, n_present=None, seed=0):
 def test_lff_output_is_sin_of_pi_affine():
     layer = lffds.LFF(4, 64, b_cut=30.0)
     x = torch.rand(10, 4) * 2 - 1
-    w, b = layer.linear.weight.detach(), layer.linear.bias.detach()
-    expected = torch.sin(math.pi * (x @ w.T + b))
-    torch.testing.assert_close(layer(x), expected, rtol=0, atol=1e-5)
+    w, b = layer.linear.weight.detach().double(), layer.linear.bias.detach().double()
+    argument = math.pi * (x.double() @ w.T + b)
+    # float32 rounds the argument (up to about 60 here) to a few ulps of its size
+    tolerance = 8 * torch.finfo(torch.float32).eps * argument.abs().max().item()
+    torch.testing.assert_close(layer(x).double(), torch.sin(argument), rtol=0, atol=tolerance)
 
 
 @pytest.mark.parametrize("b_cut,d", [(30.0, 4), (3.0, 4), (10.0, 16)])
