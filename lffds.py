@@ -1,13 +1,10 @@
 """lffds: Learned Fourier Features + Deep Sets for automotive RL, with a compact SAC.
 
-A readable, fast re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature
-Extractors in Automotive Reinforcement Learning" (ITSC 2023). Top to bottom, the method: the configuration (every
-hyper-parameter with the paper's default, one table of the per-env facts), the feature extractors (the LFF layer of
-eq. (4)-(5) and Deep Sets of eq. (3), then the baselines Flat, CNN, Positional+DS, SIREN+DS), Soft Actor-Critic with
-Ornstein-Uhlenbeck noise, the replay buffer, training (evaluation, run folder, checkpoints, the loop), the command
-line and main(). The method ends there; the appendix after it is not the method: the highway-env adapter, the
-benchmark and the experiments (tables, figures). Parking and Country Road are parking.py and countryroad.py;
-importing lffds registers their gymnasium ids `lffds/Parking-v0` and `lffds/CountryRoad-v0`.
+A re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature Extractors in
+Automotive Reinforcement Learning" (ITSC 2023). The method, top to bottom: the configuration, the feature extractors
+(LFF of eq. (4)-(5), Deep Sets of eq. (3), the baselines), SAC with OU noise, the replay buffer, training and the
+command line. The appendix: the highway-env adapter, the benchmark and the experiments. Parking and Country Road are
+parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and `lffds/CountryRoad-v0`.
 
     python lffds.py --env parking                             # train LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -582,12 +579,8 @@ class OUNoise:
 # ---------------------------------------------------------------------------------------------------------------------
 
 class ReplayBuffer:
-    """A ring of observation slots; transition i goes from slot i to slot i + 1.
-
-    The observation after a step is stored once, as the start of the next transition. Only an episode's final
-    observation needs a slot of its own (it starts no transition), so the ring has 1 % more slots than transitions,
-    plus two. valid[i] marks the slots that start one.
-    """
+    """A ring of observation slots; transition i goes from slot i to slot i + 1, so each observation is stored once.
+    An episode's final observation starts no transition (valid[i] False): the ring has 1 % more slots, plus two."""
 
     def __init__(self, capacity, observation_space, action_dim, seed=0):
         self.slots = capacity + capacity // 100 + 2
@@ -632,8 +625,7 @@ class ReplayBuffer:
         self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
 
     def end_episode(self):
-        """End the stored episode here (training stopped mid-episode): the next add starts a new one, and the last
-        observation keeps its slot as the end of the last transition."""
+        """End the stored episode here (training stopped mid-episode): the next add starts a new one."""
         if not self.episode_start:
             self.pos, self.episode_start = (self.pos + 1) % self.slots, True
 
@@ -814,26 +806,19 @@ class Run:
 
 
 def csv_rows(path):
-    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed
-    mid-row)."""
-    try:
-        with open(path, newline="") as f:
-            text = f.read()
-        return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
-    except (UnicodeDecodeError, csv.Error) as e:
-        raise ValueError(f"{path}: not a CSV file of this program ({e})") from None
+    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed)."""
+    with open(path, newline="") as f:
+        text = f.read()
+    return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
 
 
 def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-def config_from_dict(values, source="the command line"):
+def config_from_dict(values):
     """The Config of config_dict's values (lists back to tuples)."""
-    try:
-        return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-    except TypeError as e:
-        raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
+    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def write_atomic(path, *chunks):
@@ -871,10 +856,8 @@ def load_file(path, kinds=FILE_KINDS):
         raise ValueError(f"{path}: not an lffds checkpoint or agent file") from None
     if kind not in kinds:
         raise ValueError(f"{path}: an {kind} file, expected {' or '.join(kinds)}")
-    if len(payload) != size:
-        raise ValueError(f"{path}: truncated or corrupted: {len(payload):,} bytes, {size:,} written")
-    if hashlib.sha256(payload).hexdigest() != digest:
-        raise ValueError(f"{path}: corrupted: its SHA-256 differs from the one written with it")
+    if len(payload) != size or hashlib.sha256(payload).hexdigest() != digest:
+        raise ValueError(f"{path}: truncated or corrupted: its length or SHA-256 differs from the one written with it")
     try:
         return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
@@ -1085,7 +1068,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords, other fields replaced by
     `changes`) and its env."""
     state = load_file(path)
-    saved = config_from_dict(state["config"], path)
+    saved = config_from_dict(state["config"])
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
@@ -1179,7 +1162,7 @@ def resume_config(settings):
         raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
                          f"{', '.join(map(flag, RESUMABLE))} may change")
     resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
-    cfg = config_from_dict({**saved, **resumable, "out": folder}, path).resolved()
+    cfg = config_from_dict({**saved, **resumable, "out": folder}).resolved()
     if state["step"] > cfg.steps:
         raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
     return cfg, state
@@ -1592,19 +1575,13 @@ def iqm(scores):
     return x[..., k:n - k].mean(axis=-1)
 
 
-def mean_task_iqm(scores_per_task):
-    """The aggregate over tasks: the mean of each task's IQM (arrays of shape (..., n_task))."""
-    return np.mean([iqm(s) for s in scores_per_task], axis=0)
-
-
-def stratified_bootstrap_ci(scores_per_task, n_boot=50_000, ci=0.95, seed=0):
-    """(point, low, high): mean_task_iqm of the per-task run scores and the central `ci` of its bootstrap distribution
-    (rliable's percentile interval). Stratified: each resample draws every task's runs from that task alone."""
-    rng = np.random.default_rng(seed)
-    tasks = [np.asarray(s, dtype=float) for s in scores_per_task]
-    boot = mean_task_iqm([t[rng.integers(0, t.size, size=(n_boot, t.size))] for t in tasks])
+def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
+    """(point, low, high): the IQM of the run scores and the central `ci` of its bootstrap distribution (rliable's
+    percentile interval; each report cell is one task, so rliable's stratified bootstrap is this plain one)."""
+    x = np.asarray(scores, dtype=float)
+    boot = iqm(x[np.random.default_rng(seed).integers(0, x.size, size=(n_boot, x.size))])
     low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
-    return float(mean_task_iqm(tasks)), float(low), float(high)
+    return float(iqm(x)), float(low), float(high)
 
 
 def load_runs(paths):
@@ -1630,21 +1607,13 @@ def load_runs(paths):
 
 
 def _load_run(folder):
-    path = folder / "config.json"
-    try:
-        config = json.loads(path.read_text())
-    except ValueError as e:  # not JSON, or not text
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-    get = config.get if isinstance(config, dict) else {}.get
-    if get("env") not in ENVS or get("extractor") not in EXTRACTORS:
-        raise ValueError(f"{path}: env={get('env')!r}, extractor={get('extractor')!r}: expected an lffds run's config")
-    path = folder / "evals.csv"
-    header, *rows = csv_rows(path) or [EVAL_HEADER]
-    try:
-        evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
-                 for i, c in enumerate(header) if c != "returns"}
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    config = json.loads((folder / "config.json").read_text())
+    if config.get("env") not in ENVS or config.get("extractor") not in EXTRACTORS:
+        raise ValueError(f"{folder / 'config.json'}: env={config.get('env')!r}, extractor={config.get('extractor')!r}: "
+                         "expected an lffds run's config")
+    header, *rows = csv_rows(folder / "evals.csv") or [EVAL_HEADER]
+    evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
+             for i, c in enumerate(header) if c != "returns"}
     evals["step"] = evals["step"].astype(np.int64)
     b_cut = None if config["b_cut"] is None else float(config["b_cut"])
     return {"path": folder, "config": config, "env": config["env"], "extractor": config["extractor"],
@@ -1677,7 +1646,7 @@ def _cell(pairs, n_boot, seed):
     if not pairs:
         return None
     steps, values = zip(*pairs)
-    point, low, high = stratified_bootstrap_ci([values], n_boot, seed=seed)
+    point, low, high = bootstrap_ci(values, n_boot, seed=seed)
     return {"point": point, "low": low, "high": high, "n": len(values), "steps": (int(min(steps)), int(max(steps)))}
 
 

@@ -1,6 +1,6 @@
 """The lffds test suite: python -m pytest -q test_lffds.py
 
-Sections, in order: the agent: LFF, Deep Sets, SAC, OU noise, replay buffer, training CLI; the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS; experiments: IQM, stratified bootstrap, report, activations; highway: the highway-env adapter; parking.py; countryroad.py.
+Sections, in order: the agent: LFF, Deep Sets, SAC, OU noise, replay buffer, training CLI; the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS; experiments: IQM, bootstrap, report, activations; highway: the highway-env adapter; parking.py; countryroad.py.
 """
 import os
 
@@ -35,8 +35,8 @@ import lffds
 import parking
 from countryroad import CountryRoadEnv
 from lffds import (activation_grid, CNNExtractor, count_parameters, ENV_FACTS, HIGHWAY_CONFIG, HighwayEnv, iqm,
-                   LFF, load_runs, make_extractor, make_phi, mean_task_iqm, plot_activations, PositionalEncoding,
-                   report, SirenLayer, stratified_bootstrap_ci)
+                   LFF, load_runs, make_extractor, make_phi, plot_activations, PositionalEncoding, report,
+                   SirenLayer, bootstrap_ci)
 
 
 # =============================================================================================
@@ -628,7 +628,8 @@ def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
     torch.save({"weights": torch.zeros(2)}, foreign)
     code = code.getvalue()  # behind a header that is right for it
     header = {"format": "lffds-agent", "bytes": len(code), "sha256": hashlib.sha256(code).hexdigest()}
-    cases = {"flipped.pt": (bytes(flipped), "corrupted"), "cut.pt": (good[:-4096], "truncated"),
+    broken = "truncated or corrupted"
+    cases = {"flipped.pt": (bytes(flipped), broken), "cut.pt": (good[:-4096], broken),
              "empty.pt": (b"", "not an lffds"), "foreign.pt": (foreign.getvalue(), "not an lffds"),
              "random.pt": (np.random.default_rng(0).bytes(4096), "not an lffds"),
              "config.json": ((finished_run / "config.json").read_bytes(), "not an lffds"),
@@ -639,7 +640,7 @@ def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
     assert not (tmp_path / "ran").exists()
     (tmp_path / "folder.pt").mkdir()
     refused(["--eval", tmp_path / "folder.pt"], "folder.pt: cannot be read (Is a directory)")
-    refused(["--activations", tmp_path / "flipped.pt"], "flipped.pt: corrupted")
+    refused(["--activations", tmp_path / "flipped.pt"], "flipped.pt: truncated or corrupted")
     run = tmp_path / "run"  # --resume: the checkpoint is checked, and must be one
     shutil.copytree(finished_run, run)
     shutil.copy(run / "agent.pt", run / "checkpoint.pt")
@@ -647,7 +648,7 @@ def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
     checkpoint = bytearray((finished_run / "checkpoint.pt").read_bytes())
     checkpoint[-1000] ^= 0x01
     (run / "checkpoint.pt").write_bytes(bytes(checkpoint))
-    refused(["--resume", "--out", run], "checkpoint.pt: corrupted")
+    refused(["--resume", "--out", run], "checkpoint.pt: truncated or corrupted")
 
 
 @pytest.mark.slow
@@ -731,10 +732,6 @@ def test_torn_and_blank_csv_rows_break_neither_resume_nor_report(tmp_path, stopp
     run_cli("--resume", "--out", out)
     assert eval_steps(out) == [50, 100]
     assert all(len(row) == 5 for row in csv.reader(open(out / "train.csv", newline="")))
-    (out / "evals.csv").write_bytes(b"step\x00\xff\n")  # not even text
-    refused(["--report", out, "--out", tmp_path / "report"], out / "evals.csv", "not a CSV file")
-    (out / "config.json").write_bytes(b"\xff\xfe{")
-    refused(["--report", out, "--out", tmp_path / "report"], out / "config.json", "not valid JSON")
 
 
 def test_options_of_another_command_and_two_commands_are_refused():
@@ -1025,7 +1022,7 @@ def test_cuda_matches_cpu(name):
 
 
 # =============================================================================================
-# experiments: IQM, stratified bootstrap, report, activations
+# experiments: IQM, bootstrap, report, activations
 # =============================================================================================
 
 def test_iqm_hand_computed():
@@ -1061,15 +1058,15 @@ EXP_IQM = 2 * ((math.log(4 / 3) + 1) * 0.75 - (math.log(4) + 1) * 0.25)
 
 
 def test_bootstrap_coverage_near_nominal():
-    # two tasks, population IQMs 0 (standard normal) and 50 EXP_IQM (exponential, scale 50)
-    truth = (0.0 + 50 * EXP_IQM) / 2
+    # population IQM 50 EXP_IQM (exponential, scale 50), 10 runs
+    truth = 50 * EXP_IQM
     rng = np.random.default_rng(123)
     reps = 200
     hits = {0.95: 0, 0.5: 0}
     for rep in range(reps):
-        tasks = [rng.normal(size=10), 50 * rng.exponential(size=8)]
+        scores = 50 * rng.exponential(size=10)
         for ci in hits:
-            _, low, high = stratified_bootstrap_ci(tasks, n_boot=1000, ci=ci, seed=rep)
+            _, low, high = bootstrap_ci(scores, n_boot=1000, ci=ci, seed=rep)
             hits[ci] += low <= truth <= high
     assert 0.89 <= hits[0.95] / reps <= 0.995
     assert 0.38 <= hits[0.5] / reps <= 0.62
@@ -1084,38 +1081,17 @@ def test_bootstrap_width_matches_asymptotic_variance():
     n = 2000
     se = math.sqrt(s_w2 / 0.25 / n)
     x = np.random.default_rng(5).normal(size=n)
-    point, low, high = stratified_bootstrap_ci([x], n_boot=4000)
+    point, low, high = bootstrap_ci(x, n_boot=4000)
     assert point == iqm(x)
     assert (high - low) == pytest.approx(2 * 1.959964 * se, rel=0.15)
     assert low < 0.0 < high
 
 
-def test_bootstrap_is_stratified_per_task(monkeypatch):
-    small = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
-    large = np.array([1000.0, 1500.0, 2000.0])
-    seen = []
-
-    def recording_statistic(tasks):
-        seen.append([np.array(t) for t in tasks])
-        return mean_task_iqm(tasks)
-
-    monkeypatch.setattr(lffds, "mean_task_iqm", recording_statistic)
-    point, low, high = stratified_bootstrap_ci([small, large], n_boot=4000)
-    boot_small, boot_large = next(t for t in seen if t[0].ndim == 2)  # the other call is the point estimate
-    assert boot_small.shape == (4000, 5) and boot_large.shape == (4000, 3)
-    assert np.isin(boot_small, small).all() and np.isin(boot_large, large).all()
-    # with replacement: some resamples repeat a run, and every run is drawn somewhere
-    assert (np.sort(boot_small, axis=1)[:, 1:] == np.sort(boot_small, axis=1)[:, :-1]).any()
-    assert set(boot_large.ravel()) == set(large)
-    assert point == pytest.approx((iqm(small) + iqm(large)) / 2)
-    assert (iqm(small) + 1000) / 2 <= low <= point <= high <= (iqm(small) + 2000) / 2
-
-
 def test_bootstrap_seeded():
     x = np.random.default_rng(2).normal(size=10)
-    assert stratified_bootstrap_ci([x], seed=3) == stratified_bootstrap_ci([x], seed=3)
-    assert stratified_bootstrap_ci([x], seed=3) != stratified_bootstrap_ci([x], seed=4)
-    assert stratified_bootstrap_ci([np.full(6, 2.5)], n_boot=100) == (2.5, 2.5, 2.5)
+    assert bootstrap_ci(x, seed=3) == bootstrap_ci(x, seed=3)
+    assert bootstrap_ci(x, seed=3) != bootstrap_ci(x, seed=4)
+    assert bootstrap_ci(np.full(6, 2.5), n_boot=100) == (2.5, 2.5, 2.5)
 
 
 # --- run folders and report -----------------------------------------------------------------
@@ -1270,11 +1246,6 @@ def test_load_runs_errors_name_the_file(tmp_path):
         load_runs(tmp_path / "empty")
     run = write_run(tmp_path, "bad", "parking", "ds", 0, {100_000: 5.0, 200_000: 6.0})
     assert load_runs(run)[0]["evals"]["step"].tolist() == [100_000, 200_000]
-    csv_path = run / "evals.csv"
-    lines = csv_path.read_text().splitlines()
-    csv_path.write_text("\n".join(lines[:2] + [lines[2].replace(",6.0,", ",six,")]) + "\n")
-    with pytest.raises(ValueError, match=r"bad/evals.csv: .*six"):
-        load_runs(tmp_path)
     (run / "config.json").write_text(json.dumps({"env": "parkin", "extractor": "ds", "seed": 0,
                                                  "steps": 10, "b_cut": None}))
     with pytest.raises(ValueError, match="env='parkin'"):
