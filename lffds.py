@@ -686,10 +686,6 @@ def to_torch(x, device):
     return tensor.to(device, non_blocking=True)
 
 
-def stack_obs(observations):
-    return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
-
-
 def rng_state(rng):
     """A numpy Generator's state in types that torch.load(weights_only=True) accepts."""
     return json.dumps(rng.bit_generator.state)
@@ -761,7 +757,8 @@ def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
         while alive:
             if frames is not None and first == 0 and 0 in alive:
                 frames.append(wave[0].render())
-            actions = agent.act(to_torch(stack_obs([obs[i] for i in alive]), device), deterministic=True).cpu().numpy()
+            batch = {k: np.stack([obs[i][k] for i in alive]) for k in obs[0]}
+            actions = agent.act(to_torch(batch, device), deterministic=True).cpu().numpy()
             still = []
             for i, action in zip(alive, actions):
                 obs[i], reward, terminated, truncated, info = wave[i].step(action)
@@ -782,13 +779,6 @@ class Run:
     def __init__(self, folder):
         self.folder = folder
         self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
-
-    def check_new(self):
-        """A new run never replaces a folder that holds any run's file, finished or not."""
-        held = [name for name in self.FILES if os.path.lexists(os.path.join(self.folder, name))]
-        if held:
-            raise ValueError(f"{self.folder} holds a run ({', '.join(held)}): continue it with --resume, or choose "
-                             "another --out")
 
     def start(self, cfg, step, eval_step):
         """config.json with the current settings (the target steps too), and the CSVs cut to the rows the checkpoint
@@ -867,15 +857,17 @@ def load_file(path, kinds=FILE_KINDS):
 class Trainer:
     """SAC on one environment, written out in the order of the algorithm (see `train`)."""
 
-    def __init__(self, cfg, checkpoint=None):
-        """A new run in cfg.out, or the run that `checkpoint` (a loaded checkpoint.pt) continues."""
+    def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
         self.cfg = cfg = cfg.resolved()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.device = pick_device(cfg.device)
         self.run = Run(cfg.out)
-        if checkpoint is None:
-            self.run.check_new()
+        if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
+            held = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
+            if held:
+                raise ValueError(f"{cfg.out} holds a run ({', '.join(held)}): continue it with --resume, or choose "
+                                 "another --out")
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
@@ -1265,9 +1257,8 @@ def main(argv=None):
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
-# (IDM drivers with lane changes) and the ego (kinematic bicycle); the adapter sets the original's configuration, maps
-# the action, builds the paper's set observation in numpy (highway-env's own Kinematics observation goes through
-# pandas) and gives the original's reward or eq. (6). highway_env is imported only when the env is made.
+# and the ego; the adapter sets the original's configuration, maps the action, builds the set observation in numpy
+# (highway-env's Kinematics goes through pandas) and gives the original's reward or eq. (6).
 # ---------------------------------------------------------------------------------------------------------------------
 
 HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
@@ -1280,12 +1271,11 @@ HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (h
                     "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]}},
 }
 HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}  # highway-env's cheapest; never read
-# highway-env's reward (`HighwaySim._reward`) with the original's settings: -1 per collision plus
-# 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s, 0, 1), times 0 off the road.
+# highway-env's reward with the original's settings: -1 per collision plus 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s,
+# 0, 1), times 0 off the road.
 HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "right_lane_reward": 0.0,
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
-# highway-env config keys that would do nothing here, or change the original's reward.
-HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}
+HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
 
 
@@ -1312,10 +1302,9 @@ class HighwayEnv(gymnasium.Env):
     """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
 
     ## Description
-    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, lanes 4 m apart, y growing towards higher lane
-    indices) with 50 IDM vehicles; the agent drives the ego through traffic as fast as it can without crashing or
-    leaving the road. `self.sim` is highway-env's env, `self.vehicle` the ego (`position` m, `heading` rad,
-    `speed` m/s).
+    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, 4 m apart, y growing with the lane index) with
+    50 IDM vehicles; drive the ego through traffic as fast as it can without crashing or leaving the road.
+    `self.sim` is highway-env's env, `self.vehicle` the ego (`position` m, `heading` rad, `speed` m/s).
 
     ## Action Space
     `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong shape or a non-finite
@@ -1333,26 +1322,23 @@ class HighwayEnv(gymnasium.Env):
     | key | index | meaning |
     |---|---|---|
     | state | 0, 1 | ego x clipped to [-1, 1] (reads 1: the ego starts ~180 m down the road), ego y |
-    | state | 2, 3 | ego v_x, v_y (not clipped: the reward keeps paying above 30 m/s) |
+    | state | 2, 3 | ego v_x, v_y (not clipped) |
     | objects | i, 0 | presence, exactly 1.0 or 0.0 |
     | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego, not clipped |
 
-    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (the original's Kinematics default),
-    dx > -2 car lengths (-10 m); `see_behind=True` also shows the vehicles behind within 80 m. Present rows first,
-    nearest first (Euclidean; ties keep the simulator's order), then zero rows. N = vehicles_count +
-    controlled_vehicles - 1 = 50 (one slot per other vehicle); if more are seen, the nearest N are kept, with one
-    warning.
+    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (Kinematics' default), dx > -2 car lengths
+    (-10 m); `see_behind=True` also shows those behind within 80 m. Present rows first, nearest first (Euclidean;
+    ties keep the simulator's order), then zero rows. N = vehicles_count + controlled_vehicles - 1 = 50; if more are
+    seen, the nearest N are kept, with one warning.
 
     ## Rewards
-    `reward="original"` (default, the code behind Table II): highway-env's reward with collision -1,
-    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, and 0 on a step off the road. Not
-    reproduced: the original wrapper's -0.2 on steps "dangerously close" to another vehicle, whose definition is not
-    known to us. `reward="eq6"` (the paper's text): r = -1 on a failing step, else 0.4 v_x / 30 m/s with v_x the
-    velocity along the lane (not clipped, negative when driving backwards).
+    `reward="original"` (default, the code behind Table II): highway-env's reward, collision -1,
+    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road; without the
+    original wrapper's -0.2 when "dangerously close" (its definition is not known to us). `reward="eq6"` (the text):
+    r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity along the lane (negative when reversing).
 
     ## Starting State
-    highway-env's random traffic; the ego in a random lane, its speed then set to 15 m/s (the default 25 m/s start
-    tends to crash at once). Same seed, same episode, bit for bit.
+    highway-env's random traffic; the ego in a random lane at 15 m/s. Same seed, same episode, bit for bit.
 
     ## Episode End
     Terminated on a collision or off the road (more than half a lane outside the outer lanes; with
@@ -1361,15 +1347,14 @@ class HighwayEnv(gymnasium.Env):
 
     ## Arguments
     `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
-    "human"; other keywords override highway-env's config (HIGHWAY_CONFIG and its other defaults, e.g.
-    `vehicles_count`, `duration`); an unknown key raises ValueError. `action` must stay a two-axis ContinuousAction;
-    `observation` and the reward keys would change what this env computes and raise ValueError.
+    "human"; other keywords override highway-env's config (e.g. `vehicles_count`, `duration`); an unknown key raises
+    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
     V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
-    INITIAL_SPEED = 15.0  # m/s, ego speed after reset
+    INITIAL_SPEED = 15.0  # m/s, ego speed after reset (the default 25 m/s start tends to crash at once)
     POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
 
     def __init__(self, render_mode=None, reward="original", see_behind=False, **config):
@@ -1383,7 +1368,6 @@ class HighwayEnv(gymnasium.Env):
         self.config = highway_config(HighwaySim.default_config(), config)
         self.sim = HighwaySim(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION), render_mode=render_mode)
         self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
-
         r = HIGHWAY_CONFIG["observation"]["features_range"]
         self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
         self.scale = 1.0 / self.feature_range
@@ -1397,13 +1381,11 @@ class HighwayEnv(gymnasium.Env):
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     @property
-    def np_random(self):
-        """The simulator's generator, which draws the traffic of every reset (seeded by reset)."""
+    def np_random(self):  # the simulator's generator, which draws the traffic of every reset
         return self.sim.np_random
 
     @property
-    def vehicle(self):
-        """The ego vehicle (highway-env `Vehicle`)."""
+    def vehicle(self):  # the ego (highway-env `Vehicle`)
         return self.sim.vehicle
 
     def reset(self, *, seed=None, options=None):
@@ -1416,7 +1398,10 @@ class HighwayEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
-        accel, steer = self._check_action(action)
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action={action!r}: expected two finite numbers (accel, steer), shape (2,)")
+        accel, steer = np.clip(a, -1.0, 1.0).tolist()
         if accel > 0.0:
             accel *= self.POSITIVE_ACCEL_SCALE
         _, sim_reward, _, _, _ = self.sim.step(np.array([accel, steer]))
@@ -1428,33 +1413,19 @@ class HighwayEnv(gymnasium.Env):
             reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
         return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
 
-    def _check_action(self, action):
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (2,):
-            raise ValueError(f"action={action!r}: expected two numbers (accel, steer), shape (2,), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action={action!r}: expected finite values in [-1, 1]")
-        a = np.clip(a, -1.0, 1.0)
-        return float(a[0]), float(a[1])
-
     def _observe(self):
         """The observation dict (see the class docstring), from the simulator's vehicles."""
-        ego = self.sim.vehicle
-        road = self.sim.road
+        ego, road = self.sim.vehicle, self.sim.road
         ex, ey = ego.position
         evx, evy = ego.speed * math.cos(ego.heading), ego.speed * math.sin(ego.heading)
         state = np.array([min(1.0, max(-1.0, ex * self.scale[0])),
                           ey * self.scale[1], evx * self.scale[2], evy * self.scale[3]], np.float32)
-
         objects = np.zeros((self.slots, 5), np.float32)
         others = [v for v in road.vehicles if v is not ego] + road.objects
         if others:
             kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in others])
-            rel = np.empty((len(others), 4))
-            rel[:, 0] = kin[:, 0] - ex
-            rel[:, 1] = kin[:, 1] - ey
-            rel[:, 2] = kin[:, 2] * np.cos(kin[:, 3]) - evx
-            rel[:, 3] = kin[:, 2] * np.sin(kin[:, 3]) - evy
+            rel = np.column_stack([kin[:, 0] - ex, kin[:, 1] - ey, kin[:, 2] * np.cos(kin[:, 3]) - evx,
+                                   kin[:, 2] * np.sin(kin[:, 3]) - evy])  # dx, dy m; dv_x, dv_y m/s
             seen = np.abs(rel[:, 0]) < self.feature_range[0]
             if not self.see_behind:  # as Kinematics' see_behind=False (straight road: lane distance = dx)
                 seen &= rel[:, 0] > -2.0 * ego.LENGTH
@@ -1486,8 +1457,7 @@ class HighwayEnv(gymnasium.Env):
             from highway_env.envs.common.graphics import EnvViewer
 
             self.sim.viewer = EnvViewer(self.sim)
-            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing does not need:
-            # without this, headless frames come back black.
+            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing does not need
             self.sim.viewer.enabled = True
         return self.sim.render()
 
