@@ -777,12 +777,11 @@ class Run:
     FILES = ("config.json", "evals.csv", "train.csv", "checkpoint.pt", "agent.pt")
 
     def __init__(self, folder):
-        self.folder = folder
         self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
 
     def start(self, cfg, step, eval_step):
-        """config.json with the current settings (the target steps too), and the CSVs cut to the rows the checkpoint
-        has seen: those a killed run wrote after it will be written again."""
+        """config.json with the current settings, and the CSVs cut to the rows the checkpoint has seen (a killed run
+        writes the later ones again)."""
         write_atomic(self.config, json.dumps(config_dict(cfg), indent=2).encode())
         for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
@@ -921,8 +920,7 @@ class Trainer:
         if "cuda" in state["rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
         set_rng_state(self.rng, state["rng"]["numpy"])
-        # At step 0 the run starts as a new one does; saved at an episode end, the env's RNG continues exactly; saved
-        # mid-episode (a stop signal, a run's end), a new episode starts.
+        # step 0 starts as a new run; later the env's RNG continues (exactly, if saved at an episode end)
         self.obs, _ = self.env.reset(seed=self.cfg.seed)
         if self.step:
             set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
@@ -998,8 +996,7 @@ class Trainer:
         return None
 
     def on_signal(self, signum, frame):
-        """Stop after this step; an evaluation (no state to keep) at once. A second signal only repeats the request,
-        so a checkpoint being written is written whole."""
+        """Stop after this step, an evaluation at once; a second signal only repeats it (checkpoints stay whole)."""
         self.stop = signal.Signals(signum).name
         if self.evaluating:
             self.evaluating = False
@@ -1021,8 +1018,7 @@ class Trainer:
 
     # -- divergence --------------------------------------------------------------------------------------------------
     def check_finite(self):
-        """Raise unless the last update's losses and the parameters are finite. One host sync, so only before a
-        checkpoint or an evaluation; the actions are checked at every step."""
+        """Raise unless the last losses and the parameters are finite (a host sync: only before saves, evaluations)."""
         values = [torch.as_tensor(v) for v in (self.losses or {}).values()] + list(self.agent.parameters())
         if not torch.stack([torch.isfinite(v).all() for v in values]).all():
             raise self.diverged("loss or weight")
@@ -1084,9 +1080,7 @@ def flag(name):
     return "--" + name.replace("_", "-")
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows each option's default, except None ones (their help says what they fall back to)."""
-
+class _Help(argparse.ArgumentDefaultsHelpFormatter):  # no "(default: None)": those helps say their fallback
     def _get_help_string(self, action):
         return action.help if action.default is None else super()._get_help_string(action)
 
@@ -1145,8 +1139,7 @@ def resume_config(settings):
     """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE ones given in
     `settings`; a given setting of any other kind must equal the saved one."""
     folder = settings.get("out") or config_from_dict(settings).resolved().out
-    path = Run(folder).checkpoint
-    state = load_file(path, ("lffds-checkpoint",))
+    state = load_file(Run(folder).checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
     differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
               if k not in RESUMABLE and saved.get(k) != v]
@@ -1555,9 +1548,9 @@ def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
 
 
 def load_runs(paths):
-    """The runs in `paths` (run folders, or folders searched for them): one dict per run with its path, config, env,
-    extractor, seed, steps, b_cut and evals (evals.csv's columns as arrays, empty cells NaN). A run found twice (the
-    same env, extractor, seed and b_cut: a copy) counts once, as the furthest evaluated, with a warning."""
+    """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env, extractor, seed,
+    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A copy of a run (same env, extractor, seed and
+    b_cut) counts once, as the furthest evaluated, with a warning."""
     folders = {}
     for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
         configs = [root / "config.json"] if (root / "config.json").is_file() else sorted(root.rglob("config.json"))
@@ -1671,10 +1664,9 @@ def _curve_table(groups, metric, decimals):
 
 
 def report(paths, out_dir, n_boot=50_000, seed=0):
-    """Aggregate the runs under `paths` into Tables II, IV, V and the data of Fig. 4-6, write them to out_dir/report.md
-    with the figures fig4_return.png, fig5_countryroad.png (with Country Road runs) and fig6_bcut.png (with runs of one
-    extractor at several b_cut), and return the Markdown text. Cells: IQM over runs [95 % CI] (n runs, evaluation
-    step(s)); n_boot and seed set the bootstrap of every cell."""
+    """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
+    figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
+    Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
@@ -1788,10 +1780,9 @@ def _plot_bcut(sweeps, out_png):
 
 
 def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
-    """Fig. 7: the item encoder phi alone on a grid of single-object positions over extent (x_min, x_max, y_min, y_max)
-    m, vehicle frame (x forward, y left). features_fn maps (M, 2) positions (x, y) m to phi's (M, F) input rows.
-    Returns (index, magnitude), both (resolution, resolution): row i is x = linspace(x_min, x_max)[i], column j is
-    y = linspace(y_min, y_max)[j]; index = which of phi's first n_features outputs is largest, magnitude its value."""
+    """Fig. 7: phi alone on a grid of one-object positions over extent (x_min, x_max, y_min, y_max) m, vehicle frame;
+    features_fn maps (M, 2) positions (x, y) m to phi's input rows. Returns (index, magnitude) of the largest of phi's
+    first n_features outputs, (resolution, resolution): [i, j] at x = linspace(x_min, x_max)[i], y likewise [j]."""
     x_min, x_max, y_min, y_max = extent
     gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution), np.linspace(y_min, y_max, resolution), indexing="ij")
     features = np.asarray(features_fn(np.stack([gx.ravel(), gy.ravel()], axis=1)), np.float32)
