@@ -759,13 +759,11 @@ def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
                 frames.append(wave[0].render())
             batch = {k: np.stack([obs[i][k] for i in alive]) for k in obs[0]}
             actions = agent.act(to_torch(batch, device), deterministic=True).cpu().numpy()
-            still = []
-            for i, action in zip(alive, actions):
+            for i, action in zip(list(alive), actions):
                 obs[i], reward, terminated, truncated, info = wave[i].step(action)
                 stats[i].add(reward, info)
-                if not (terminated or truncated):
-                    still.append(i)
-            alive = still
+                if terminated or truncated:
+                    alive.remove(i)
         episodes += stats
     agent.train()
     return summarise(step, episodes)
