@@ -1643,14 +1643,14 @@ def _markdown_table(header, rows):
                      + ["| " + " | ".join(row) + " |" for row in rows])
 
 
-def _agent_table(groups, extractors, decimals):
-    """Rows: agents of `extractors` with data; columns: envs with data (Tables II and V)."""
+def _agent_table(groups, extractors, title):
+    """The section `title` of Tables II and V: final returns, rows agents of `extractors`, columns envs; [] if empty."""
     chosen = [g for g in groups if g["extractor"] in extractors and g["final"]["return_mean"]]
     envs = [e for e in REPORT_ENVS if any(g["env"] == e for g in chosen)]
-    cells = {(g["label"], g["env"]): _format(g["final"]["return_mean"], decimals) for g in chosen}
+    cells = {(g["label"], g["env"]): _format(g["final"]["return_mean"], 2) for g in chosen}
     labels = sorted({g["label"]: g["order"] for g in chosen}.items(), key=lambda kv: kv[1])
     rows = [[label] + [cells.get((label, env), "-") for env in envs] for label, _ in labels]
-    return _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows) if rows else None
+    return ["", f"## {title}", "", _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows)] if rows else []
 
 
 def _curve_table(groups, metric, decimals):
@@ -1687,17 +1687,13 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     skipped = [r for r in runs if not r["evals"]["step"].size]
     if skipped:
         text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
-    table2 = _agent_table(groups, TABLE2_ROWS, 2)
-    if table2:
-        text += ["", "## Table II: final evaluation return", "", table2]
+    text += _agent_table(groups, TABLE2_ROWS, "Table II: final evaluation return")
     pose_agents = [g for g in groups if g["env"] == "parking" and any(g["final"][m] for m, _, _ in TABLE4_METRICS)]
     if pose_agents:
         rows = [[title] + [_format(g["final"][m], d) for g in pose_agents] for m, title, d in TABLE4_METRICS]
         text += ["", "## Table IV: final pose on Parking", "",
                  _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
-    table5 = _agent_table(groups, TABLE5_ROWS, 2)
-    if table5:
-        text += ["", "## Table V: Fourier variants, final evaluation return", "", table5]
+    text += _agent_table(groups, TABLE5_ROWS, "Table V: Fourier variants, final evaluation return")
 
     panels = []
     for env in [e for e in REPORT_ENVS if any(g["env"] == e for g in groups)]:
