@@ -1272,8 +1272,7 @@ HIGHWAY_REWARDS = ("original", "eq6")
 
 def highway_config(sim_defaults, overrides):
     """HIGHWAY_CONFIG with `overrides` applied, validated against highway-env's config keys."""
-    config = copy.deepcopy(sim_defaults)
-    config.update(copy.deepcopy(HIGHWAY_CONFIG), **copy.deepcopy(HIGHWAY_ORIGINAL_REWARD))
+    config = copy.deepcopy({**sim_defaults, **HIGHWAY_CONFIG, **HIGHWAY_ORIGINAL_REWARD})
     for key, value in overrides.items():
         if key in HIGHWAY_OWN_KEYS:
             raise ValueError(f"{key}={value!r}: expected no such key, HighwayEnv computes its own observation and "
