@@ -1,13 +1,10 @@
 """lffds: Learned Fourier Features + Deep Sets for automotive RL, with a compact SAC.
 
-A readable, fast re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature
-Extractors in Automotive Reinforcement Learning" (ITSC 2023). Top to bottom, the method: the configuration (every
-hyper-parameter with the paper's default, one table of the per-env facts), the feature extractors (the LFF layer of
-eq. (4)-(5) and Deep Sets of eq. (3), then the baselines Flat, CNN, Positional+DS, SIREN+DS), Soft Actor-Critic with
-Ornstein-Uhlenbeck noise, the replay buffer, training (evaluation, run folder, checkpoints, the loop), the command
-line and main(). The method ends there; the appendix after it is not the method: the highway-env adapter, the
-benchmark and the experiments (tables, figures). Parking and Country Road are parking.py and countryroad.py;
-importing lffds registers their gymnasium ids `lffds/Parking-v0` and `lffds/CountryRoad-v0`.
+A re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature Extractors in
+Automotive Reinforcement Learning" (ITSC 2023). The method, top to bottom: the configuration, the feature extractors
+(LFF of eq. (4)-(5), Deep Sets of eq. (3), the baselines), SAC with OU noise, the replay buffer, training and the
+command line. The appendix: the highway-env adapter, the benchmark and the experiments. Parking and Country Road are
+parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and `lffds/CountryRoad-v0`.
 
     python lffds.py --env parking                             # train LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -125,8 +122,7 @@ class Config:
     env_kw: tuple[str, ...] = _opt((), "environment keyword override KEY=VALUE (repeatable)")
 
     def resolved(self):
-        """The config with the per-env defaults of ENV_FACTS filled in. Refuses unknown names, and values that
-        cannot run or would fail hours in (a crash, non-finite actions)."""
+        """The config with the per-env defaults of ENV_FACTS filled in; refuses unknown names."""
         c = dataclasses.replace(self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw))
         for name, choices in CHOICES.items():
             _check_choice(name, getattr(c, name), choices)
@@ -138,16 +134,6 @@ class Config:
             c.final_eval_episodes = facts.final_eval_episodes or c.eval_episodes
         c.out = c.out or os.path.join("runs", f"{c.env}-{c.extractor}-s{c.seed}")
         _check("grid_cell", c.grid_cell, c.grid_cell is None or c.extractor == "cnn", "only with --extractor cnn")
-        for names, ok, accepted in (
-                (("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "final_eval_episodes",
-                  "checkpoint_every", "threads"), lambda v: v > 0, "a positive integer"),
-                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),
-                 lambda v: 0 < v < float(np.finfo(np.float32).max), "a positive float32 number"),
-                (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
-                (("learning_starts", "seed", "eval_seed"), lambda v: v >= 0, "an integer >= 0")):
-            for name in names:
-                _check(name, getattr(c, name), getattr(c, name) is None or ok(getattr(c, name)), accepted)
-        _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
         env_overrides(c)
         return c
 
@@ -594,12 +580,8 @@ class OUNoise:
 # ---------------------------------------------------------------------------------------------------------------------
 
 class ReplayBuffer:
-    """A ring of observation slots; transition i goes from slot i to slot i + 1.
-
-    The observation after a step is stored once, as the start of the next transition. Only an episode's final
-    observation needs a slot of its own (it starts no transition), so the ring has 1 % more slots than transitions,
-    plus two. valid[i] marks the slots that start one.
-    """
+    """A ring of observation slots; transition i goes from slot i to slot i + 1, so each observation is stored once.
+    An episode's final observation starts no transition (valid[i] False): the ring has 1 % more slots, plus two."""
 
     def __init__(self, capacity, observation_space, action_dim, seed=0):
         self.slots = capacity + capacity // 100 + 2
@@ -644,8 +626,7 @@ class ReplayBuffer:
         self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
 
     def end_episode(self):
-        """End the stored episode here (training stopped mid-episode): the next add starts a new one, and the last
-        observation keeps its slot as the end of the last transition."""
+        """End the stored episode here (training stopped mid-episode): the next add starts a new one."""
         if not self.episode_start:
             self.pos, self.episode_start = (self.pos + 1) % self.slots, True
 
@@ -704,10 +685,6 @@ def to_torch(x, device):
     if torch.device(device).type == "cuda":  # from pinned memory the copy does not stall the host
         tensor = tensor.pin_memory()
     return tensor.to(device, non_blocking=True)
-
-
-def stack_obs(observations):
-    return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
 
 
 def rng_state(rng):
@@ -781,14 +758,13 @@ def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
         while alive:
             if frames is not None and first == 0 and 0 in alive:
                 frames.append(wave[0].render())
-            actions = agent.act(to_torch(stack_obs([obs[i] for i in alive]), device), deterministic=True).cpu().numpy()
-            still = []
-            for i, action in zip(alive, actions):
+            batch = {k: np.stack([obs[i][k] for i in alive]) for k in obs[0]}
+            actions = agent.act(to_torch(batch, device), deterministic=True).cpu().numpy()
+            for i, action in zip(list(alive), actions):
                 obs[i], reward, terminated, truncated, info = wave[i].step(action)
                 stats[i].add(reward, info)
-                if not (terminated or truncated):
-                    still.append(i)
-            alive = still
+                if terminated or truncated:
+                    alive.remove(i)
         episodes += stats
     agent.train()
     return summarise(step, episodes)
@@ -800,19 +776,11 @@ class Run:
     FILES = ("config.json", "evals.csv", "train.csv", "checkpoint.pt", "agent.pt")
 
     def __init__(self, folder):
-        self.folder = folder
         self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
 
-    def check_new(self):
-        """A new run never replaces a folder that holds any run's file, finished or not."""
-        held = [name for name in self.FILES if os.path.lexists(os.path.join(self.folder, name))]
-        if held:
-            raise ValueError(f"{self.folder} holds a run ({', '.join(held)}): continue it with --resume, or choose "
-                             "another --out")
-
     def start(self, cfg, step, eval_step):
-        """config.json with the current settings (the target steps too), and the CSVs cut to the rows the checkpoint
-        has seen: those a killed run wrote after it will be written again."""
+        """config.json with the current settings, and the CSVs cut to the rows the checkpoint has seen (a killed run
+        writes the later ones again)."""
         write_atomic(self.config, json.dumps(config_dict(cfg), indent=2).encode())
         for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
@@ -826,26 +794,19 @@ class Run:
 
 
 def csv_rows(path):
-    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed
-    mid-row)."""
-    try:
-        with open(path, newline="") as f:
-            text = f.read()
-        return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
-    except (UnicodeDecodeError, csv.Error) as e:
-        raise ValueError(f"{path}: not a CSV file of this program ({e})") from None
+    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed)."""
+    with open(path, newline="") as f:
+        text = f.read()
+    return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
 
 
 def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-def config_from_dict(values, source="the command line"):
+def config_from_dict(values):
     """The Config of config_dict's values (lists back to tuples)."""
-    try:
-        return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-    except TypeError as e:
-        raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
+    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
 def write_atomic(path, *chunks):
@@ -883,10 +844,8 @@ def load_file(path, kinds=FILE_KINDS):
         raise ValueError(f"{path}: not an lffds checkpoint or agent file") from None
     if kind not in kinds:
         raise ValueError(f"{path}: an {kind} file, expected {' or '.join(kinds)}")
-    if len(payload) != size:
-        raise ValueError(f"{path}: truncated or corrupted: {len(payload):,} bytes, {size:,} written")
-    if hashlib.sha256(payload).hexdigest() != digest:
-        raise ValueError(f"{path}: corrupted: its SHA-256 differs from the one written with it")
+    if len(payload) != size or hashlib.sha256(payload).hexdigest() != digest:
+        raise ValueError(f"{path}: truncated or corrupted: its length or SHA-256 differs from the one written with it")
     try:
         return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
@@ -896,15 +855,17 @@ def load_file(path, kinds=FILE_KINDS):
 class Trainer:
     """SAC on one environment, written out in the order of the algorithm (see `train`)."""
 
-    def __init__(self, cfg, checkpoint=None):
-        """A new run in cfg.out, or the run that `checkpoint` (a loaded checkpoint.pt) continues."""
+    def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
         self.cfg = cfg = cfg.resolved()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         self.device = pick_device(cfg.device)
         self.run = Run(cfg.out)
-        if checkpoint is None:
-            self.run.check_new()
+        if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
+            held = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
+            if held:
+                raise ValueError(f"{cfg.out} holds a run ({', '.join(held)}): continue it with --resume, or choose "
+                                 "another --out")
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
@@ -958,8 +919,7 @@ class Trainer:
         if "cuda" in state["rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["rng"]["cuda"])
         set_rng_state(self.rng, state["rng"]["numpy"])
-        # At step 0 the run starts as a new one does; saved at an episode end, the env's RNG continues exactly; saved
-        # mid-episode (a stop signal, a run's end), a new episode starts.
+        # step 0 starts as a new run; later the env's RNG continues (exactly, if saved at an episode end)
         self.obs, _ = self.env.reset(seed=self.cfg.seed)
         if self.step:
             set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
@@ -1035,8 +995,7 @@ class Trainer:
         return None
 
     def on_signal(self, signum, frame):
-        """Stop after this step; an evaluation (no state to keep) at once. A second signal only repeats the request,
-        so a checkpoint being written is written whole."""
+        """Stop after this step, an evaluation at once; a second signal only repeats it (checkpoints stay whole)."""
         self.stop = signal.Signals(signum).name
         if self.evaluating:
             self.evaluating = False
@@ -1058,8 +1017,7 @@ class Trainer:
 
     # -- divergence --------------------------------------------------------------------------------------------------
     def check_finite(self):
-        """Raise unless the last update's losses and the parameters are finite. One host sync, so only before a
-        checkpoint or an evaluation; the actions are checked at every step."""
+        """Raise unless the last losses and the parameters are finite (a host sync: only before saves, evaluations)."""
         values = [torch.as_tensor(v) for v in (self.losses or {}).values()] + list(self.agent.parameters())
         if not torch.stack([torch.isfinite(v).all() for v in values]).all():
             raise self.diverged("loss or weight")
@@ -1097,7 +1055,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords, other fields replaced by
     `changes`) and its env."""
     state = load_file(path)
-    saved = config_from_dict(state["config"], path)
+    saved = config_from_dict(state["config"])
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
@@ -1121,9 +1079,7 @@ def flag(name):
     return "--" + name.replace("_", "-")
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows each option's default, except None ones (their help says what they fall back to)."""
-
+class _Help(argparse.ArgumentDefaultsHelpFormatter):  # no "(default: None)": those helps say their fallback
     def _get_help_string(self, action):
         return action.help if action.default is None else super()._get_help_string(action)
 
@@ -1182,8 +1138,7 @@ def resume_config(settings):
     """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE ones given in
     `settings`; a given setting of any other kind must equal the saved one."""
     folder = settings.get("out") or config_from_dict(settings).resolved().out
-    path = Run(folder).checkpoint
-    state = load_file(path, ("lffds-checkpoint",))
+    state = load_file(Run(folder).checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
     differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
               if k not in RESUMABLE and saved.get(k) != v]
@@ -1191,7 +1146,7 @@ def resume_config(settings):
         raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
                          f"{', '.join(map(flag, RESUMABLE))} may change")
     resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
-    cfg = config_from_dict({**saved, **resumable, "out": folder}, path).resolved()
+    cfg = config_from_dict({**saved, **resumable, "out": folder}).resolved()
     if state["step"] > cfg.steps:
         raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
     return cfg, state
@@ -1294,9 +1249,8 @@ def main(argv=None):
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
-# (IDM drivers with lane changes) and the ego (kinematic bicycle); the adapter sets the original's configuration, maps
-# the action, builds the paper's set observation in numpy (highway-env's own Kinematics observation goes through
-# pandas) and gives the original's reward or eq. (6). highway_env is imported only when the env is made.
+# and the ego; the adapter sets the original's configuration, maps the action, builds the set observation in numpy
+# (highway-env's Kinematics goes through pandas) and gives the original's reward or eq. (6).
 # ---------------------------------------------------------------------------------------------------------------------
 
 HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
@@ -1309,19 +1263,17 @@ HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (h
                     "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]}},
 }
 HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}  # highway-env's cheapest; never read
-# highway-env's reward (`HighwaySim._reward`) with the original's settings: -1 per collision plus
-# 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s, 0, 1), times 0 off the road.
+# highway-env's reward with the original's settings: -1 per collision plus 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s,
+# 0, 1), times 0 off the road.
 HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "right_lane_reward": 0.0,
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
-# highway-env config keys that would do nothing here, or change the original's reward.
-HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}
+HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
 
 
 def highway_config(sim_defaults, overrides):
     """HIGHWAY_CONFIG with `overrides` applied, validated against highway-env's config keys."""
-    config = copy.deepcopy(sim_defaults)
-    config.update(copy.deepcopy(HIGHWAY_CONFIG), **copy.deepcopy(HIGHWAY_ORIGINAL_REWARD))
+    config = copy.deepcopy({**sim_defaults, **HIGHWAY_CONFIG, **HIGHWAY_ORIGINAL_REWARD})
     for key, value in overrides.items():
         if key in HIGHWAY_OWN_KEYS:
             raise ValueError(f"{key}={value!r}: expected no such key, HighwayEnv computes its own observation and "
@@ -1341,10 +1293,9 @@ class HighwayEnv(gymnasium.Env):
     """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
 
     ## Description
-    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, lanes 4 m apart, y growing towards higher lane
-    indices) with 50 IDM vehicles; the agent drives the ego through traffic as fast as it can without crashing or
-    leaving the road. `self.sim` is highway-env's env, `self.vehicle` the ego (`position` m, `heading` rad,
-    `speed` m/s).
+    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, 4 m apart, y growing with the lane index) with
+    50 IDM vehicles; drive the ego through traffic as fast as it can without crashing or leaving the road.
+    `self.sim` is highway-env's env, `self.vehicle` the ego (`position` m, `heading` rad, `speed` m/s).
 
     ## Action Space
     `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong shape or a non-finite
@@ -1362,26 +1313,23 @@ class HighwayEnv(gymnasium.Env):
     | key | index | meaning |
     |---|---|---|
     | state | 0, 1 | ego x clipped to [-1, 1] (reads 1: the ego starts ~180 m down the road), ego y |
-    | state | 2, 3 | ego v_x, v_y (not clipped: the reward keeps paying above 30 m/s) |
+    | state | 2, 3 | ego v_x, v_y (not clipped) |
     | objects | i, 0 | presence, exactly 1.0 or 0.0 |
     | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego, not clipped |
 
-    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (the original's Kinematics default),
-    dx > -2 car lengths (-10 m); `see_behind=True` also shows the vehicles behind within 80 m. Present rows first,
-    nearest first (Euclidean; ties keep the simulator's order), then zero rows. N = vehicles_count +
-    controlled_vehicles - 1 = 50 (one slot per other vehicle); if more are seen, the nearest N are kept, with one
-    warning.
+    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (Kinematics' default), dx > -2 car lengths
+    (-10 m); `see_behind=True` also shows those behind within 80 m. Present rows first, nearest first (Euclidean;
+    ties keep the simulator's order), then zero rows. N = vehicles_count + controlled_vehicles - 1 = 50; if more are
+    seen, the nearest N are kept, with one warning.
 
     ## Rewards
-    `reward="original"` (default, the code behind Table II): highway-env's reward with collision -1,
-    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, and 0 on a step off the road. Not
-    reproduced: the original wrapper's -0.2 on steps "dangerously close" to another vehicle, whose definition is not
-    known to us. `reward="eq6"` (the paper's text): r = -1 on a failing step, else 0.4 v_x / 30 m/s with v_x the
-    velocity along the lane (not clipped, negative when driving backwards).
+    `reward="original"` (default, the code behind Table II): highway-env's reward, collision -1,
+    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road; without the
+    original wrapper's -0.2 when "dangerously close" (its definition is not known to us). `reward="eq6"` (the text):
+    r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity along the lane (negative when reversing).
 
     ## Starting State
-    highway-env's random traffic; the ego in a random lane, its speed then set to 15 m/s (the default 25 m/s start
-    tends to crash at once). Same seed, same episode, bit for bit.
+    highway-env's random traffic; the ego in a random lane at 15 m/s. Same seed, same episode, bit for bit.
 
     ## Episode End
     Terminated on a collision or off the road (more than half a lane outside the outer lanes; with
@@ -1390,15 +1338,14 @@ class HighwayEnv(gymnasium.Env):
 
     ## Arguments
     `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
-    "human"; other keywords override highway-env's config (HIGHWAY_CONFIG and its other defaults, e.g.
-    `vehicles_count`, `duration`); an unknown key raises ValueError. `action` must stay a two-axis ContinuousAction;
-    `observation` and the reward keys would change what this env computes and raise ValueError.
+    "human"; other keywords override highway-env's config (e.g. `vehicles_count`, `duration`); an unknown key raises
+    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
     V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
-    INITIAL_SPEED = 15.0  # m/s, ego speed after reset
+    INITIAL_SPEED = 15.0  # m/s, ego speed after reset (the default 25 m/s start tends to crash at once)
     POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
 
     def __init__(self, render_mode=None, reward="original", see_behind=False, **config):
@@ -1408,13 +1355,10 @@ class HighwayEnv(gymnasium.Env):
             raise ValueError(f"render_mode={render_mode!r}: expected None, 'rgb_array' or 'human'")
         if reward not in HIGHWAY_REWARDS:
             raise ValueError(f"reward={reward!r}: expected one of {', '.join(HIGHWAY_REWARDS)}")
-        if not isinstance(see_behind, bool):
-            raise ValueError(f"see_behind={see_behind!r}: expected True or False")
         self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
         self.config = highway_config(HighwaySim.default_config(), config)
         self.sim = HighwaySim(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION), render_mode=render_mode)
         self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
-
         r = HIGHWAY_CONFIG["observation"]["features_range"]
         self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
         self.scale = 1.0 / self.feature_range
@@ -1428,13 +1372,11 @@ class HighwayEnv(gymnasium.Env):
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     @property
-    def np_random(self):
-        """The simulator's generator, which draws the traffic of every reset (seeded by reset)."""
+    def np_random(self):  # the simulator's generator, which draws the traffic of every reset
         return self.sim.np_random
 
     @property
-    def vehicle(self):
-        """The ego vehicle (highway-env `Vehicle`)."""
+    def vehicle(self):  # the ego (highway-env `Vehicle`)
         return self.sim.vehicle
 
     def reset(self, *, seed=None, options=None):
@@ -1447,7 +1389,10 @@ class HighwayEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
-        accel, steer = self._check_action(action)
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action={action!r}: expected two finite numbers (accel, steer), shape (2,)")
+        accel, steer = np.clip(a, -1.0, 1.0).tolist()
         if accel > 0.0:
             accel *= self.POSITIVE_ACCEL_SCALE
         _, sim_reward, _, _, _ = self.sim.step(np.array([accel, steer]))
@@ -1459,33 +1404,19 @@ class HighwayEnv(gymnasium.Env):
             reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
         return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
 
-    def _check_action(self, action):
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (2,):
-            raise ValueError(f"action={action!r}: expected two numbers (accel, steer), shape (2,), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action={action!r}: expected finite values in [-1, 1]")
-        a = np.clip(a, -1.0, 1.0)
-        return float(a[0]), float(a[1])
-
     def _observe(self):
         """The observation dict (see the class docstring), from the simulator's vehicles."""
-        ego = self.sim.vehicle
-        road = self.sim.road
+        ego, road = self.sim.vehicle, self.sim.road
         ex, ey = ego.position
         evx, evy = ego.speed * math.cos(ego.heading), ego.speed * math.sin(ego.heading)
         state = np.array([min(1.0, max(-1.0, ex * self.scale[0])),
                           ey * self.scale[1], evx * self.scale[2], evy * self.scale[3]], np.float32)
-
         objects = np.zeros((self.slots, 5), np.float32)
         others = [v for v in road.vehicles if v is not ego] + road.objects
         if others:
             kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in others])
-            rel = np.empty((len(others), 4))
-            rel[:, 0] = kin[:, 0] - ex
-            rel[:, 1] = kin[:, 1] - ey
-            rel[:, 2] = kin[:, 2] * np.cos(kin[:, 3]) - evx
-            rel[:, 3] = kin[:, 2] * np.sin(kin[:, 3]) - evy
+            rel = np.column_stack([kin[:, 0] - ex, kin[:, 1] - ey, kin[:, 2] * np.cos(kin[:, 3]) - evx,
+                                   kin[:, 2] * np.sin(kin[:, 3]) - evy])  # dx, dy m; dv_x, dv_y m/s
             seen = np.abs(rel[:, 0]) < self.feature_range[0]
             if not self.see_behind:  # as Kinematics' see_behind=False (straight road: lane distance = dx)
                 seen &= rel[:, 0] > -2.0 * ego.LENGTH
@@ -1517,8 +1448,7 @@ class HighwayEnv(gymnasium.Env):
             from highway_env.envs.common.graphics import EnvViewer
 
             self.sim.viewer = EnvViewer(self.sim)
-            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing does not need:
-            # without this, headless frames come back black.
+            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing does not need
             self.sim.viewer.enabled = True
         return self.sim.render()
 
@@ -1606,25 +1536,19 @@ def iqm(scores):
     return x[..., k:n - k].mean(axis=-1)
 
 
-def mean_task_iqm(scores_per_task):
-    """The aggregate over tasks: the mean of each task's IQM (arrays of shape (..., n_task))."""
-    return np.mean([iqm(s) for s in scores_per_task], axis=0)
-
-
-def stratified_bootstrap_ci(scores_per_task, n_boot=50_000, ci=0.95, seed=0):
-    """(point, low, high): mean_task_iqm of the per-task run scores and the central `ci` of its bootstrap distribution
-    (rliable's percentile interval). Stratified: each resample draws every task's runs from that task alone."""
-    rng = np.random.default_rng(seed)
-    tasks = [np.asarray(s, dtype=float) for s in scores_per_task]
-    boot = mean_task_iqm([t[rng.integers(0, t.size, size=(n_boot, t.size))] for t in tasks])
+def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
+    """(point, low, high): the IQM of the run scores and the central `ci` of its bootstrap distribution (rliable's
+    percentile interval; each report cell is one task, so rliable's stratified bootstrap is this plain one)."""
+    x = np.asarray(scores, dtype=float)
+    boot = iqm(x[np.random.default_rng(seed).integers(0, x.size, size=(n_boot, x.size))])
     low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
-    return float(mean_task_iqm(tasks)), float(low), float(high)
+    return float(iqm(x)), float(low), float(high)
 
 
 def load_runs(paths):
-    """The runs in `paths` (run folders, or folders searched for them): one dict per run with its path, config, env,
-    extractor, seed, steps, b_cut and evals (evals.csv's columns as arrays, empty cells NaN). A run found twice (the
-    same env, extractor, seed and b_cut: a copy) counts once, as the furthest evaluated, with a warning."""
+    """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env, extractor, seed,
+    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A copy of a run (same env, extractor, seed and
+    b_cut) counts once, as the furthest evaluated, with a warning."""
     folders = {}
     for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
         configs = [root / "config.json"] if (root / "config.json").is_file() else sorted(root.rglob("config.json"))
@@ -1644,21 +1568,13 @@ def load_runs(paths):
 
 
 def _load_run(folder):
-    path = folder / "config.json"
-    try:
-        config = json.loads(path.read_text())
-    except ValueError as e:  # not JSON, or not text
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-    get = config.get if isinstance(config, dict) else {}.get
-    if get("env") not in ENVS or get("extractor") not in EXTRACTORS:
-        raise ValueError(f"{path}: env={get('env')!r}, extractor={get('extractor')!r}: expected an lffds run's config")
-    path = folder / "evals.csv"
-    header, *rows = csv_rows(path) or [EVAL_HEADER]
-    try:
-        evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
-                 for i, c in enumerate(header) if c != "returns"}
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    config = json.loads((folder / "config.json").read_text())
+    if config.get("env") not in ENVS or config.get("extractor") not in EXTRACTORS:
+        raise ValueError(f"{folder / 'config.json'}: env={config.get('env')!r}, extractor={config.get('extractor')!r}: "
+                         "expected an lffds run's config")
+    header, *rows = csv_rows(folder / "evals.csv") or [EVAL_HEADER]
+    evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
+             for i, c in enumerate(header) if c != "returns"}
     evals["step"] = evals["step"].astype(np.int64)
     b_cut = None if config["b_cut"] is None else float(config["b_cut"])
     return {"path": folder, "config": config, "env": config["env"], "extractor": config["extractor"],
@@ -1691,7 +1607,7 @@ def _cell(pairs, n_boot, seed):
     if not pairs:
         return None
     steps, values = zip(*pairs)
-    point, low, high = stratified_bootstrap_ci([values], n_boot, seed=seed)
+    point, low, high = bootstrap_ci(values, n_boot, seed=seed)
     return {"point": point, "low": low, "high": high, "n": len(values), "steps": (int(min(steps)), int(max(steps)))}
 
 
@@ -1727,14 +1643,14 @@ def _markdown_table(header, rows):
                      + ["| " + " | ".join(row) + " |" for row in rows])
 
 
-def _agent_table(groups, extractors, decimals):
-    """Rows: agents of `extractors` with data; columns: envs with data (Tables II and V)."""
+def _agent_table(groups, extractors, title):
+    """The section `title` of Tables II and V: final returns, rows agents of `extractors`, columns envs; [] if empty."""
     chosen = [g for g in groups if g["extractor"] in extractors and g["final"]["return_mean"]]
     envs = [e for e in REPORT_ENVS if any(g["env"] == e for g in chosen)]
-    cells = {(g["label"], g["env"]): _format(g["final"]["return_mean"], decimals) for g in chosen}
+    cells = {(g["label"], g["env"]): _format(g["final"]["return_mean"], 2) for g in chosen}
     labels = sorted({g["label"]: g["order"] for g in chosen}.items(), key=lambda kv: kv[1])
     rows = [[label] + [cells.get((label, env), "-") for env in envs] for label, _ in labels]
-    return _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows) if rows else None
+    return ["", f"## {title}", "", _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows)] if rows else []
 
 
 def _curve_table(groups, metric, decimals):
@@ -1746,10 +1662,9 @@ def _curve_table(groups, metric, decimals):
 
 
 def report(paths, out_dir, n_boot=50_000, seed=0):
-    """Aggregate the runs under `paths` into Tables II, IV, V and the data of Fig. 4-6, write them to out_dir/report.md
-    with the figures fig4_return.png, fig5_countryroad.png (with Country Road runs) and fig6_bcut.png (with runs of one
-    extractor at several b_cut), and return the Markdown text. Cells: IQM over runs [95 % CI] (n runs, evaluation
-    step(s)); n_boot and seed set the bootstrap of every cell."""
+    """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
+    figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
+    Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
@@ -1772,17 +1687,13 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     skipped = [r for r in runs if not r["evals"]["step"].size]
     if skipped:
         text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
-    table2 = _agent_table(groups, TABLE2_ROWS, 2)
-    if table2:
-        text += ["", "## Table II: final evaluation return", "", table2]
+    text += _agent_table(groups, TABLE2_ROWS, "Table II: final evaluation return")
     pose_agents = [g for g in groups if g["env"] == "parking" and any(g["final"][m] for m, _, _ in TABLE4_METRICS)]
     if pose_agents:
         rows = [[title] + [_format(g["final"][m], d) for g in pose_agents] for m, title, d in TABLE4_METRICS]
         text += ["", "## Table IV: final pose on Parking", "",
                  _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
-    table5 = _agent_table(groups, TABLE5_ROWS, 2)
-    if table5:
-        text += ["", "## Table V: Fourier variants, final evaluation return", "", table5]
+    text += _agent_table(groups, TABLE5_ROWS, "Table V: Fourier variants, final evaluation return")
 
     panels = []
     for env in [e for e in REPORT_ENVS if any(g["env"] == e for g in groups)]:
@@ -1863,10 +1774,9 @@ def _plot_bcut(sweeps, out_png):
 
 
 def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
-    """Fig. 7: the item encoder phi alone on a grid of single-object positions over extent (x_min, x_max, y_min, y_max)
-    m, vehicle frame (x forward, y left). features_fn maps (M, 2) positions (x, y) m to phi's (M, F) input rows.
-    Returns (index, magnitude), both (resolution, resolution): row i is x = linspace(x_min, x_max)[i], column j is
-    y = linspace(y_min, y_max)[j]; index = which of phi's first n_features outputs is largest, magnitude its value."""
+    """Fig. 7: phi alone on a grid of one-object positions over extent (x_min, x_max, y_min, y_max) m, vehicle frame;
+    features_fn maps (M, 2) positions (x, y) m to phi's input rows. Returns (index, magnitude) of the largest of phi's
+    first n_features outputs, (resolution, resolution): [i, j] at x = linspace(x_min, x_max)[i], y likewise [j]."""
     x_min, x_max, y_min, y_max = extent
     gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution), np.linspace(y_min, y_max, resolution), indexing="ij")
     features = np.asarray(features_fn(np.stack([gx.ravel(), gy.ravel()], axis=1)), np.float32)
