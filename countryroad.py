@@ -11,6 +11,7 @@ only (pygame to render, matplotlib to plot tracks). Importing it registers ``lff
 
 import argparse
 import math
+import numbers
 import time
 import warnings
 
@@ -42,6 +43,7 @@ VIEW_SCALE = 60.0  # m, max |bbox|: positions are divided by it
 K_CONE, K_SPEED = 0.2, 0.01  # reward per cone hit, per m/s along the track
 CHORD = 0.5  # m: the track direction is the centre line's chord over the next 0.5 m
 VELOCITY_BOUND, YAW_RATE_BOUND = 1.5, 2.0 * math.pi  # x TOP_SPEED, rad/s: box bounds, not clips
+MAX_STEPS = 100_000  # the longest episode accepted
 
 
 def interpret(action):
@@ -303,7 +305,7 @@ class CountryRoadEnv(gymnasium.Env):
 
     ## Arguments
     `CountryRoadEnv(render_mode=None, **keywords)` or `gymnasium.make("lffds/CountryRoad-v0")`; an
-    unknown keyword raises TypeError; `reset` takes no options.
+    unknown keyword raises TypeError, a bad value ValueError; `reset` takes no options.
 
     | keyword        | default | meaning                                                       |
     |----------------|---------|---------------------------------------------------------------|
@@ -324,6 +326,17 @@ class CountryRoadEnv(gymnasium.Env):
                  yaw_rate_scale=None, left_first=False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        for name, value in dict(dt=dt, time_limit=time_limit, idle_time=idle_time, idle_speed=idle_speed,
+                                yaw_rate_scale=yaw_rate_scale).items():
+            if not ((value is None and name in ("idle_time", "yaw_rate_scale"))
+                    or (isinstance(value, numbers.Real) and not isinstance(value, bool) and 0 < value < math.inf)):
+                raise ValueError(f"{name}={value!r}: expected a finite number > 0")
+        if isinstance(n_objects, bool) or not isinstance(n_objects, numbers.Integral) or n_objects < 1:
+            raise ValueError(f"n_objects={n_objects!r}: expected an integer >= 1")
+        if not isinstance(left_first, bool):
+            raise ValueError(f"left_first={left_first!r}: expected True or False")
+        if time_limit / dt > MAX_STEPS:
+            raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in time_limit={time_limit!r}")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / dt}
         self.dt, self.time_limit, self.idle_speed = float(dt), float(time_limit), float(idle_speed)

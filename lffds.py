@@ -122,7 +122,8 @@ class Config:
     env_kw: tuple[str, ...] = _opt((), "environment keyword override KEY=VALUE (repeatable)")
 
     def resolved(self):
-        """The config with the per-env defaults of ENV_FACTS filled in; refuses unknown names."""
+        """The config with the per-env defaults of ENV_FACTS filled in. Refuses unknown names, and values that
+        cannot run or would fail hours in (a crash, non-finite actions)."""
         c = dataclasses.replace(self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw))
         for name, choices in CHOICES.items():
             _check_choice(name, getattr(c, name), choices)
@@ -134,6 +135,16 @@ class Config:
             c.final_eval_episodes = facts.final_eval_episodes or c.eval_episodes
         c.out = c.out or os.path.join("runs", f"{c.env}-{c.extractor}-s{c.seed}")
         _check("grid_cell", c.grid_cell, c.grid_cell is None or c.extractor == "cnn", "only with --extractor cnn")
+        for names, ok, accepted in (
+                (("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "final_eval_episodes",
+                  "checkpoint_every", "threads"), lambda v: v > 0, "a positive integer"),
+                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),
+                 lambda v: 0 < v < float(np.finfo(np.float32).max), "a positive float32 number"),
+                (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
+                (("learning_starts", "seed", "eval_seed"), lambda v: v >= 0, "an integer >= 0")):
+            for name in names:
+                _check(name, getattr(c, name), getattr(c, name) is None or ok(getattr(c, name)), accepted)
+        _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
         env_overrides(c)
         return c
 
@@ -1355,6 +1366,8 @@ class HighwayEnv(gymnasium.Env):
             raise ValueError(f"render_mode={render_mode!r}: expected None, 'rgb_array' or 'human'")
         if reward not in HIGHWAY_REWARDS:
             raise ValueError(f"reward={reward!r}: expected one of {', '.join(HIGHWAY_REWARDS)}")
+        if not isinstance(see_behind, bool):
+            raise ValueError(f"see_behind={see_behind!r}: expected True or False")
         self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
         self.config = highway_config(HighwaySim.default_config(), config)
         self.sim = HighwaySim(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION), render_mode=render_mode)

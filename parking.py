@@ -11,6 +11,7 @@ gymnasium only (pygame only to render). Importing this file registers ``lffds/Pa
 
 import argparse
 import math
+import numbers
 import time
 import warnings
 
@@ -29,7 +30,7 @@ CAR_LENGTH, CAR_WIDTH = 3.81, 1.48  # m, collision box centred on the car's refe
 START_X = 8.0  # m, the car starts at x = START_X + U(0, 1)
 START_YAW_SPAN = math.radians(20.0)  # rad, yaw = (U(0, 1) - 0.5) x START_YAW_SPAN
 SPEED_SCALE = 10.0  # m/s, the original observes speed / SPEED_SCALE
-MAX_STEPS = 100_000  # longest episode the env agrees to run (episode_steps counts them one by one)
+MAX_STEPS = 100_000  # longest episode the env agrees to run
 
 
 def r_pose(x, y, yaw, u, v, kappa, x_max, y_max):
@@ -179,7 +180,7 @@ class ParkingEnv(gymnasium.Env):
 
     ## Arguments
     `ParkingEnv(render_mode=None, **keywords)` or `gymnasium.make("lffds/Parking-v0", ...)`.
-    An unknown keyword raises TypeError naming it; `reset` takes no options.
+    An unknown keyword raises TypeError naming it, a bad value ValueError; `reset` takes no options.
 
     | keyword                 | default         | meaning                                          |
     |-------------------------|-----------------|--------------------------------------------------|
@@ -205,6 +206,18 @@ class ParkingEnv(gymnasium.Env):
                  power=20e3, brake_force=12e3, obs_range=30.0, n_objects=100, normalise_state=False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        for name, value in dict(x_max=x_max, y_max=y_max, max_time=max_time, dt=dt, steer_rate=steer_rate,
+                                steer_max=steer_max, wheelbase=wheelbase, mass=mass, power=power,
+                                brake_force=brake_force, obs_range=obs_range, c=c).items():
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+                    and (value > 0 or name == "c" and value == 0)):
+                raise ValueError(f"{name}={value!r}: expected a finite number > 0" + " or 0" * (name == "c"))
+        if isinstance(n_objects, bool) or not isinstance(n_objects, numbers.Integral) or n_objects < 1:
+            raise ValueError(f"n_objects={n_objects!r}: expected an integer >= 1")
+        if not isinstance(normalise_state, bool):
+            raise ValueError(f"normalise_state={normalise_state!r}: expected True or False")
+        if steer_max >= math.pi / 2:
+            raise ValueError(f"steer_max={steer_max!r}: expected below pi/2 rad")
         if max_time / dt > MAX_STEPS or episode_steps(max_time, dt) > MAX_STEPS:
             raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in max_time={max_time!r} s")
 

@@ -713,6 +713,7 @@ def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
     assert "2 episodes from seed 6" in capsys.readouterr().out
     refused(["--eval", agent, "--env-kw", "no_such_keyword=1"], "no_such_keyword")  # reaches the env
     refused(["--eval", agent, "--env", "highway"], "holds a parking agent", "--env highway")
+    refused(["--eval", agent, "--eval-seed", "-1"], "eval_seed=-1")
     refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
 
 
@@ -767,8 +768,10 @@ def test_seeded_runs_are_reproducible(tmp_path):
 
 
 def test_cli_rejects_bad_values_by_name(tmp_path):
-    for args, words in ((["--extractor", "gnn"], "invalid choice: 'gnn'"), (["--env-kw", "x_max"], "KEY=VALUE"),
-                        (["--grid-cell", "2"], "grid_cell=2.0")):
+    for args, words in ((["--steps", "0"], "steps=0"), (["--gamma", "1.5"], "gamma=1.5"),
+                        (["--extractor", "gnn"], "invalid choice: 'gnn'"),
+                        (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE"),
+                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1")):
         code, _, err = run_cli(*args, "--out", tmp_path / "run", check=False)
         assert code == 2 and words in err, err
     refused(["--env-kw", "dt=1e-300", "--out", tmp_path / "run"], "dt")  # the env's own limit
@@ -2106,8 +2109,11 @@ def test_registration_keywords_and_their_validation():
     env.close()
     with pytest.raises(TypeError, match="x_maxx"):
         parking.ParkingEnv(x_maxx=20.0)
-    with pytest.raises(ValueError, match="dt="):  # more steps than MAX_STEPS: episode_steps would not end
-        parking.ParkingEnv(dt=1e-300)
+    for keyword, value in [("dt", -0.1), ("max_time", 0.0), ("y_max", float("nan")), ("c", -1.0),
+                           ("n_objects", 0), ("steer_rate", "fast"), ("normalise_state", "yes"),
+                           ("steer_max", 2.0), ("mass", True)]:
+        with pytest.raises(ValueError, match=f"{keyword}="):
+            parking.ParkingEnv(**{keyword: value})
     with pytest.raises(ValueError, match="render_mode"):
         parking.ParkingEnv(render_mode="ascii")
     doc = parking.ParkingEnv.__doc__
@@ -2663,8 +2669,14 @@ def test_road_bad_actions_raise_and_out_of_range_is_clipped():
 def test_road_keywords_and_reset_options_are_validated():
     with pytest.raises(TypeError, match="road_widht"):
         CountryRoadEnv(road_widht=6.0)
-    with pytest.raises(ValueError, match="render_mode"):
-        CountryRoadEnv(render_mode="ascii")
+    for name, value in (("dt", 0.0), ("dt", float("nan")), ("time_limit", True), ("idle_time", "5"),
+                        ("idle_speed", -0.1), ("n_objects", 0), ("n_objects", 2.5), ("yaw_rate_scale", 0.0),
+                        ("left_first", "yes"), ("render_mode", "ascii")):
+        with pytest.raises(ValueError, match=name):
+            CountryRoadEnv(**{name: value})
+    with pytest.raises(ValueError, match="100000"):
+        CountryRoadEnv(dt=1e-4)  # 600,000 steps
+    CountryRoadEnv(dt=0.2, time_limit=20000.0)  # exactly 100,000 steps is accepted
     env = CountryRoadEnv()
     with pytest.raises(ValueError, match="accepts no options"):
         env.reset(options={"track": None})
