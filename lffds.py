@@ -241,24 +241,42 @@ class DeepSets(nn.Module):
 
 
 class SumOfReLU(torch.autograd.Function):
-    """s_b = sum_n relu(x_bn W^T + c) for x of shape (B * N, K): phi's last FC + ReLU and the
-    sum of eq. (3). The same numbers as autograd's, with one pass over the (B * N, D)
-    activations in the backward instead of four (sum's expand and copy, ReLU's mask, bias sum)."""
+    """s_b = sum_n relu(x_bn W^T + c) for x of shape (B * N, K): phi's last FC + ReLU and the sum of eq. (3).
+
+    The (B * N, D) activations are the largest tensor of an update. On the CPU they are made and summed a chunk of
+    samples at a time, so they stay in the core's cache, and the backward makes them again instead of storing them:
+    the same numbers as autograd's, up to the order of the sums over chunks."""
+
+    CHUNK_ROWS = 1024  # (1024, 128) float32 activations and their gradient: 1 MiB, within a core's 2 MiB L2
+
+    @staticmethod
+    def chunks(x, weight, bias, batch):
+        """(x's rows, relu(x W^T + c) as (b, N, D)) for chunks of b samples; one chunk on a GPU."""
+        x = x.view(batch, x.shape[0] // batch, x.shape[1])
+        per = batch if x.is_cuda else max(1, SumOfReLU.CHUNK_ROWS // max(1, x.shape[1]))
+        for chunk in x.split(per):
+            rows = chunk.flatten(0, 1)
+            # mm, then the bias: addmm's bias path takes twice as long on these shapes
+            yield rows, torch.mm(rows, weight.t()).add_(bias).clamp_min_(0.0).view(*chunk.shape[:2], len(bias))
 
     @staticmethod
     def forward(ctx, x, weight, bias, batch):
-        h = torch.mm(x, weight.t()).add_(bias).clamp_min_(0.0)  # addmm's bias path is 2x slower here
-        ctx.save_for_backward(x, weight, h)
-        return h.view(batch, -1, h.shape[1]).sum(1)
+        ctx.save_for_backward(x, weight, bias)
+        return torch.cat([h.sum(1) for _, h in SumOfReLU.chunks(x, weight, bias, batch)])
 
     @staticmethod
     def backward(ctx, grad_sum):
-        x, weight, h = ctx.saved_tensors
-        h = h.view(grad_sum.shape[0], -1, h.shape[1])
-        # ReLU's own backward kernel, fed the per-sample gradient broadcast over the rows.
-        grad_h = torch.ops.aten.threshold_backward(grad_sum.unsqueeze(1).expand_as(h), h, 0.0)
-        grad_h = grad_h.view(-1, h.shape[2])
-        return grad_h @ weight, grad_h.t() @ x, grad_h.sum(0), None
+        x, weight, bias = ctx.saved_tensors
+        grad_x, grad_w, grad_b, done = [], torch.zeros_like(weight), torch.zeros_like(bias), 0
+        for rows, h in SumOfReLU.chunks(x, weight, bias, len(grad_sum)):
+            # ReLU's own backward kernel, fed each sample's gradient broadcast over its rows
+            grad = grad_sum[done:done + len(h)].unsqueeze(1).expand_as(h)
+            grad_h = torch.ops.aten.threshold_backward(grad, h, 0.0).flatten(0, 1)
+            grad_x.append(grad_h @ weight)
+            grad_w.addmm_(grad_h.t(), rows)
+            grad_b += grad_h.sum(0)
+            done += len(h)
+        return torch.cat(grad_x), grad_w, grad_b, None
 
 
 class FlatExtractor(nn.Module):

@@ -216,6 +216,19 @@ def test_one_sac_update_runs_with_each_extractor(extractor):
     assert any(not torch.equal(a, b) for a, b in zip(before, sac.actor.extractor.parameters()))
 
 
+@pytest.mark.parametrize("slots", [3, 0])
+def test_sum_of_relu_is_the_sum_of_relu_with_its_gradient_across_chunks(slots, monkeypatch):
+    """SumOfReLU against autograd's relu(x W^T + c) summed over slots: values and gradients (gradcheck in float64),
+    with chunks of two samples, so five samples make two whole chunks and a short one."""
+    monkeypatch.setattr(lffds.SumOfReLU, "CHUNK_ROWS", 2 * max(slots, 1))
+    g = torch.Generator().manual_seed(0)
+    x, w, b = (torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
+               for shape in ((5 * slots, 4), (6, 4), (6,)))
+    expected = torch.relu(x @ w.T + b).view(5, slots, 6).sum(1)
+    torch.testing.assert_close(lffds.SumOfReLU.apply(x, w, b, 5), expected, rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda x, w, b: lffds.SumOfReLU.apply(x, w, b, 5), (x, w, b))
+
+
 def masked_sum_deepsets(self, obs):
     """Deep Sets as first written (acbc1c4): phi on the 3-D table, the sum masked by presence."""
     objects = obs["objects"]
