@@ -833,9 +833,12 @@ def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-def config_from_dict(values):
+def config_from_dict(values, source="the command line"):
     """The Config of config_dict's values (lists back to tuples)."""
-    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    try:
+        return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    except TypeError as e:  # a file of another lffds version
+        raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
 
 
 def write_atomic(path, *chunks):
@@ -1084,7 +1087,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords, other fields replaced by
     `changes`) and its env."""
     state = load_file(path)
-    saved = config_from_dict(state["config"])
+    saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
@@ -1175,7 +1178,7 @@ def resume_config(settings):
         raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
                          f"{', '.join(map(flag, RESUMABLE))} may change")
     resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
-    cfg = config_from_dict({**saved, **resumable, "out": folder}).resolved()
+    cfg = config_from_dict({**saved, **resumable, "out": folder}, Run(folder).checkpoint).resolved()
     if state["step"] > cfg.steps:
         raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
     return cfg, state

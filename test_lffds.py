@@ -634,6 +634,15 @@ class RunsCode:
         return os.system, (f"touch {self.marker}",)
 
 
+def test_a_file_of_another_lffds_version_is_refused_by_name(tmp_path):
+    """A whole file whose settings this version does not know: one line naming it, for --eval and --resume."""
+    state = {"config": {"env": "parking", "a_setting_of_another_version": 1}, "step": 0, "action_dim": 2}
+    lffds.save_atomic(state, str(tmp_path / "agent.pt"), "lffds-agent")
+    refused(["--eval", tmp_path / "agent.pt"], "agent.pt: not the settings of this lffds version")
+    lffds.save_atomic(state, str(tmp_path / "checkpoint.pt"), "lffds-checkpoint")
+    refused(["--resume", "--out", tmp_path], "checkpoint.pt: not the settings of this lffds version")
+
+
 def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
     good = (finished_run / "agent.pt").read_bytes()
     flipped = bytearray(good)
