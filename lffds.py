@@ -700,8 +700,8 @@ class ReplayBuffer:
 def trim_objects(obs):
     """obs with its object table cut after the last slot that any observation of the batch uses.
 
-    Deep Sets gives the same result either way; the envs put present rows first, so this drops
-    nearly all empty rows before they reach phi, and the cut is made on the host (no device sync).
+    Deep Sets gives the same result either way. Highway puts present rows first, so nearly all its empty rows go;
+    the cone envs' array order keeps the empty slots before the cut. Made on the host: no device sync.
     """
     used = np.flatnonzero(obs["objects"][..., 0].any(0))
     return dict(obs, objects=obs["objects"][:, :used[-1] + 1 if used.size else 0])
@@ -737,7 +737,11 @@ RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buff
 FILE_KINDS = ("lffds-checkpoint", "lffds-agent")
 
 
-def pick_device(name):
+def pick_device(cfg):
+    """The torch device of cfg.device, with cfg.threads set as torch's CPU thread count."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    name = cfg.device
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
@@ -889,9 +893,7 @@ class Trainer:
 
     def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
         self.cfg = cfg = cfg.resolved()
-        if cfg.threads:
-            torch.set_num_threads(cfg.threads)
-        self.device = pick_device(cfg.device)
+        self.device = pick_device(cfg)
         self.run = Run(cfg.out)
         if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
             held = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
@@ -1202,9 +1204,7 @@ def eval_command(args, given):
     agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
     if given.get("env", cfg.env) != cfg.env:
         raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given['env']} does not match")
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = pick_device(cfg.device)
+    device = pick_device(cfg)
     agent.to(device)
     n, frames, envs = cfg.eval_episodes, [] if args.video else None, [env]
     if render_mode is None:  # episodes in lockstep, as in training
@@ -1423,10 +1423,7 @@ class HighwayEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (2,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action={action!r}: expected two finite numbers (accel, steer), shape (2,)")
-        accel, steer = np.clip(a, -1.0, 1.0).tolist()
+        accel, steer = self._check_action(action)
         if accel > 0.0:
             accel *= self.POSITIVE_ACCEL_SCALE
         _, sim_reward, _, _, _ = self.sim.step(np.array([accel, steer]))
@@ -1437,6 +1434,12 @@ class HighwayEnv(gymnasium.Env):
         else:
             reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
         return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
+
+    def _check_action(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action={action!r}: expected two finite numbers (accel, steer), shape (2,)")
+        return np.clip(a, -1.0, 1.0).tolist()
 
     def _observe(self):
         """The observation dict (see the class docstring), from the simulator's vehicles."""
@@ -1498,9 +1501,7 @@ def bench(cfg, seconds=10.0):
     """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
     observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = pick_device(cfg.device)
+    device = pick_device(cfg)
     env = make_env(cfg.env, **env_overrides(cfg))
     action_dim = env.action_space.shape[0]
     rng = np.random.default_rng(cfg.seed)
