@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import copy
 import csv
+import ctypes
 import dataclasses
 import hashlib
 import io
@@ -1261,7 +1262,19 @@ def run_command(args, given):
     return result
 
 
+def keep_freed_pages():
+    """Let glibc keep the pages of freed tensors: by default it returns them to the OS, and each update faults them
+    in again (3,400 page faults, 4 ms of a 60 ms Parking update). Other C libraries: nothing changes."""
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: blocks up to 32 MiB (glibc's largest) come from the heap,
+    mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: whose free top goes back to the OS only past 1 GiB
+
+
 def main(argv=None):
+    keep_freed_pages()
     parser = build_parser()
     args, given = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
     try:

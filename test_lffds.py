@@ -259,6 +259,23 @@ def test_fast_update_matches_the_plain_formulation(extractor, monkeypatch):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_after_keep_freed_pages_an_update_reuses_the_pages_of_the_last():
+    """glibc's defaults give the pages of an update's large tensors back to the OS, so that each update faults in
+    thousands again (6.5 MB activations here); main() keeps them: most warm updates fault in none (the heap still
+    grows now and then while it settles)."""
+    import resource
+    lffds.keep_freed_pages()
+    sac, _ = small_sac()
+    batch = random_batch(256)
+    faults = []
+    for _ in range(8):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        sac.update(batch)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    assert np.median(faults[3:]) < 100, faults
+
+
 def test_soft_update_is_polyak_average():
     sac, _ = small_sac()
     with torch.no_grad():
