@@ -222,23 +222,28 @@ class DeepSets(nn.Module):
         self.rho = mlp(phi_out, rho_sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
         self.out_dim = rho_sizes[-1] + (state_fc or state_dim)
+        # the same sum, faster on the CPU, when phi ends in FC + ReLU (see SumOfReLU)
         self.fused = isinstance(phi[-1], nn.ReLU) and isinstance(phi[-2], nn.Linear)
 
     def forward(self, obs):
-        objects = obs["objects"]                                         # (B, N, 1 + F)
-        batch, slots, width = objects.shape
-        present = objects[..., :1]
-        # phi runs on 2-D rows. Empty slots are zeroed, so each adds exactly phi(0) to the plain
-        # sum, and phi(0) is subtracted once per empty slot: no mask pass over phi's output.
-        rows = (objects[..., 1:] * present).reshape(batch * slots, width - 1)
-        if self.fused:  # phi's last FC + ReLU and the sum in one op (see SumOfReLU)
-            last = self.phi[-2]
-            pooled = SumOfReLU.apply(self.phi[:-2](rows), last.weight, last.bias, batch)
+        objects = obs["objects"]                                          # (B, N, 1 + F)
+        present = objects[..., :1]                                        # (B, N, 1): 1 for an object, 0 empty
+        features = objects[..., 1:]                                       # (B, N, F)
+        if self.fused:
+            pooled = self.fused_sum(features, present)
         else:
-            pooled = self.phi(rows).view(batch, slots, -1).sum(1)
-        empty = slots - present.sum(1)                                   # (B, 1)
-        pooled = pooled - empty * self.phi(rows.new_zeros(1, width - 1))  # eq. (3)
+            pooled = (self.phi(features) * present).sum(1)                # (B, D): eq. (3)
         return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
+
+    def fused_sum(self, features, present):
+        """eq. (3)'s masked sum without the (B, N, D) mask pass: empty slots are zeroed, so each adds exactly phi(0)
+        to the plain sum over all N slots, and phi(0) is subtracted once per empty slot."""
+        batch, slots, width = features.shape
+        rows = (features * present).reshape(batch * slots, width)         # (B * N, F)
+        last = self.phi[-2]
+        pooled = SumOfReLU.apply(self.phi[:-2](rows), last.weight, last.bias, batch)  # (B, D)
+        empty = slots - present.sum(1)                                    # (B, 1)
+        return pooled - empty * self.phi(rows.new_zeros(1, width))
 
 
 class SumOfReLU(torch.autograd.Function):
@@ -466,18 +471,18 @@ class Actor(nn.Module):
 
     def forward(self, obs, deterministic=False):
         """Action in [-1, 1]^A and its log-probability (None when deterministic: tanh(mean))."""
-        h = self.trunk(self.extractor(obs))
-        mean = self.mean(h)
+        h = self.trunk(self.extractor(obs))                               # (B, hidden[-1])
+        mean = self.mean(h)                                               # (B, A)
         if deterministic:
             return torch.tanh(mean), None
-        log_std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
-        eps = torch.randn_like(mean)
-        u = mean + log_std.exp() * eps
-        # log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2), the Jacobian of a = tanh(u),
-        # with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact and stable.
-        log_prob = (-0.5 * eps**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return torch.tanh(u), log_prob
+        std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX).exp()       # (B, A)
+        u = mean + torch.randn_like(mean) * std                           # reparametrised, as torch's Normal.rsample
+        action = torch.tanh(u)
+        # log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2 + 1e-6): SB3's squashed Gaussian, written as torch's
+        # Normal.log_prob and SB3 compute it; the 1e-6 keeps saturated actions finite (see the README's decisions)
+        log_prob = (-((u - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))).sum(-1)
+        log_prob = log_prob - torch.log(1 - action**2 + 1e-6).sum(-1)     # (B,)
+        return action, log_prob
 
 
 class Critic(nn.Module):
@@ -535,45 +540,43 @@ class SAC(nn.Module):
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
 
     def critic_target_value(self, reward, next_obs, terminated, alpha):
-        """y = r + gamma (1 - terminated) (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi.
+        """y = r + (1 - terminated) gamma (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi: (B,).
 
         A time-limit truncation still bootstraps from s'; only termination (failure) stops it.
         """
         with torch.no_grad():
             next_action, next_log_prob = self.actor(next_obs)
-            next_q = self.critic_target(next_obs, next_action).amin(0)
-            return reward + self.gamma * (1.0 - terminated) * (next_q - alpha * next_log_prob)
+            next_q = self.critic_target(next_obs, next_action).amin(0) - alpha * next_log_prob
+            return reward + (1.0 - terminated) * self.gamma * next_q
 
     def update(self, batch):
-        """One gradient step on a batch (obs, action, reward, next_obs, terminated); losses out."""
+        """One gradient step, exactly as Stable-Baselines3's SAC.train() (the original's): entropy coefficient, critic,
+        actor, targets, each loss with its own backward and step. Batch: (obs, action, reward, next_obs, terminated)."""
         obs, action, reward, next_obs, terminated = batch
+        # 1. a ~ pi(. | s) from the actor before its step; its noise is drawn first
+        new_action, log_prob = self.actor(obs)                            # (B, A), (B,)
+        # 2. the entropy coefficient: alpha as before its step, then its step towards the target entropy -dim(A)
         alpha = self.log_alpha.detach().exp()
-        target = self.critic_target_value(reward, next_obs, terminated, alpha)
-
-        # Critic: regress both Q heads on the soft Bellman target (SB3: 0.5 * sum of the MSEs).
-        features = self.critic.extractor(obs)
-        critic_loss = 0.5 * ((self.critic.heads(features, action) - target) ** 2).mean(1).sum()
-
-        # Actor: maximise min_j Q_j(s, a~pi) - alpha log pi, through the same critic features
-        # (computed once); the critic's parameters stay out of this graph.
-        new_action, log_prob = self.actor(obs)
-        with frozen(self.critic):
-            q_new = self.critic.heads(features.detach(), new_action).amin(0)
+        alpha_loss = -(self.log_alpha * (log_prob + self.target_entropy).detach()).mean()
+        adam_step(self.alpha_opt, alpha_loss)
+        # 3. the soft Bellman target with that alpha; a' ~ pi(. | s') draws the second noise
+        target = self.critic_target_value(reward, next_obs, terminated, alpha)  # (B,)
+        # 4. the critic: both Q heads regress on the target, 0.5 x the sum of the two MSEs
+        q = self.critic(obs, action)                                      # (2, B)
+        critic_loss = 0.5 * sum(F.mse_loss(q_j, target) for q_j in q)
+        adam_step(self.critic_opt, critic_loss)
+        # 5. the actor: alpha log pi(a | s) - min_j Q_j(s, a) through the critic after its step. Only a needs a
+        # gradient (SB3's backward also fills the critic's, which its next step discards): the features without one,
+        # the heads frozen.
+        with torch.no_grad():
+            features = self.critic.extractor(obs)                         # (B, out_dim)
+        with frozen(self.critic.q):
+            q_new = self.critic.heads(features, new_action).amin(0)       # (B,)
         actor_loss = (alpha * log_prob - q_new).mean()
-
-        # Entropy coefficient: drive E[-log pi] towards the target entropy -dim(A).
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-
-        # The three losses touch disjoint parameters, so one backward pass serves them all, and
-        # every loss sees the parameters before this step (as rlkit's SAC does).
-        for opt in self.optimizers().values():
-            opt.zero_grad(set_to_none=True)
-        (critic_loss + actor_loss + alpha_loss).backward()
-        for opt in self.optimizers().values():
-            opt.step()
+        adam_step(self.actor_opt, actor_loss)
+        # 6. Polyak averaging of the target critics
         soft_update(self.critic_target, self.critic, self.tau)
-        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
-                "alpha": alpha}
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(), "alpha": alpha}
 
     @torch.no_grad()
     def act(self, obs, deterministic=False):
@@ -581,10 +584,18 @@ class SAC(nn.Module):
         return action
 
 
+def adam_step(optimizer, loss):
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
 @torch.no_grad()
 def soft_update(target, source, tau):
-    """Polyak averaging theta' <- (1 - tau) theta' + tau theta, all tensors in one fused call."""
-    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+    """Polyak averaging theta' <- (1 - tau) theta' + tau theta, in SB3's arithmetic (scale, then add), fused."""
+    target_params = list(target.parameters())
+    torch._foreach_mul_(target_params, 1.0 - tau)
+    torch._foreach_add_(target_params, list(source.parameters()), alpha=tau)
 
 
 class OUNoise:

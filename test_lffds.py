@@ -10,6 +10,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import contextlib
 import csv
 import hashlib
+import importlib.util
 import inspect
 import io
 import json
@@ -229,15 +230,8 @@ def test_sum_of_relu_is_the_sum_of_relu_with_its_gradient_across_chunks(slots, m
     assert torch.autograd.gradcheck(lambda x, w, b: lffds.SumOfReLU.apply(x, w, b, 5), (x, w, b))
 
 
-def masked_sum_deepsets(self, obs):
-    """Deep Sets as first written (acbc1c4): phi on the 3-D table, the sum masked by presence."""
-    objects = obs["objects"]
-    pooled = (self.phi(objects[..., 1:]) * objects[..., :1]).sum(1)
-    return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
-
-
 @pytest.mark.parametrize("extractor", ["lffds", "ds", "positional", "siren"])
-def test_fast_update_matches_the_plain_formulation(extractor, monkeypatch):
+def test_fast_update_matches_the_plain_formulation(extractor):
     """One update on a fixed batch: the fused, trimmed Deep Sets path gives the losses and new
     parameters of the plain masked sum over every slot, to float rounding."""
     batch = random_batch(64)
@@ -250,7 +244,10 @@ def test_fast_update_matches_the_plain_formulation(extractor, monkeypatch):
     torch.manual_seed(1)
     fast_losses = fast.update(trimmed)
     plain, _ = small_sac(extractor=extractor)
-    monkeypatch.setattr(lffds.DeepSets, "forward", masked_sum_deepsets)
+    deep_sets = [m for m in plain.modules() if isinstance(m, lffds.DeepSets)]
+    assert len(deep_sets) == 3 and all(m.fused for m in deep_sets) == (extractor != "siren")
+    for m in deep_sets:
+        m.fused = False  # eq. (3) as written: phi on every slot, the sum masked by presence
     torch.manual_seed(1)
     plain_losses = plain.update(batch)
     for k in ("critic_loss", "actor_loss"):
@@ -321,6 +318,62 @@ def test_squashed_gaussian_log_prob_matches_change_of_variables():
     ok = a.abs().max(-1).values < 0.999  # atanh is ill-conditioned at the edges
     torch.testing.assert_close(logp.double()[ok], expected[ok], rtol=1e-3, atol=1e-3)
     assert a.abs().max() <= 1
+
+
+def sb3_maker():
+    spec = importlib.util.spec_from_file_location("make_sb3_reference", HERE / "tests" / "make_sb3_reference.py")
+    maker = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(maker)
+    return maker
+
+
+@pytest.fixture(params=["lffds", "ds", "flat"])
+def sb3_reference(request):
+    """SB3's own SAC.train() from our initial weights on real Parking batches (tests/make_sb3_reference.py wrote it
+    with stable-baselines3 installed by hand), and our SAC of the same seed, as a run starts it."""
+    maker = sb3_maker()
+    with np.load(maker.data_path(request.param), allow_pickle=False) as f:
+        data = dict(f)
+    sac, _ = maker.initial_sac(request.param)
+    assert maker.weights_sha256(sac) == str(data["initial_sha256"]), \
+        "our initial weights changed: remake tests/data with tests/make_sb3_reference.py"
+    return maker, data, sac
+
+
+def sb3_parameters(data, tag):
+    n = sum(k.startswith(f"params_{tag}_") for k in data)
+    return [torch.from_numpy(data[f"params_{tag}_{i}"]) for i in range(n)]
+
+
+def test_one_update_is_sb3s_update(sb3_reference):
+    """From the same weights, on the same batch, with the same torch seed: SB3's losses and entropy coefficient, and
+    its new parameters to float32 rounding for all but a handful of elements (Adam's first step is lr sign(g): a
+    gradient within rounding of zero may flip on another CPU)."""
+    maker, data, sac = sb3_reference
+    initial = maker.trained_parameters(sac)
+    torch.manual_seed(int(data["update_seeds"][0]))
+    losses = sac.update(maker.batch(data, 0, sac.trim))
+    ours = [losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()]
+    np.testing.assert_allclose(ours, data["losses"][0], rtol=1e-5)
+    mine, theirs = maker.trained_parameters(sac), sb3_parameters(data, "first")
+    assert [p.shape for p in mine] == [p.shape for p in theirs]
+    def differing(a, b):
+        return sum(int((~torch.isclose(x, y, rtol=1e-5, atol=1e-7)).sum()) for x, y in zip(a, b))
+    assert differing(initial, theirs) > 100_000  # one update moves far more than the handful allowed below
+    off = differing(mine, theirs)
+    assert off <= 10, f"{off} of {sum(p.numel() for p in mine):,} parameters differ from SB3's beyond rounding"
+
+
+def test_twenty_updates_stay_with_sb3(sb3_reference):
+    """Over 20 updates ours stays far closer to SB3 than SB3 stays to itself when only the noise differs."""
+    maker, data, sac = sb3_reference
+    for k, seed in enumerate(data["update_seeds"]):
+        torch.manual_seed(int(seed))
+        losses = sac.update(maker.batch(data, k, sac.trim))
+    np.testing.assert_allclose([losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()],
+                               data["losses"][-1], rtol=1e-3)
+    apart = maker.distance(maker.trained_parameters(sac), sb3_parameters(data, "last"))
+    assert apart < 0.01 * float(data["sb3_vs_sb3_other_noise"]), (apart, float(data["sb3_vs_sb3_other_noise"]))
 
 
 def test_ou_noise_stationary_variance():
