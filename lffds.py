@@ -26,6 +26,7 @@ import json
 import math
 import os
 import signal
+import socket
 import sys
 import time
 import types
@@ -848,7 +849,7 @@ def config_from_dict(values, source="the command line"):
 
 def write_atomic(path, *chunks):
     """Write the byte chunks to `path` whole or not at all: a temp file, fsync, os.replace."""
-    tmp = path + ".tmp"
+    tmp = f"{path}.{os.getpid()}.tmp"  # two processes never share one
     with open(tmp, "wb") as f:
         for chunk in chunks:
             f.write(chunk)
@@ -887,6 +888,86 @@ def load_file(path, kinds=FILE_KINDS):
         return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
         raise ValueError(f"{path}: not loadable as weights ({type(e).__name__})") from None
+
+
+@contextlib.contextmanager
+def run_lock(folder, new):
+    """Hold the run folder's lock file while the command writes the folder, so no two processes write one run: `lock`,
+    created exclusively, holding this process's PID and host; removed when the command ends (an error, Ctrl-C or
+    SIGTERM included). A lock of a PID that has ended on this host (a killed run) is taken over with a note. A new
+    run makes its folder first, and removes the folders it made if they are left empty (a refused command)."""
+    made, parent = [], os.path.abspath(folder)
+    while new and not os.path.lexists(parent):
+        made.append(parent)
+        parent = os.path.dirname(parent)
+    if new:
+        os.makedirs(folder, exist_ok=True)
+    elif not os.path.isdir(folder):
+        raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read ({folder} is no folder)")
+    path, held = os.path.join(folder, "lock"), False
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # outside training SIGTERM unwinds as Ctrl-C does
+    try:
+        _take_lock(path)
+        held = True
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if held:
+            os.unlink(path)
+        for made_folder in made:
+            with contextlib.suppress(OSError):  # not empty: a run's files are in it
+                os.rmdir(made_folder)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _take_lock(path):
+    """Create the lock file `path` with this process's PID and host, or refuse in one line naming its holder."""
+    mine, host = f"{os.getpid()} {socket.gethostname()}\n", socket.gethostname()
+    for attempt in range(2):
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            with contextlib.suppress(FileNotFoundError):  # its holder may have just removed it
+                with open(path) as f:
+                    text = f.read()
+                pid, _, holder_host = text.strip().partition(" ")
+                if not (pid.isdigit() and holder_host):  # its holder is writing it, or it is not ours
+                    raise ValueError(f"{path}: the folder is in use by another process ({text.strip()!r} in its lock; "
+                                     "remove the lock if no process uses the folder)") from None
+                if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid))):
+                    raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run "
+                                     "folder (remove the lock if that process is not an lffds run)") from None
+                print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
+                _remove_stale_lock(path, text)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(mine)
+        return
+    raise ValueError(f"{path}: another process took the folder's lock at the same moment")
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _remove_stale_lock(path, text):
+    """Remove the lock file `path` if it still holds `text`: of two processes taking over one stale lock, the second
+    must not remove the lock the first has just created."""
+    aside = f"{path}.{os.getpid()}.stale"
+    os.rename(path, aside)  # atomic: one process moves the stale lock
+    with open(aside) as f:
+        if f.read() != text:  # the lock of a process faster than this one: put it back
+            os.link(aside, path)
+    os.unlink(aside)
 
 
 class Trainer:
@@ -1169,10 +1250,9 @@ def parse_command_line(parser, argv):
     return argparse.Namespace(**{**defaults, **given}), given
 
 
-def resume_config(settings):
-    """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE ones given in
-    `settings`; a given setting of any other kind must equal the saved one."""
-    folder = settings.get("out") or config_from_dict(settings).resolved().out
+def resume_config(settings, folder):
+    """The config and checkpoint of the run in `folder` to continue: its saved settings, with the RESUMABLE ones given
+    in `settings`; a given setting of any other kind must equal the saved one."""
     state = load_file(Run(folder).checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
     differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
@@ -1247,16 +1327,18 @@ def run_command(args, given):
     settings = {k: v for k, v in given.items() if k in SETTINGS}
     if command == "bench":
         return bench(config_from_dict(settings), args.bench_seconds)
-    cfg, state = resume_config(settings) if command == "resume" else (config_from_dict(settings), None)
-    if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
-        print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains it "
-              "on", file=sys.stderr)
-        return None
-    trainer = Trainer(cfg, state)
-    cfg = trainer.cfg
-    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
-          + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
-    result = trainer.train()
+    folder = settings["out"] if "out" in settings else config_from_dict(settings).resolved().out
+    with run_lock(folder, new=command != "resume"):  # the folder's state is read and written under its lock
+        cfg, state = resume_config(settings, folder) if command == "resume" else (config_from_dict(settings), None)
+        if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
+            print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains "
+                  "it on", file=sys.stderr)
+            return None
+        trainer = Trainer(cfg, state)
+        cfg = trainer.cfg
+        print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
+              + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
+        result = trainer.train()
     if result is None:  # stopped by a signal: the shell's code for an interrupt
         sys.exit(130)
     return result

@@ -17,6 +17,7 @@ import math
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -527,7 +528,7 @@ def test_a_signal_stops_training_with_a_checkpoint_that_resumes(tmp_path, monkey
     assert code == 130 and f"{signal.Signals(signum).name}: stopped at step 70;" in err
     assert f"saved {out / 'checkpoint.pt'}; continue with: python lffds.py --resume --out {out}" in err
     assert lffds.load_file(out / "checkpoint.pt")["step"] == 70
-    assert not (out / "checkpoint.pt.tmp").exists() and not (out / "agent.pt").exists()
+    assert not list(out.glob("*.tmp")) and not (out / "agent.pt").exists() and not (out / "lock").exists()
     assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
     run_cli("--resume", "--out", out)
     assert eval_steps(out) == [50, 100] and lffds.load_file(out / "agent.pt")["step"] == 100
@@ -639,6 +640,60 @@ def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
         (folder / name).write_text("kept")
         refused([*MINI, "--steps", "100", "--out", folder], f"{folder} holds a run ({name})")
         assert [p.name for p in folder.iterdir()] == [name] and (folder / name).read_text() == "kept"
+
+
+def hashes(folder):
+    """{name: SHA-256} of every file in `folder`."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in Path(folder).iterdir()}
+
+
+def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, finished_run, monkeypatch):
+    run, fresh = tmp_path / "run", tmp_path / "fresh"
+    shutil.copytree(finished_run, run)
+    files = hashes(run)
+    for pid, host in ((os.getppid(), socket.gethostname()), (os.getpid() + 1, "another-host")):
+        (run / "lock").write_text(f"{pid} {host}\n")
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'lock'}: the folder is in use by PID {pid} "
+                                                                f"on {host}")
+        refused([*MINI, "--steps", "100", "--out", run], f"in use by PID {pid}")
+        assert hashes(run) == {**files, "lock": hashes(run)["lock"]}
+    fresh.mkdir()
+    (fresh / "lock").write_text(f"{os.getppid()} {socket.gethostname()}\n")
+    refused([*MINI, "--steps", "100", "--out", fresh], "in use by PID")
+    assert [p.name for p in fresh.iterdir()] == ["lock"]
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()  # a run killed by SIGKILL leaves its lock behind
+    (run / "lock").write_text(f"{ended.pid} {socket.gethostname()}\n")
+    _, _, err = run_cli("--resume", "--out", run)
+    assert f"{run / 'lock'}: taking over the lock of PID {ended.pid}, which has ended" in err
+    assert "is finished" in err and hashes(run) == files  # no lock is left behind
+    refused([*MINI, "--steps", "100", "--env-kw", "no_such_key=1", "--out", tmp_path / "a" / "b"], "no_such_key")
+    assert not (tmp_path / "a").exists()  # a refused new run leaves no folder
+
+    replaced = []  # temporary files are named for their process
+    monkeypatch.setattr(os, "replace", lambda src, dst: replaced.append(src))
+    lffds.write_atomic(str(tmp_path / "x"), b"x")
+    assert replaced == [f"{tmp_path / 'x'}.{os.getpid()}.tmp"]
+
+
+@pytest.mark.slow
+def test_a_second_process_on_a_training_run_is_refused(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000", "--eval-every", "100000",
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    try:
+        while time.time() < deadline and not (out / "train.csv").is_file():
+            time.sleep(0.01)
+        for args in ([*MINI, "--steps", "100", "--seed", "1"], ["--resume"], ["--resume", "--steps", "200000"]):
+            refused([*args, "--out", out], f"in use by PID {proc.pid} on {socket.gethostname()}")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "SIGTERM: stopped at step" in err, err
+    assert not (out / "lock").exists() and not list(out.glob("*.tmp"))
+    assert json.loads((out / "config.json").read_text())["seed"] == 0  # the refused seed-1 run wrote nothing
 
 
 class RunsCode:
