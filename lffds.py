@@ -736,7 +736,10 @@ EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", 
 TRAIN_HEADER = ("step", "episode", "return", "length", "failure")
 EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward per step
 RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")  # may change on --resume
-FILE_KINDS = ("lffds-checkpoint", "lffds-agent")
+FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "eval_step", "warmup_end", "action_dim",
+                                   "model", "optimizers", "buffer", "rng"),
+             "lffds-agent": ("config", "step", "action_dim", "model")}  # what each kind of file holds
+FILE_KINDS = tuple(FILE_KEYS)
 
 
 def pick_device(cfg):
@@ -885,9 +888,35 @@ def load_file(path, kinds=FILE_KINDS):
     if len(payload) != size or hashlib.sha256(payload).hexdigest() != digest:
         raise ValueError(f"{path}: truncated or corrupted: its length or SHA-256 differs from the one written with it")
     try:
-        return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
         raise ValueError(f"{path}: not loadable as weights ({type(e).__name__})") from None
+    missing = [k for k in FILE_KEYS[kind] if not isinstance(state, dict) or k not in state]
+    if missing or not isinstance(state["config"], dict):
+        raise ValueError(f"{path}: not a whole {kind} file: {', '.join(missing) or 'config'} missing or not a dict")
+    return state
+
+
+def read_config(path):
+    """A run's config.json as a dict, or a one-line ValueError naming the file."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            config = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror})") from None
+    except ValueError as e:  # truncated or not JSON
+        raise ValueError(f"{path}: not a run's settings ({e})") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: not a run's settings (a JSON {type(config).__name__}, expected an object)")
+    return config
+
+
+def load_weights(module, weights, path):
+    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them."""
+    try:
+        module.load_state_dict(weights)
+    except (RuntimeError, TypeError, AttributeError) as e:  # a weight missing, unexpected or of another shape
+        raise ValueError(f"{path}: its weights do not fit its settings ({' '.join(str(e).split())})") from None
 
 
 @contextlib.contextmanager
@@ -1023,22 +1052,28 @@ class Trainer:
         self.last_checkpoint = self.step
 
     def resume(self, state):
-        self.agent.load_state_dict(state["model"])
-        for name, opt in self.agent.optimizers().items():
-            opt.load_state_dict(state["optimizers"][name])
-        self.buffer.load_state_dict(state["buffer"])
+        """Continue from a loaded checkpoint.pt; nothing is written before all of it has been taken in."""
+        load_weights(self.agent, state["model"], self.run.checkpoint)
+        try:
+            for name, opt in self.agent.optimizers().items():
+                opt.load_state_dict(state["optimizers"][name])
+            self.buffer.load_state_dict(state["buffer"])
+            torch.set_rng_state(state["rng"]["torch"])
+            if "cuda" in state["rng"] and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+            set_rng_state(self.rng, state["rng"]["numpy"])
+            env_rng = state["rng"]["env"]
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:  # a hand-made or foreign checkpoint
+            raise ValueError(f"{self.run.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
+                             f"({type(e).__name__}: {' '.join(str(e).split())})") from None
         self.buffer.end_episode()  # saved mid-episode, that episode ends there
         for key in ("step", "episodes", "last_eval", "eval_step", "warmup_end"):
             setattr(self, key, state[key])
         self.last_checkpoint = self.step
-        torch.set_rng_state(state["rng"]["torch"])
-        if "cuda" in state["rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-        set_rng_state(self.rng, state["rng"]["numpy"])
         # step 0 starts as a new run; later the env's RNG continues (exactly, if saved at an episode end)
         self.obs, _ = self.env.reset(seed=self.cfg.seed)
         if self.step:
-            set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
+            set_rng_state(self.env.unwrapped.np_random, env_rng)
             self.obs, _ = self.env.reset()
         if self.step and "data" not in state["buffer"]:
             self.warmup_end = self.step + self.cfg.learning_starts
@@ -1175,7 +1210,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
-    agent.load_state_dict(state["model"])
+    load_weights(agent, state["model"], path)
     return agent.to(device), cfg, env
 
 
@@ -1252,9 +1287,17 @@ def parse_command_line(parser, argv):
 
 def resume_config(settings, folder):
     """The config and checkpoint of the run in `folder` to continue: its saved settings, with the RESUMABLE ones given
-    in `settings`; a given setting of any other kind must equal the saved one."""
-    state = load_file(Run(folder).checkpoint, ("lffds-checkpoint",))
+    in `settings`. The checkpoint's settings but the RESUMABLE ones must equal those of the folder's config.json, and
+    a given setting of any other kind the saved one."""
+    run = Run(folder)
+    state = load_file(run.checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
+    if os.path.exists(run.config):  # absent only when the run was killed before it wrote its first rows
+        written = read_config(run.config)
+        foreign = [f"{k} (checkpoint: {saved.get(k)!r}, config.json: {written.get(k)!r})" for k in SETTINGS
+                   if k not in RESUMABLE and saved.get(k) != written.get(k)]
+        if foreign:
+            raise ValueError(f"{run.checkpoint} is not the checkpoint of the run in {run.config}: {', '.join(foreign)}")
     differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
               if k not in RESUMABLE and saved.get(k) != v]
     if differ:

@@ -708,11 +708,59 @@ class RunsCode:
 
 def test_a_file_of_another_lffds_version_is_refused_by_name(tmp_path):
     """A whole file whose settings this version does not know: one line naming it, for --eval and --resume."""
-    state = {"config": {"env": "parking", "a_setting_of_another_version": 1}, "step": 0, "action_dim": 2}
+    state = {key: 0 for key in lffds.FILE_KEYS["lffds-checkpoint"]}
+    state["config"] = {"env": "parking", "a_setting_of_another_version": 1}
     lffds.save_atomic(state, str(tmp_path / "agent.pt"), "lffds-agent")
     refused(["--eval", tmp_path / "agent.pt"], "agent.pt: not the settings of this lffds version")
     lffds.save_atomic(state, str(tmp_path / "checkpoint.pt"), "lffds-checkpoint")
     refused(["--resume", "--out", tmp_path], "checkpoint.pt: not the settings of this lffds version")
+
+
+def test_a_checkpoint_of_another_run_is_refused_by_name_and_changes_nothing(tmp_path, finished_run):
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    state, original = lffds.load_file(run / "checkpoint.pt"), (run / "checkpoint.pt").read_bytes()
+    # a Country Road checkpoint of another seed copied into this Parking folder
+    lffds.save_atomic({**state, "config": {**state["config"], "env": "countryroad", "seed": 3, "steps": 300}},
+                      str(run / "checkpoint.pt"), "lffds-checkpoint")
+    foreign = hashes(run)
+    refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'} is not the checkpoint of the run "
+            f"in {run / 'config.json'}: env (checkpoint: 'countryroad', config.json: 'parking'), seed (checkpoint: 3, "
+            "config.json: 0)")  # steps may differ: a resume with --steps changes it
+    assert hashes(run) == foreign
+    (run / "checkpoint.pt").write_bytes(original)
+    text = (run / "config.json").read_text()
+    for changed, words in ((text.replace('"lr": 0.0003', '"lr": 1.0'), "lr (checkpoint: 0.0003, config.json: 1.0)"),
+                           (text[:-20], f"{run / 'config.json'}: not a run's settings")):
+        (run / "config.json").write_text(changed)
+        files = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], words)
+        assert hashes(run) == files
+    (run / "config.json").write_text(text)
+    run_cli("--resume", "--out", run, "--steps", "150")  # the matching pair resumes
+    assert eval_steps(run) == [50, 100, 150]
+
+
+def test_a_file_of_foreign_contents_is_refused_by_name(tmp_path, finished_run):
+    agent, run = lffds.load_file(finished_run / "agent.pt"), tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    checkpoint = lffds.load_file(run / "checkpoint.pt")
+    weights = dict(agent["model"])
+    weights.pop(next(iter(weights)))
+    whole = "not a whole lffds-agent file: config"
+    cases = {"list.pt": ([1, 2], whole), "no_config.pt": ({k: v for k, v in agent.items() if k != "config"}, whole),
+             "no_weight.pt": ({**agent, "model": weights}, "its weights do not fit its settings (Error(s) in loading")}
+    for name, (state, words) in cases.items():
+        lffds.save_atomic(state, str(tmp_path / name), "lffds-agent")
+        refused(["--eval", tmp_path / name], f"{tmp_path / name}: {words}")
+    files = hashes(run)
+    for state, words in (({**checkpoint, "model": weights}, "its weights do not fit"),
+                         ({**checkpoint, "optimizers": {}}, "its optimiser, buffer or RNG state does not fit"),
+                         ({k: v for k, v in checkpoint.items() if k != "rng"}, "not a whole lffds-checkpoint file")):
+        lffds.save_atomic(state, str(run / "checkpoint.pt"), "lffds-checkpoint")
+        changed = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'}: {words}")
+        assert hashes(run) == changed != files
 
 
 def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
