@@ -25,8 +25,10 @@ import io
 import json
 import math
 import os
+import platform
 import signal
 import socket
+import subprocess
 import sys
 import time
 import types
@@ -816,10 +818,10 @@ class Run:
     def __init__(self, folder):
         self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
 
-    def start(self, cfg, step, eval_step):
-        """config.json with the current settings, and the CSVs cut to the rows the checkpoint has seen (a killed run
-        writes the later ones again)."""
-        write_atomic(self.config, json.dumps(config_dict(cfg), indent=2).encode())
+    def start(self, cfg, step, eval_step, origin):
+        """config.json with the current settings and the `origin` of the run (see provenance), and the CSVs cut to the
+        rows the checkpoint has seen (a killed run writes the later ones again)."""
+        write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
         for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
             text = io.StringIO()
@@ -836,6 +838,30 @@ def csv_rows(path):
     with open(path, newline="") as f:
         text = f.read()
     return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+
+
+CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's commit names
+
+
+def provenance(device):
+    """What ran a run, for its config.json (not settings: --resume does not match them): the git commit of this code
+    ("-dirty" when one of CODE_FILES differs from it; None outside a git checkout or without git),
+    torch's version and the device."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head, changes = (subprocess.run(["git", "-C", here, *args], capture_output=True, text=True, timeout=30,
+                                        check=True).stdout.strip()
+                         for args in (["rev-parse", "HEAD"], ["status", "--porcelain", "--", *CODE_FILES]))
+        commit = head + "-dirty" * bool(changes)
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = platform.processor() or platform.machine()
+        with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:  # Linux names the model
+            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
+    return {"commit": commit, "torch": torch.__version__, "device": f"{device.type}: {name}"}
 
 
 def config_dict(cfg):
@@ -1029,7 +1055,7 @@ class Trainer:
             self.obs, _ = self.env.reset(seed=cfg.seed)
             os.makedirs(cfg.out, exist_ok=True)
             self.save()  # step 0: a run killed at any moment has a checkpoint to resume
-            self.run.start(cfg, 0, 0)
+            self.run.start(cfg, 0, 0, provenance(self.device))
         else:
             self.resume(checkpoint)
 
@@ -1079,7 +1105,13 @@ class Trainer:
             self.warmup_end = self.step + self.cfg.learning_starts
             print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
                   "actions refill it before the updates go on", file=sys.stderr)
-        self.run.start(self.cfg, self.step, self.eval_step)
+        now = provenance(self.device)
+        started = read_config(self.run.config) if os.path.exists(self.run.config) else now
+        origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
+        if origin["commit"] != now["commit"]:
+            print(f"{self.run.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
+                  "config.json keeps the first", file=sys.stderr)
+        self.run.start(self.cfg, self.step, self.eval_step, origin)
 
     # -- the loop ----------------------------------------------------------------------------------------------------
     def policy_action(self):

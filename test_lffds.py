@@ -633,6 +633,30 @@ def test_a_mid_episode_checkpoint_joins_no_two_episodes(tmp_path, monkeypatch):
     assert after["valid"][end - 1] and not after["valid"][end] and after["valid"][end + 1]
 
 
+def test_config_json_records_the_commit_torch_and_device_of_the_start(tmp_path, finished_run, monkeypatch):
+    def git(*args):
+        return subprocess.run(["git", "-C", HERE, *args], capture_output=True, text=True, check=True).stdout.strip()
+
+    config = json.loads((finished_run / "config.json").read_text())
+    dirty = git("status", "--porcelain", "--", "lffds.py", "parking.py", "countryroad.py")
+    assert config["commit"] == git("rev-parse", "HEAD") + "-dirty" * bool(dirty)
+    assert config["torch"] == torch.__version__ and config["device"].startswith("cpu: ")
+    run = tmp_path / "run"  # resumed by other code: the commit of the start is kept, with a note
+    shutil.copytree(finished_run, run)
+    (run / "config.json").write_text(json.dumps({**config, "commit": "0123abc"}))
+    _, _, err = run_cli("--resume", "--out", run, "--steps", "150")
+    assert f"the run started at commit 0123abc and goes on at {config['commit']}; config.json keeps the first" in err
+    kept = {**config, "commit": "0123abc", "steps": 150, "out": str(run)}
+    assert json.loads((run / "config.json").read_text()) == kept
+    assert "(n=1, 150)" in run_cli("--report", run, "--out", tmp_path / "report", "--n-boot", "100")[1]
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(subprocess, "run", no_git)
+    assert lffds.provenance(torch.device("cpu"))["commit"] is None
+
+
 def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
     for name in lffds.Run.FILES:
         folder = tmp_path / name
