@@ -1471,6 +1471,11 @@ HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
 HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
+HIGHWAY_VALUES = {  # key: (type, lowest, highest): highway-env fails below; above, a step or a reset would crawl
+    "lanes_count": (int, 1, 100), "vehicles_count": (int, 0, 10_000), "controlled_vehicles": (int, 1, 1),  # one ego
+    "simulation_frequency": (int, 1, 1000), "policy_frequency": (int, 1, 1000),  # Hz
+    "duration": (float, 0.1, 3600.0),  # s; the road is 10 km long: at 30 m/s the ego leaves it after 333 s
+    "vehicles_density": (float, 0.01, 100.0), "ego_spacing": (float, 0.0, 100.0)}
 
 
 def highway_config(sim_defaults, overrides):
@@ -1487,7 +1492,20 @@ def highway_config(sim_defaults, overrides):
             value = dict(config["action"], **value)
             if value.get("type") != "ContinuousAction" or not (value.get("longitudinal") and value.get("lateral")):
                 raise ValueError(f"action={value!r}: expected a ContinuousAction with longitudinal and lateral control")
+        if key in HIGHWAY_VALUES:
+            kind, low, high = HIGHWAY_VALUES[key]
+            number = isinstance(value, (int, float) if kind is float else int) and not isinstance(value, bool)
+            if not (number and low <= value <= high):
+                raise ValueError(f"{key}={value!r}: expected {'an integer' if kind is int else 'a number'} from {low} "
+                                 f"to {high}")
         config[key] = value
+    if config["policy_frequency"] > config["simulation_frequency"]:  # highway-env would skip the simulation
+        raise ValueError(f"policy_frequency={config['policy_frequency']!r}: expected at most simulation_frequency="
+                         f"{config['simulation_frequency']!r}")
+    lane = config["initial_lane_id"]
+    if lane is not None and not (type(lane) is int and 0 <= lane < config["lanes_count"]):
+        raise ValueError(f"initial_lane_id={lane!r}: expected None or a lane index below lanes_count="
+                         f"{config['lanes_count']}")
     return config
 
 
@@ -1671,6 +1689,7 @@ def bench(cfg, seconds=10.0):
     """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
     observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
+    _check("bench_seconds", seconds, seconds > 0 and math.isfinite(seconds), "a positive number of seconds")
     device = pick_device(cfg)
     env = make_env(cfg.env, **env_overrides(cfg))
     action_dim = env.action_space.shape[0]
@@ -1870,6 +1889,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
     figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
     Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
+    _check("n_boot", n_boot, isinstance(n_boot, int) and n_boot > 0, "a positive integer")
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:

@@ -914,6 +914,15 @@ def test_options_of_another_command_and_two_commands_are_refused():
         refused(args, words)
 
 
+def test_bench_seconds_and_n_boot_are_refused_at_start(tmp_path):
+    for seconds in ("0", "-1", "nan", "inf"):
+        refused(["--env", "parking", "--bench", "--bench-seconds", seconds], f"bench_seconds={float(seconds)!r}")
+    root, _ = make_runs(tmp_path)
+    for n in ("0", "-3"):
+        refused(["--report", root, "--out", tmp_path / "report", "--n-boot", n], f"n_boot={n} is not accepted")
+    assert not (tmp_path / "report").exists()
+
+
 @pytest.mark.slow
 def test_bench_prints_the_figures_last():
     _, stdout, _ = run_cli("--env", "parking", "--bench", "--bench-seconds", "1", "--batch-size", "32",
@@ -1772,6 +1781,18 @@ def test_highway_bad_actions_and_config():
         HighwayEnv(reward="eq7")
     with pytest.raises(ValueError, match="reset accepts no options"):
         env.reset(options={"seed": 1})
+
+
+def test_highway_refuses_values_it_cannot_run_by_name(tmp_path):
+    for key, value in (("vehicles_count", -5), ("duration", 1e9), ("lanes_count", 0), ("policy_frequency", 0),
+                       ("vehicles_count", "many"), ("duration", True), ("vehicles_count", 2.5),
+                       ("policy_frequency", 20), ("initial_lane_id", 4), ("vehicles_density", 0)):
+        with pytest.raises(ValueError, match=f"^{key}={value!r}: expected "):
+            HighwayEnv(**{key: value})
+    refused(["--env", "highway", "--extractor", "ds", "--env-kw", "policy_frequency=0", "--out", tmp_path / "run"],
+            "policy_frequency=0: expected an integer from 1 to 1000")
+    assert not (tmp_path / "run").exists()  # refused before the run folder is written
+    HighwayEnv(policy_frequency=5, simulation_frequency=5, duration=20, initial_lane_id=3)
 
 
 def test_highway_truncates_at_duration():
