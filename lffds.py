@@ -37,6 +37,9 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+if __name__ == "__main__":  # Ctrl-C while the libraries below load (seconds): exit 130 as later, without a traceback
+    signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(130))
+
 import gymnasium
 import numpy as np
 import torch
@@ -142,15 +145,19 @@ class Config:
         for names, ok, accepted in (
                 (("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "final_eval_episodes",
                   "checkpoint_every", "threads"), lambda v: v > 0, "a positive integer"),
-                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),
-                 lambda v: 0 < v < float(np.finfo(np.float32).max), "a positive float32 number"),
+                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),  # float32 normals
+                 lambda v: FLOAT32_TINY <= v < FLOAT32_MAX, f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
                 (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
-                (("learning_starts", "seed", "eval_seed"), lambda v: v >= 0, "an integer >= 0")):
+                (("learning_starts",), lambda v: v >= 0, "an integer >= 0"),
+                (("seed", "eval_seed"), lambda v: 0 <= v < 2**63, "an integer from 0 to 2^63 - 1 (torch's seeds)")):
             for name in names:
                 _check(name, getattr(c, name), getattr(c, name) is None or ok(getattr(c, name)), accepted)
         _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
         env_overrides(c)
         return c
+
+
+FLOAT32_TINY, FLOAT32_MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
 
 
 def _check(name, value, ok, accepted):
@@ -1355,6 +1362,11 @@ def eval_command(args, given):
     """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
     if args.render and args.video:
         raise ValueError("--render and --video cannot be combined: a window or a gif")
+    if args.video:  # checked before the evaluation, not after it
+        folder = os.path.dirname(os.path.abspath(args.video))
+        _check("video", args.video, args.video.lower().endswith(".gif"), "a path ending in .gif")
+        _check("video", args.video, os.path.isdir(folder) and os.access(folder, os.W_OK),
+               f"a file in a folder that exists and can be written ({folder})")
     render_mode = "human" if args.render else "rgb_array" if args.video else None
     changes = {k: given[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given}
     agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
@@ -1389,6 +1401,7 @@ def run_command(args, given):
     stray = [flag(k) for k in given if k not in COMMANDS and k not in OPTIONS[command]]
     if stray:
         raise ValueError(f"{', '.join(stray)}: not an option of {flag(command) if command else 'training'}")
+    _check("out", given.get("out"), given.get("out") != "", "a path")
     if command == "list_extractors":
         return list_extractors()
     if command == "eval":
@@ -1586,7 +1599,7 @@ class HighwayEnv(gymnasium.Env):
         self.scale = 1.0 / self.feature_range
         self.slots = max(1, self.config["vehicles_count"] + self.config["controlled_vehicles"] - 1)
         self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
-        self.steps, self.warned_overflow = 0, False
+        self.steps, self.warned_overflow = None, False  # None: not reset yet
         self.observation_space = gymnasium.spaces.Dict({
             "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
             "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 5), np.float32),
@@ -1611,6 +1624,8 @@ class HighwayEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
+        if self.steps is None:  # the simulator resets itself when made, on no seed of ours
+            raise RuntimeError("HighwayEnv.step() called before reset()")
         accel, steer = self._check_action(action)
         if accel > 0.0:
             accel *= self.POSITIVE_ACCEL_SCALE
@@ -1769,10 +1784,15 @@ def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
     return float(iqm(x)), float(low), float(high)
 
 
+RUN_IDENTITY = tuple(k for k in SETTINGS if k not in ("out", "device", "threads", "checkpoint_every", "save_buffer"))
+
+
 def load_runs(paths):
     """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env, extractor, seed,
-    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A copy of a run (same env, extractor, seed and
-    b_cut) counts once, as the furthest evaluated, with a warning."""
+    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A run that cannot be read (foreign, incomplete, a
+    bad number) is left out with a warning naming the file. A copy of a run (every setting of RUN_IDENTITY equal:
+    those but where and how fast it ran; other --steps make another run) counts once, as the furthest evaluated, with
+    a warning."""
     folders = {}
     for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
         configs = [root / "config.json"] if (root / "config.json").is_file() else sorted(root.rglob("config.json"))
@@ -1780,29 +1800,53 @@ def load_runs(paths):
             raise FileNotFoundError(f"no runs in {root}: no config.json in it or below it")
         folders.update((path.parent.resolve(), None) for path in configs)
     by_key = {}
-    for run in map(_load_run, folders):
-        by_key.setdefault((run["env"], run["extractor"], run["seed"], run["b_cut"]), []).append(run)
+    for folder in folders:
+        try:
+            run = _load_run(folder)
+        except ValueError as e:
+            print(f"warning: {e}: left out of the report", file=sys.stderr)
+            continue
+        by_key.setdefault(tuple(json.dumps(run["config"].get(k)) for k in RUN_IDENTITY), []).append(run)
+    if not by_key:
+        raise ValueError(f"no run in {', '.join(map(str, folders))} can be read (the warnings say why)")
     kept = []
-    for (env, extractor, seed, b_cut), same in by_key.items():
+    for same in by_key.values():
         kept.append(max(same, key=lambda r: r["evals"]["step"][-1] if r["evals"]["step"].size else -1))
         if len(same) > 1:
-            print(f"warning: {len(same)} runs of {env}/{extractor} seed {seed} (b_cut {b_cut}): "
-                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {kept[-1]['path']}", file=sys.stderr)
+            r = kept[-1]
+            print(f"warning: {len(same)} runs of {r['env']}/{r['extractor']} seed {r['seed']} (b_cut {r['b_cut']}) "
+                  f"with the same settings: {', '.join(str(r['path']) for r in same)}; counted once, as {r['path']}",
+                  file=sys.stderr)
     return kept
 
 
 def _load_run(folder):
-    config = json.loads((folder / "config.json").read_text())
-    if config.get("env") not in ENVS or config.get("extractor") not in EXTRACTORS:
-        raise ValueError(f"{folder / 'config.json'}: env={config.get('env')!r}, extractor={config.get('extractor')!r}: "
-                         "expected an lffds run's config")
-    header, *rows = csv_rows(folder / "evals.csv") or [EVAL_HEADER]
-    evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
-             for i, c in enumerate(header) if c != "returns"}
-    evals["step"] = evals["step"].astype(np.int64)
-    b_cut = None if config["b_cut"] is None else float(config["b_cut"])
-    return {"path": folder, "config": config, "env": config["env"], "extractor": config["extractor"],
-            "seed": config["seed"], "steps": config["steps"], "b_cut": b_cut, "evals": evals}
+    """One run of load_runs, or a one-line ValueError naming the file that is not an lffds run's."""
+    path = folder / "config.json"
+    config = read_config(path)
+    env, extractor, seed, steps, b_cut = (config.get(k) for k in ("env", "extractor", "seed", "steps", "b_cut"))
+    if (env not in ENVS or extractor not in EXTRACTORS or type(seed) is not int or type(steps) is not int
+            or not isinstance(b_cut, (type(None), int, float))):
+        raise ValueError(f"{path}: env={env!r}, extractor={extractor!r}, seed={seed!r}, steps={steps!r}, "
+                         f"b_cut={b_cut!r}: expected an lffds run's config")
+    path = folder / "evals.csv"
+    if not path.is_file():
+        raise ValueError(f"{path}: missing, an incomplete run")
+    header, *rows = csv_rows(path) or [EVAL_HEADER]
+    if not set(EVAL_HEADER) <= set(header):
+        raise ValueError(f"{path}: columns {', '.join(header)}: expected {', '.join(EVAL_HEADER)}")
+    evals = {c: [] for c in header if c != "returns"}
+    for row in (row for row in rows if len(row) == len(header)):
+        for column, text in zip(header, row):
+            if column in evals:
+                try:
+                    evals[column].append(float(text) if text else math.nan)
+                except ValueError:
+                    raise ValueError(f"{path}: {column}={text!r} in the row of step {row[0]}: expected a "
+                                     "number") from None
+    evals = {c: np.array(values, dtype=np.int64 if c == "step" else float) for c, values in evals.items()}
+    return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed, "steps": steps,
+            "b_cut": None if b_cut is None else float(b_cut), "evals": evals}
 
 
 def _group_runs(runs):
@@ -2071,4 +2115,5 @@ def activations_command(paths, out):
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C raises KeyboardInterrupt again
     main()

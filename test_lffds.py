@@ -883,6 +883,14 @@ def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
     refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
 
 
+def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path, monkeypatch):
+    monkeypatch.setattr(lffds, "evaluate", lambda *args, **kwargs: pytest.fail("evaluated"))
+    agent = finished_run / "agent.pt"
+    refused(["--eval", agent, "--video", tmp_path / "x.mp4"], "x.mp4' is not accepted: expected a path ending in .gif")
+    refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], f"a folder that exists and can be written "
+                                                                     f"({tmp_path / 'no'})")
+
+
 def test_activations_draws_every_agent_given(finished_run, tmp_path):
     agent = finished_run / "agent.pt"
     _, stdout, _ = run_cli("--activations", agent, agent, "--out", tmp_path / "fig7.png")
@@ -946,10 +954,27 @@ def test_cli_rejects_bad_values_by_name(tmp_path):
     for args, words in ((["--steps", "0"], "steps=0"), (["--gamma", "1.5"], "gamma=1.5"),
                         (["--extractor", "gnn"], "invalid choice: 'gnn'"),
                         (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE"),
-                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1")):
+                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1"),
+                        (["--lr", "1e-50"], "lr=1e-50"), (["--b-cut", "1e-50"], "b_cut=1e-50"),
+                        (["--seed", str(2**63)], f"seed={2**63} is not accepted: expected an integer from 0 to 2^63")):
         code, _, err = run_cli(*args, "--out", tmp_path / "run", check=False)
         assert code == 2 and words in err, err
+    assert not (tmp_path / "run").exists()
+    for args in ([*MINI], ["--resume"], ["--report", tmp_path], ["--activations", "a.pt"]):
+        refused([*args, "--out", ""], "out='' is not accepted: expected a path")
     refused(["--env-kw", "dt=1e-300", "--out", tmp_path / "run"], "dt")  # the env's own limit
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_the_libraries_load_exits_130_without_a_traceback():
+    proc = subprocess.Popen([sys.executable, "-X", "importtime", lffds.__file__, "--list-extractors"], cwd=HERE,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:  # -X importtime: a line as each module has loaded; torch loads after gymnasium
+        if line.rstrip().endswith("| gymnasium"):
+            break
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130 and "Traceback" not in rest, rest
 
 
 @pytest.mark.slow
@@ -1420,7 +1445,7 @@ def test_report_bcut_sweep(tmp_path):
         assert parse(row["return after 10 % of the steps"])[0] == pytest.approx(b + 0.5)
 
 
-def test_load_runs_errors_name_the_file(tmp_path):
+def test_load_runs_errors_name_the_file(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no runs in .*empty"):
         (tmp_path / "empty").mkdir()
         load_runs(tmp_path / "empty")
@@ -1428,8 +1453,32 @@ def test_load_runs_errors_name_the_file(tmp_path):
     assert load_runs(run)[0]["evals"]["step"].tolist() == [100_000, 200_000]
     (run / "config.json").write_text(json.dumps({"env": "parkin", "extractor": "ds", "seed": 0,
                                                  "steps": 10, "b_cut": None}))
-    with pytest.raises(ValueError, match="env='parkin'"):
+    with pytest.raises(ValueError, match="no run in .*bad can be read"):
         load_runs(run)
+    assert f"warning: {run / 'config.json'}: env='parkin'" in capsys.readouterr().err
+
+
+def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys):
+    root = tmp_path / "runs"
+    good = write_run(root, "good", "parking", "ds", 0, {100_000: 5.0, 200_000: 6.0})
+    number = write_run(root, "number", "parking", "ds", 1, {100_000: 5.0})
+    (number / "evals.csv").write_text((number / "evals.csv").read_text().replace(",2,5.0,", ",2,five,"))
+    cut = write_run(root, "cut", "parking", "ds", 2, {100_000: 5.0})
+    (cut / "config.json").write_text((cut / "config.json").read_text()[:-10])
+    foreign = root / "foreign"
+    foreign.mkdir()
+    (foreign / "config.json").write_text(json.dumps({"name": "another tool's run"}))
+    incomplete = write_run(root, "incomplete", "parking", "ds", 3, {100_000: 5.0})
+    (incomplete / "evals.csv").unlink()
+    longer = write_run(root, "longer", "parking", "ds", 0, {100_000: 7.0}, steps=600_000)  # good's seed, other steps
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")  # good and longer
+    err = capsys.readouterr().err
+    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a number",
+                  f"{cut / 'config.json'}: not a run's settings", f"{foreign / 'config.json'}: env=None",
+                  f"{incomplete / 'evals.csv'}: missing"):
+        assert f"warning: {words}" in err and err.count(words) == 1, (words, err)
+    assert len(err.strip().splitlines()) == 4 and str(good) not in err and str(longer) not in err
 
 
 def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
@@ -1439,7 +1488,7 @@ def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
     write_run(root / "b", "parking-ds-s1", "parking", "ds", 1, {100_000: 7.0, 200_000: 8.0})
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=2, 200k")
-    assert "2 runs of parking/ds seed 0 (b_cut None): " in capsys.readouterr().err
+    assert "2 runs of parking/ds seed 0 (b_cut None) with the same settings: " in capsys.readouterr().err
     assert [run["path"] for run in load_runs(root)][0] == first.resolve()
 
 
@@ -1793,6 +1842,12 @@ def test_highway_refuses_values_it_cannot_run_by_name(tmp_path):
             "policy_frequency=0: expected an integer from 1 to 1000")
     assert not (tmp_path / "run").exists()  # refused before the run folder is written
     HighwayEnv(policy_frequency=5, simulation_frequency=5, duration=20, initial_lane_id=3)
+
+
+def test_highway_step_before_reset_raises_as_the_cone_envs_do():
+    for env in (make_highway_env(), parking.ParkingEnv(), countryroad.CountryRoadEnv()):
+        with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
+            env.step(np.zeros(env.action_space.shape, np.float32))
 
 
 def test_highway_truncates_at_duration():
