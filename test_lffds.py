@@ -638,8 +638,12 @@ def test_config_json_records_the_commit_torch_and_device_of_the_start(tmp_path, 
         return subprocess.run(["git", "-C", HERE, *args], capture_output=True, text=True, check=True).stdout.strip()
 
     config = json.loads((finished_run / "config.json").read_text())
-    dirty = git("status", "--porcelain", "--", "lffds.py", "parking.py", "countryroad.py")
-    assert config["commit"] == git("rev-parse", "HEAD") + "-dirty" * bool(dirty)
+    try:
+        dirty = git("status", "--porcelain", "--", "lffds.py", "parking.py", "countryroad.py")
+        commit = git("rev-parse", "HEAD") + "-dirty" * bool(dirty)
+    except (OSError, subprocess.CalledProcessError):  # the suite runs outside a git checkout
+        commit = None
+    assert config["commit"] == commit
     assert config["torch"] == torch.__version__ and config["device"].startswith("cpu: ")
     run = tmp_path / "run"  # resumed by other code: the commit of the start is kept, with a note
     shutil.copytree(finished_run, run)
