@@ -25,7 +25,10 @@ import io
 import json
 import math
 import os
+import platform
 import signal
+import socket
+import subprocess
 import sys
 import time
 import types
@@ -33,6 +36,9 @@ import typing
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+
+if __name__ == "__main__":  # Ctrl-C while the libraries below load (seconds): exit 130 as later, without a traceback
+    signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(130))
 
 import gymnasium
 import numpy as np
@@ -139,15 +145,19 @@ class Config:
         for names, ok, accepted in (
                 (("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "final_eval_episodes",
                   "checkpoint_every", "threads"), lambda v: v > 0, "a positive integer"),
-                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),
-                 lambda v: 0 < v < float(np.finfo(np.float32).max), "a positive float32 number"),
+                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),  # float32 normals
+                 lambda v: FLOAT32_TINY <= v < FLOAT32_MAX, f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
                 (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
-                (("learning_starts", "seed", "eval_seed"), lambda v: v >= 0, "an integer >= 0")):
+                (("learning_starts",), lambda v: v >= 0, "an integer >= 0"),
+                (("seed", "eval_seed"), lambda v: 0 <= v < 2**63, "an integer from 0 to 2^63 - 1 (torch's seeds)")):
             for name in names:
                 _check(name, getattr(c, name), getattr(c, name) is None or ok(getattr(c, name)), accepted)
         _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
         env_overrides(c)
         return c
+
+
+FLOAT32_TINY, FLOAT32_MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
 
 
 def _check(name, value, ok, accepted):
@@ -746,7 +756,10 @@ EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", 
 TRAIN_HEADER = ("step", "episode", "return", "length", "failure")
 EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward per step
 RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")  # may change on --resume
-FILE_KINDS = ("lffds-checkpoint", "lffds-agent")
+FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "eval_step", "warmup_end", "action_dim",
+                                   "model", "optimizers", "buffer", "rng"),
+             "lffds-agent": ("config", "step", "action_dim", "model")}  # what each kind of file holds
+FILE_KINDS = tuple(FILE_KEYS)
 
 
 def pick_device(cfg):
@@ -823,10 +836,10 @@ class Run:
     def __init__(self, folder):
         self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
 
-    def start(self, cfg, step, eval_step):
-        """config.json with the current settings, and the CSVs cut to the rows the checkpoint has seen (a killed run
-        writes the later ones again)."""
-        write_atomic(self.config, json.dumps(config_dict(cfg), indent=2).encode())
+    def start(self, cfg, step, eval_step, origin):
+        """config.json with the current settings and the `origin` of the run (see provenance), and the CSVs cut to the
+        rows the checkpoint has seen (a killed run writes the later ones again)."""
+        write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
         for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
             text = io.StringIO()
@@ -845,6 +858,30 @@ def csv_rows(path):
     return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
 
 
+CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's commit names
+
+
+def provenance(device):
+    """What ran a run, for its config.json (not settings: --resume does not match them): the git commit of this code
+    ("-dirty" when one of CODE_FILES differs from it; None outside a git checkout or without git),
+    torch's version and the device."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head, changes = (subprocess.run(["git", "-C", here, *args], capture_output=True, text=True, timeout=30,
+                                        check=True).stdout.strip()
+                         for args in (["rev-parse", "HEAD"], ["status", "--porcelain", "--", *CODE_FILES]))
+        commit = head + "-dirty" * bool(changes)
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = platform.processor() or platform.machine()
+        with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:  # Linux names the model
+            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
+    return {"commit": commit, "torch": torch.__version__, "device": f"{device.type}: {name}"}
+
+
 def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
@@ -859,7 +896,7 @@ def config_from_dict(values, source="the command line"):
 
 def write_atomic(path, *chunks):
     """Write the byte chunks to `path` whole or not at all: a temp file, fsync, os.replace."""
-    tmp = path + ".tmp"
+    tmp = f"{path}.{os.getpid()}.tmp"  # two processes never share one
     with open(tmp, "wb") as f:
         for chunk in chunks:
             f.write(chunk)
@@ -895,9 +932,115 @@ def load_file(path, kinds=FILE_KINDS):
     if len(payload) != size or hashlib.sha256(payload).hexdigest() != digest:
         raise ValueError(f"{path}: truncated or corrupted: its length or SHA-256 differs from the one written with it")
     try:
-        return torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
         raise ValueError(f"{path}: not loadable as weights ({type(e).__name__})") from None
+    missing = [k for k in FILE_KEYS[kind] if not isinstance(state, dict) or k not in state]
+    if missing or not isinstance(state["config"], dict):
+        raise ValueError(f"{path}: not a whole {kind} file: {', '.join(missing) or 'config'} missing or not a dict")
+    return state
+
+
+def read_config(path):
+    """A run's config.json as a dict, or a one-line ValueError naming the file."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            config = json.load(f)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror})") from None
+    except ValueError as e:  # truncated or not JSON
+        raise ValueError(f"{path}: not a run's settings ({e})") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: not a run's settings (a JSON {type(config).__name__}, expected an object)")
+    return config
+
+
+def load_weights(module, weights, path):
+    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them."""
+    try:
+        module.load_state_dict(weights)
+    except (RuntimeError, TypeError, AttributeError) as e:  # a weight missing, unexpected or of another shape
+        raise ValueError(f"{path}: its weights do not fit its settings ({' '.join(str(e).split())})") from None
+
+
+@contextlib.contextmanager
+def run_lock(folder, new):
+    """Hold the run folder's lock file while the command writes the folder, so no two processes write one run: `lock`,
+    created exclusively, holding this process's PID and host; removed when the command ends (an error, Ctrl-C or
+    SIGTERM included). A lock of a PID that has ended on this host (a killed run) is taken over with a note. A new
+    run makes its folder first, and removes the folders it made if they are left empty (a refused command)."""
+    made, parent = [], os.path.abspath(folder)
+    while new and not os.path.lexists(parent):
+        made.append(parent)
+        parent = os.path.dirname(parent)
+    if new:
+        os.makedirs(folder, exist_ok=True)
+    elif not os.path.isdir(folder):
+        raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read ({folder} is no folder)")
+    path, held = os.path.join(folder, "lock"), False
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # outside training SIGTERM unwinds as Ctrl-C does
+    try:
+        _take_lock(path)
+        held = True
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if held:
+            os.unlink(path)
+        for made_folder in made:
+            with contextlib.suppress(OSError):  # not empty: a run's files are in it
+                os.rmdir(made_folder)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _take_lock(path):
+    """Create the lock file `path` with this process's PID and host, or refuse in one line naming its holder."""
+    mine, host = f"{os.getpid()} {socket.gethostname()}\n", socket.gethostname()
+    for attempt in range(2):
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            with contextlib.suppress(FileNotFoundError):  # its holder may have just removed it
+                with open(path) as f:
+                    text = f.read()
+                pid, _, holder_host = text.strip().partition(" ")
+                if not (pid.isdigit() and holder_host):  # its holder is writing it, or it is not ours
+                    raise ValueError(f"{path}: the folder is in use by another process ({text.strip()!r} in its lock; "
+                                     "remove the lock if no process uses the folder)") from None
+                if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid))):
+                    raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run "
+                                     "folder (remove the lock if that process is not an lffds run)") from None
+                print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
+                _remove_stale_lock(path, text)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(mine)
+        return
+    raise ValueError(f"{path}: another process took the folder's lock at the same moment")
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _remove_stale_lock(path, text):
+    """Remove the lock file `path` if it still holds `text`: of two processes taking over one stale lock, the second
+    must not remove the lock the first has just created."""
+    aside = f"{path}.{os.getpid()}.stale"
+    os.rename(path, aside)  # atomic: one process moves the stale lock
+    with open(aside) as f:
+        if f.read() != text:  # the lock of a process faster than this one: put it back
+            os.link(aside, path)
+    os.unlink(aside)
 
 
 class Trainer:
@@ -930,7 +1073,7 @@ class Trainer:
             self.obs, _ = self.env.reset(seed=cfg.seed)
             os.makedirs(cfg.out, exist_ok=True)
             self.save()  # step 0: a run killed at any moment has a checkpoint to resume
-            self.run.start(cfg, 0, 0)
+            self.run.start(cfg, 0, 0, provenance(self.device))
         else:
             self.resume(checkpoint)
 
@@ -953,28 +1096,40 @@ class Trainer:
         self.last_checkpoint = self.step
 
     def resume(self, state):
-        self.agent.load_state_dict(state["model"])
-        for name, opt in self.agent.optimizers().items():
-            opt.load_state_dict(state["optimizers"][name])
-        self.buffer.load_state_dict(state["buffer"])
+        """Continue from a loaded checkpoint.pt; nothing is written before all of it has been taken in."""
+        load_weights(self.agent, state["model"], self.run.checkpoint)
+        try:
+            for name, opt in self.agent.optimizers().items():
+                opt.load_state_dict(state["optimizers"][name])
+            self.buffer.load_state_dict(state["buffer"])
+            torch.set_rng_state(state["rng"]["torch"])
+            if "cuda" in state["rng"] and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+            set_rng_state(self.rng, state["rng"]["numpy"])
+            env_rng = state["rng"]["env"]
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:  # a hand-made or foreign checkpoint
+            raise ValueError(f"{self.run.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
+                             f"({type(e).__name__}: {' '.join(str(e).split())})") from None
         self.buffer.end_episode()  # saved mid-episode, that episode ends there
         for key in ("step", "episodes", "last_eval", "eval_step", "warmup_end"):
             setattr(self, key, state[key])
         self.last_checkpoint = self.step
-        torch.set_rng_state(state["rng"]["torch"])
-        if "cuda" in state["rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-        set_rng_state(self.rng, state["rng"]["numpy"])
         # step 0 starts as a new run; later the env's RNG continues (exactly, if saved at an episode end)
         self.obs, _ = self.env.reset(seed=self.cfg.seed)
         if self.step:
-            set_rng_state(self.env.unwrapped.np_random, state["rng"]["env"])
+            set_rng_state(self.env.unwrapped.np_random, env_rng)
             self.obs, _ = self.env.reset()
         if self.step and "data" not in state["buffer"]:
             self.warmup_end = self.step + self.cfg.learning_starts
             print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
                   "actions refill it before the updates go on", file=sys.stderr)
-        self.run.start(self.cfg, self.step, self.eval_step)
+        now = provenance(self.device)
+        started = read_config(self.run.config) if os.path.exists(self.run.config) else now
+        origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
+        if origin["commit"] != now["commit"]:
+            print(f"{self.run.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
+                  "config.json keeps the first", file=sys.stderr)
+        self.run.start(self.cfg, self.step, self.eval_step, origin)
 
     # -- the loop ----------------------------------------------------------------------------------------------------
     def policy_action(self):
@@ -1105,7 +1260,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = SAC(cfg, env.observation_space, state["action_dim"])
-    agent.load_state_dict(state["model"])
+    load_weights(agent, state["model"], path)
     return agent.to(device), cfg, env
 
 
@@ -1180,12 +1335,19 @@ def parse_command_line(parser, argv):
     return argparse.Namespace(**{**defaults, **given}), given
 
 
-def resume_config(settings):
-    """The config and checkpoint of the run to continue: its saved settings, with the RESUMABLE ones given in
-    `settings`; a given setting of any other kind must equal the saved one."""
-    folder = settings.get("out") or config_from_dict(settings).resolved().out
-    state = load_file(Run(folder).checkpoint, ("lffds-checkpoint",))
+def resume_config(settings, folder):
+    """The config and checkpoint of the run in `folder` to continue: its saved settings, with the RESUMABLE ones given
+    in `settings`. The checkpoint's settings but the RESUMABLE ones must equal those of the folder's config.json, and
+    a given setting of any other kind the saved one."""
+    run = Run(folder)
+    state = load_file(run.checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
+    if os.path.exists(run.config):  # absent only when the run was killed before it wrote its first rows
+        written = read_config(run.config)
+        foreign = [f"{k} (checkpoint: {saved.get(k)!r}, config.json: {written.get(k)!r})" for k in SETTINGS
+                   if k not in RESUMABLE and saved.get(k) != written.get(k)]
+        if foreign:
+            raise ValueError(f"{run.checkpoint} is not the checkpoint of the run in {run.config}: {', '.join(foreign)}")
     differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
               if k not in RESUMABLE and saved.get(k) != v]
     if differ:
@@ -1211,6 +1373,11 @@ def eval_command(args, given):
     """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
     if args.render and args.video:
         raise ValueError("--render and --video cannot be combined: a window or a gif")
+    if args.video:  # checked before the evaluation, not after it
+        folder = os.path.dirname(os.path.abspath(args.video))
+        _check("video", args.video, args.video.lower().endswith(".gif"), "a path ending in .gif")
+        _check("video", args.video, os.path.isdir(folder) and os.access(folder, os.W_OK),
+               f"a file in a folder that exists and can be written ({folder})")
     render_mode = "human" if args.render else "rgb_array" if args.video else None
     changes = {k: given[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given}
     agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
@@ -1245,6 +1412,7 @@ def run_command(args, given):
     stray = [flag(k) for k in given if k not in COMMANDS and k not in OPTIONS[command]]
     if stray:
         raise ValueError(f"{', '.join(stray)}: not an option of {flag(command) if command else 'training'}")
+    _check("out", given.get("out"), given.get("out") != "", "a path")
     if command == "list_extractors":
         return list_extractors()
     if command == "eval":
@@ -1258,16 +1426,18 @@ def run_command(args, given):
     settings = {k: v for k, v in given.items() if k in SETTINGS}
     if command == "bench":
         return bench(config_from_dict(settings), args.bench_seconds)
-    cfg, state = resume_config(settings) if command == "resume" else (config_from_dict(settings), None)
-    if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
-        print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains it "
-              "on", file=sys.stderr)
-        return None
-    trainer = Trainer(cfg, state)
-    cfg = trainer.cfg
-    print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
-          + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
-    result = trainer.train()
+    folder = settings["out"] if "out" in settings else config_from_dict(settings).resolved().out
+    with run_lock(folder, new=command != "resume"):  # the folder's state is read and written under its lock
+        cfg, state = resume_config(settings, folder) if command == "resume" else (config_from_dict(settings), None)
+        if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
+            print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains "
+                  "it on", file=sys.stderr)
+            return None
+        trainer = Trainer(cfg, state)
+        cfg = trainer.cfg
+        print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
+              + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
+        result = trainer.train()
     if result is None:  # stopped by a signal: the shell's code for an interrupt
         sys.exit(130)
     return result
@@ -1325,6 +1495,11 @@ HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
 HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
+HIGHWAY_VALUES = {  # key: (type, lowest, highest): highway-env fails below; above, a step or a reset would crawl
+    "lanes_count": (int, 1, 100), "vehicles_count": (int, 0, 10_000), "controlled_vehicles": (int, 1, 1),  # one ego
+    "simulation_frequency": (int, 1, 1000), "policy_frequency": (int, 1, 1000),  # Hz
+    "duration": (float, 0.1, 3600.0),  # s; the road is 10 km long: at 30 m/s the ego leaves it after 333 s
+    "vehicles_density": (float, 0.01, 100.0), "ego_spacing": (float, 0.0, 100.0)}
 
 
 def highway_config(sim_defaults, overrides):
@@ -1341,7 +1516,20 @@ def highway_config(sim_defaults, overrides):
             value = dict(config["action"], **value)
             if value.get("type") != "ContinuousAction" or not (value.get("longitudinal") and value.get("lateral")):
                 raise ValueError(f"action={value!r}: expected a ContinuousAction with longitudinal and lateral control")
+        if key in HIGHWAY_VALUES:
+            kind, low, high = HIGHWAY_VALUES[key]
+            number = isinstance(value, (int, float) if kind is float else int) and not isinstance(value, bool)
+            if not (number and low <= value <= high):
+                raise ValueError(f"{key}={value!r}: expected {'an integer' if kind is int else 'a number'} from {low} "
+                                 f"to {high}")
         config[key] = value
+    if config["policy_frequency"] > config["simulation_frequency"]:  # highway-env would skip the simulation
+        raise ValueError(f"policy_frequency={config['policy_frequency']!r}: expected at most simulation_frequency="
+                         f"{config['simulation_frequency']!r}")
+    lane = config["initial_lane_id"]
+    if lane is not None and not (type(lane) is int and 0 <= lane < config["lanes_count"]):
+        raise ValueError(f"initial_lane_id={lane!r}: expected None or a lane index below lanes_count="
+                         f"{config['lanes_count']}")
     return config
 
 
@@ -1422,7 +1610,7 @@ class HighwayEnv(gymnasium.Env):
         self.scale = 1.0 / self.feature_range
         self.slots = max(1, self.config["vehicles_count"] + self.config["controlled_vehicles"] - 1)
         self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
-        self.steps, self.warned_overflow = 0, False
+        self.steps, self.warned_overflow = None, False  # None: not reset yet
         self.observation_space = gymnasium.spaces.Dict({
             "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
             "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 5), np.float32),
@@ -1447,6 +1635,8 @@ class HighwayEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
+        if self.steps is None:  # the simulator resets itself when made, on no seed of ours
+            raise RuntimeError("HighwayEnv.step() called before reset()")
         accel, steer = self._check_action(action)
         if accel > 0.0:
             accel *= self.POSITIVE_ACCEL_SCALE
@@ -1525,6 +1715,7 @@ def bench(cfg, seconds=10.0):
     """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
     observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
+    _check("bench_seconds", seconds, seconds > 0 and math.isfinite(seconds), "a positive number of seconds")
     device = pick_device(cfg)
     env = make_env(cfg.env, **env_overrides(cfg))
     action_dim = env.action_space.shape[0]
@@ -1604,10 +1795,15 @@ def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
     return float(iqm(x)), float(low), float(high)
 
 
+RUN_IDENTITY = tuple(k for k in SETTINGS if k not in ("out", "device", "threads", "checkpoint_every", "save_buffer"))
+
+
 def load_runs(paths):
     """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env, extractor, seed,
-    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A copy of a run (same env, extractor, seed and
-    b_cut) counts once, as the furthest evaluated, with a warning."""
+    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A run that cannot be read (foreign, incomplete, a
+    bad number) is left out with a warning naming the file. A copy of a run (every setting of RUN_IDENTITY equal:
+    those but where and how fast it ran; other --steps make another run) counts once, as the furthest evaluated, with
+    a warning."""
     folders = {}
     for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
         configs = [root / "config.json"] if (root / "config.json").is_file() else sorted(root.rglob("config.json"))
@@ -1615,29 +1811,53 @@ def load_runs(paths):
             raise FileNotFoundError(f"no runs in {root}: no config.json in it or below it")
         folders.update((path.parent.resolve(), None) for path in configs)
     by_key = {}
-    for run in map(_load_run, folders):
-        by_key.setdefault((run["env"], run["extractor"], run["seed"], run["b_cut"]), []).append(run)
+    for folder in folders:
+        try:
+            run = _load_run(folder)
+        except ValueError as e:
+            print(f"warning: {e}: left out of the report", file=sys.stderr)
+            continue
+        by_key.setdefault(tuple(json.dumps(run["config"].get(k)) for k in RUN_IDENTITY), []).append(run)
+    if not by_key:
+        raise ValueError(f"no run in {', '.join(map(str, folders))} can be read (the warnings say why)")
     kept = []
-    for (env, extractor, seed, b_cut), same in by_key.items():
+    for same in by_key.values():
         kept.append(max(same, key=lambda r: r["evals"]["step"][-1] if r["evals"]["step"].size else -1))
         if len(same) > 1:
-            print(f"warning: {len(same)} runs of {env}/{extractor} seed {seed} (b_cut {b_cut}): "
-                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {kept[-1]['path']}", file=sys.stderr)
+            r = kept[-1]
+            print(f"warning: {len(same)} runs of {r['env']}/{r['extractor']} seed {r['seed']} (b_cut {r['b_cut']}) "
+                  f"with the same settings: {', '.join(str(r['path']) for r in same)}; counted once, as {r['path']}",
+                  file=sys.stderr)
     return kept
 
 
 def _load_run(folder):
-    config = json.loads((folder / "config.json").read_text())
-    if config.get("env") not in ENVS or config.get("extractor") not in EXTRACTORS:
-        raise ValueError(f"{folder / 'config.json'}: env={config.get('env')!r}, extractor={config.get('extractor')!r}: "
-                         "expected an lffds run's config")
-    header, *rows = csv_rows(folder / "evals.csv") or [EVAL_HEADER]
-    evals = {c: np.array([float(row[i]) if row[i] else math.nan for row in rows if len(row) == len(header)])
-             for i, c in enumerate(header) if c != "returns"}
-    evals["step"] = evals["step"].astype(np.int64)
-    b_cut = None if config["b_cut"] is None else float(config["b_cut"])
-    return {"path": folder, "config": config, "env": config["env"], "extractor": config["extractor"],
-            "seed": config["seed"], "steps": config["steps"], "b_cut": b_cut, "evals": evals}
+    """One run of load_runs, or a one-line ValueError naming the file that is not an lffds run's."""
+    path = folder / "config.json"
+    config = read_config(path)
+    env, extractor, seed, steps, b_cut = (config.get(k) for k in ("env", "extractor", "seed", "steps", "b_cut"))
+    if (env not in ENVS or extractor not in EXTRACTORS or type(seed) is not int or type(steps) is not int
+            or not isinstance(b_cut, (type(None), int, float))):
+        raise ValueError(f"{path}: env={env!r}, extractor={extractor!r}, seed={seed!r}, steps={steps!r}, "
+                         f"b_cut={b_cut!r}: expected an lffds run's config")
+    path = folder / "evals.csv"
+    if not path.is_file():
+        raise ValueError(f"{path}: missing, an incomplete run")
+    header, *rows = csv_rows(path) or [EVAL_HEADER]
+    if not set(EVAL_HEADER) <= set(header):
+        raise ValueError(f"{path}: columns {', '.join(header)}: expected {', '.join(EVAL_HEADER)}")
+    evals = {c: [] for c in header if c != "returns"}
+    for row in (row for row in rows if len(row) == len(header)):
+        for column, text in zip(header, row):
+            if column in evals:
+                try:
+                    evals[column].append(float(text) if text else math.nan)
+                except ValueError:
+                    raise ValueError(f"{path}: {column}={text!r} in the row of step {row[0]}: expected a "
+                                     "number") from None
+    evals = {c: np.array(values, dtype=np.int64 if c == "step" else float) for c, values in evals.items()}
+    return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed, "steps": steps,
+            "b_cut": None if b_cut is None else float(b_cut), "evals": evals}
 
 
 def _group_runs(runs):
@@ -1724,6 +1944,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
     figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
     Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
+    _check("n_boot", n_boot, isinstance(n_boot, int) and n_boot > 0, "a positive integer")
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
@@ -1905,4 +2126,5 @@ def activations_command(paths, out):
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C raises KeyboardInterrupt again
     main()

@@ -18,6 +18,7 @@ import math
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -580,7 +581,7 @@ def test_a_signal_stops_training_with_a_checkpoint_that_resumes(tmp_path, monkey
     assert code == 130 and f"{signal.Signals(signum).name}: stopped at step 70;" in err
     assert f"saved {out / 'checkpoint.pt'}; continue with: python lffds.py --resume --out {out}" in err
     assert lffds.load_file(out / "checkpoint.pt")["step"] == 70
-    assert not (out / "checkpoint.pt.tmp").exists() and not (out / "agent.pt").exists()
+    assert not list(out.glob("*.tmp")) and not (out / "agent.pt").exists() and not (out / "lock").exists()
     assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
     run_cli("--resume", "--out", out)
     assert eval_steps(out) == [50, 100] and lffds.load_file(out / "agent.pt")["step"] == 100
@@ -685,6 +686,34 @@ def test_a_mid_episode_checkpoint_joins_no_two_episodes(tmp_path, monkeypatch):
     assert after["valid"][end - 1] and not after["valid"][end] and after["valid"][end + 1]
 
 
+def test_config_json_records_the_commit_torch_and_device_of_the_start(tmp_path, finished_run, monkeypatch):
+    def git(*args):
+        return subprocess.run(["git", "-C", HERE, *args], capture_output=True, text=True, check=True).stdout.strip()
+
+    config = json.loads((finished_run / "config.json").read_text())
+    try:
+        dirty = git("status", "--porcelain", "--", "lffds.py", "parking.py", "countryroad.py")
+        commit = git("rev-parse", "HEAD") + "-dirty" * bool(dirty)
+    except (OSError, subprocess.CalledProcessError):  # the suite runs outside a git checkout
+        commit = None
+    assert config["commit"] == commit
+    assert config["torch"] == torch.__version__ and config["device"].startswith("cpu: ")
+    run = tmp_path / "run"  # resumed by other code: the commit of the start is kept, with a note
+    shutil.copytree(finished_run, run)
+    (run / "config.json").write_text(json.dumps({**config, "commit": "0123abc"}))
+    _, _, err = run_cli("--resume", "--out", run, "--steps", "150")
+    assert f"the run started at commit 0123abc and goes on at {config['commit']}; config.json keeps the first" in err
+    kept = {**config, "commit": "0123abc", "steps": 150, "out": str(run)}
+    assert json.loads((run / "config.json").read_text()) == kept
+    assert "(n=1, 150)" in run_cli("--report", run, "--out", tmp_path / "report", "--n-boot", "100")[1]
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(subprocess, "run", no_git)
+    assert lffds.provenance(torch.device("cpu"))["commit"] is None
+
+
 def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
     for name in lffds.Run.FILES:
         folder = tmp_path / name
@@ -692,6 +721,60 @@ def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
         (folder / name).write_text("kept")
         refused([*MINI, "--steps", "100", "--out", folder], f"{folder} holds a run ({name})")
         assert [p.name for p in folder.iterdir()] == [name] and (folder / name).read_text() == "kept"
+
+
+def hashes(folder):
+    """{name: SHA-256} of every file in `folder`."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in Path(folder).iterdir()}
+
+
+def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, finished_run, monkeypatch):
+    run, fresh = tmp_path / "run", tmp_path / "fresh"
+    shutil.copytree(finished_run, run)
+    files = hashes(run)
+    for pid, host in ((os.getppid(), socket.gethostname()), (os.getpid() + 1, "another-host")):
+        (run / "lock").write_text(f"{pid} {host}\n")
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'lock'}: the folder is in use by PID {pid} "
+                                                                f"on {host}")
+        refused([*MINI, "--steps", "100", "--out", run], f"in use by PID {pid}")
+        assert hashes(run) == {**files, "lock": hashes(run)["lock"]}
+    fresh.mkdir()
+    (fresh / "lock").write_text(f"{os.getppid()} {socket.gethostname()}\n")
+    refused([*MINI, "--steps", "100", "--out", fresh], "in use by PID")
+    assert [p.name for p in fresh.iterdir()] == ["lock"]
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()  # a run killed by SIGKILL leaves its lock behind
+    (run / "lock").write_text(f"{ended.pid} {socket.gethostname()}\n")
+    _, _, err = run_cli("--resume", "--out", run)
+    assert f"{run / 'lock'}: taking over the lock of PID {ended.pid}, which has ended" in err
+    assert "is finished" in err and hashes(run) == files  # no lock is left behind
+    refused([*MINI, "--steps", "100", "--env-kw", "no_such_key=1", "--out", tmp_path / "a" / "b"], "no_such_key")
+    assert not (tmp_path / "a").exists()  # a refused new run leaves no folder
+
+    replaced = []  # temporary files are named for their process
+    monkeypatch.setattr(os, "replace", lambda src, dst: replaced.append(src))
+    lffds.write_atomic(str(tmp_path / "x"), b"x")
+    assert replaced == [f"{tmp_path / 'x'}.{os.getpid()}.tmp"]
+
+
+@pytest.mark.slow
+def test_a_second_process_on_a_training_run_is_refused(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000", "--eval-every", "100000",
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    try:
+        while time.time() < deadline and not (out / "train.csv").is_file():
+            time.sleep(0.01)
+        for args in ([*MINI, "--steps", "100", "--seed", "1"], ["--resume"], ["--resume", "--steps", "200000"]):
+            refused([*args, "--out", out], f"in use by PID {proc.pid} on {socket.gethostname()}")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "SIGTERM: stopped at step" in err, err
+    assert not (out / "lock").exists() and not list(out.glob("*.tmp"))
+    assert json.loads((out / "config.json").read_text())["seed"] == 0  # the refused seed-1 run wrote nothing
 
 
 class RunsCode:
@@ -706,11 +789,59 @@ class RunsCode:
 
 def test_a_file_of_another_lffds_version_is_refused_by_name(tmp_path):
     """A whole file whose settings this version does not know: one line naming it, for --eval and --resume."""
-    state = {"config": {"env": "parking", "a_setting_of_another_version": 1}, "step": 0, "action_dim": 2}
+    state = {key: 0 for key in lffds.FILE_KEYS["lffds-checkpoint"]}
+    state["config"] = {"env": "parking", "a_setting_of_another_version": 1}
     lffds.save_atomic(state, str(tmp_path / "agent.pt"), "lffds-agent")
     refused(["--eval", tmp_path / "agent.pt"], "agent.pt: not the settings of this lffds version")
     lffds.save_atomic(state, str(tmp_path / "checkpoint.pt"), "lffds-checkpoint")
     refused(["--resume", "--out", tmp_path], "checkpoint.pt: not the settings of this lffds version")
+
+
+def test_a_checkpoint_of_another_run_is_refused_by_name_and_changes_nothing(tmp_path, finished_run):
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    state, original = lffds.load_file(run / "checkpoint.pt"), (run / "checkpoint.pt").read_bytes()
+    # a Country Road checkpoint of another seed copied into this Parking folder
+    lffds.save_atomic({**state, "config": {**state["config"], "env": "countryroad", "seed": 3, "steps": 300}},
+                      str(run / "checkpoint.pt"), "lffds-checkpoint")
+    foreign = hashes(run)
+    refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'} is not the checkpoint of the run "
+            f"in {run / 'config.json'}: env (checkpoint: 'countryroad', config.json: 'parking'), seed (checkpoint: 3, "
+            "config.json: 0)")  # steps may differ: a resume with --steps changes it
+    assert hashes(run) == foreign
+    (run / "checkpoint.pt").write_bytes(original)
+    text = (run / "config.json").read_text()
+    for changed, words in ((text.replace('"lr": 0.0003', '"lr": 1.0'), "lr (checkpoint: 0.0003, config.json: 1.0)"),
+                           (text[:-20], f"{run / 'config.json'}: not a run's settings")):
+        (run / "config.json").write_text(changed)
+        files = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], words)
+        assert hashes(run) == files
+    (run / "config.json").write_text(text)
+    run_cli("--resume", "--out", run, "--steps", "150")  # the matching pair resumes
+    assert eval_steps(run) == [50, 100, 150]
+
+
+def test_a_file_of_foreign_contents_is_refused_by_name(tmp_path, finished_run):
+    agent, run = lffds.load_file(finished_run / "agent.pt"), tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    checkpoint = lffds.load_file(run / "checkpoint.pt")
+    weights = dict(agent["model"])
+    weights.pop(next(iter(weights)))
+    whole = "not a whole lffds-agent file: config"
+    cases = {"list.pt": ([1, 2], whole), "no_config.pt": ({k: v for k, v in agent.items() if k != "config"}, whole),
+             "no_weight.pt": ({**agent, "model": weights}, "its weights do not fit its settings (Error(s) in loading")}
+    for name, (state, words) in cases.items():
+        lffds.save_atomic(state, str(tmp_path / name), "lffds-agent")
+        refused(["--eval", tmp_path / name], f"{tmp_path / name}: {words}")
+    files = hashes(run)
+    for state, words in (({**checkpoint, "model": weights}, "its weights do not fit"),
+                         ({**checkpoint, "optimizers": {}}, "its optimiser, buffer or RNG state does not fit"),
+                         ({k: v for k, v in checkpoint.items() if k != "rng"}, "not a whole lffds-checkpoint file")):
+        lffds.save_atomic(state, str(run / "checkpoint.pt"), "lffds-checkpoint")
+        changed = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'}: {words}")
+        assert hashes(run) == changed != files
 
 
 def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
@@ -809,6 +940,14 @@ def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
     refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
 
 
+def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path, monkeypatch):
+    monkeypatch.setattr(lffds, "evaluate", lambda *args, **kwargs: pytest.fail("evaluated"))
+    agent = finished_run / "agent.pt"
+    refused(["--eval", agent, "--video", tmp_path / "x.mp4"], "x.mp4' is not accepted: expected a path ending in .gif")
+    refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], f"a folder that exists and can be written "
+                                                                     f"({tmp_path / 'no'})")
+
+
 def test_activations_draws_every_agent_given(finished_run, tmp_path):
     agent = finished_run / "agent.pt"
     _, stdout, _ = run_cli("--activations", agent, agent, "--out", tmp_path / "fig7.png")
@@ -840,6 +979,15 @@ def test_options_of_another_command_and_two_commands_are_refused():
         refused(args, words)
 
 
+def test_bench_seconds_and_n_boot_are_refused_at_start(tmp_path):
+    for seconds in ("0", "-1", "nan", "inf"):
+        refused(["--env", "parking", "--bench", "--bench-seconds", seconds], f"bench_seconds={float(seconds)!r}")
+    root, _ = make_runs(tmp_path)
+    for n in ("0", "-3"):
+        refused(["--report", root, "--out", tmp_path / "report", "--n-boot", n], f"n_boot={n} is not accepted")
+    assert not (tmp_path / "report").exists()
+
+
 @pytest.mark.slow
 def test_bench_prints_the_figures_last():
     _, stdout, _ = run_cli("--env", "parking", "--bench", "--bench-seconds", "1", "--batch-size", "32",
@@ -863,10 +1011,27 @@ def test_cli_rejects_bad_values_by_name(tmp_path):
     for args, words in ((["--steps", "0"], "steps=0"), (["--gamma", "1.5"], "gamma=1.5"),
                         (["--extractor", "gnn"], "invalid choice: 'gnn'"),
                         (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE"),
-                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1")):
+                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1"),
+                        (["--lr", "1e-50"], "lr=1e-50"), (["--b-cut", "1e-50"], "b_cut=1e-50"),
+                        (["--seed", str(2**63)], f"seed={2**63} is not accepted: expected an integer from 0 to 2^63")):
         code, _, err = run_cli(*args, "--out", tmp_path / "run", check=False)
         assert code == 2 and words in err, err
+    assert not (tmp_path / "run").exists()
+    for args in ([*MINI], ["--resume"], ["--report", tmp_path], ["--activations", "a.pt"]):
+        refused([*args, "--out", ""], "out='' is not accepted: expected a path")
     refused(["--env-kw", "dt=1e-300", "--out", tmp_path / "run"], "dt")  # the env's own limit
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_the_libraries_load_exits_130_without_a_traceback():
+    proc = subprocess.Popen([sys.executable, "-X", "importtime", lffds.__file__, "--list-extractors"], cwd=HERE,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:  # -X importtime: a line as each module has loaded; torch loads after gymnasium
+        if line.rstrip().endswith("| gymnasium"):
+            break
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130 and "Traceback" not in rest, rest
 
 
 @pytest.mark.slow
@@ -1337,7 +1502,7 @@ def test_report_bcut_sweep(tmp_path):
         assert parse(row["return after 10 % of the steps"])[0] == pytest.approx(b + 0.5)
 
 
-def test_load_runs_errors_name_the_file(tmp_path):
+def test_load_runs_errors_name_the_file(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no runs in .*empty"):
         (tmp_path / "empty").mkdir()
         load_runs(tmp_path / "empty")
@@ -1345,8 +1510,32 @@ def test_load_runs_errors_name_the_file(tmp_path):
     assert load_runs(run)[0]["evals"]["step"].tolist() == [100_000, 200_000]
     (run / "config.json").write_text(json.dumps({"env": "parkin", "extractor": "ds", "seed": 0,
                                                  "steps": 10, "b_cut": None}))
-    with pytest.raises(ValueError, match="env='parkin'"):
+    with pytest.raises(ValueError, match="no run in .*bad can be read"):
         load_runs(run)
+    assert f"warning: {run / 'config.json'}: env='parkin'" in capsys.readouterr().err
+
+
+def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys):
+    root = tmp_path / "runs"
+    good = write_run(root, "good", "parking", "ds", 0, {100_000: 5.0, 200_000: 6.0})
+    number = write_run(root, "number", "parking", "ds", 1, {100_000: 5.0})
+    (number / "evals.csv").write_text((number / "evals.csv").read_text().replace(",2,5.0,", ",2,five,"))
+    cut = write_run(root, "cut", "parking", "ds", 2, {100_000: 5.0})
+    (cut / "config.json").write_text((cut / "config.json").read_text()[:-10])
+    foreign = root / "foreign"
+    foreign.mkdir()
+    (foreign / "config.json").write_text(json.dumps({"name": "another tool's run"}))
+    incomplete = write_run(root, "incomplete", "parking", "ds", 3, {100_000: 5.0})
+    (incomplete / "evals.csv").unlink()
+    longer = write_run(root, "longer", "parking", "ds", 0, {100_000: 7.0}, steps=600_000)  # good's seed, other steps
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")  # good and longer
+    err = capsys.readouterr().err
+    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a number",
+                  f"{cut / 'config.json'}: not a run's settings", f"{foreign / 'config.json'}: env=None",
+                  f"{incomplete / 'evals.csv'}: missing"):
+        assert f"warning: {words}" in err and err.count(words) == 1, (words, err)
+    assert len(err.strip().splitlines()) == 4 and str(good) not in err and str(longer) not in err
 
 
 def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
@@ -1356,7 +1545,7 @@ def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
     write_run(root / "b", "parking-ds-s1", "parking", "ds", 1, {100_000: 7.0, 200_000: 8.0})
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=2, 200k")
-    assert "2 runs of parking/ds seed 0 (b_cut None): " in capsys.readouterr().err
+    assert "2 runs of parking/ds seed 0 (b_cut None) with the same settings: " in capsys.readouterr().err
     assert [run["path"] for run in load_runs(root)][0] == first.resolve()
 
 
@@ -1698,6 +1887,24 @@ def test_highway_bad_actions_and_config():
         HighwayEnv(reward="eq7")
     with pytest.raises(ValueError, match="reset accepts no options"):
         env.reset(options={"seed": 1})
+
+
+def test_highway_refuses_values_it_cannot_run_by_name(tmp_path):
+    for key, value in (("vehicles_count", -5), ("duration", 1e9), ("lanes_count", 0), ("policy_frequency", 0),
+                       ("vehicles_count", "many"), ("duration", True), ("vehicles_count", 2.5),
+                       ("policy_frequency", 20), ("initial_lane_id", 4), ("vehicles_density", 0)):
+        with pytest.raises(ValueError, match=f"^{key}={value!r}: expected "):
+            HighwayEnv(**{key: value})
+    refused(["--env", "highway", "--extractor", "ds", "--env-kw", "policy_frequency=0", "--out", tmp_path / "run"],
+            "policy_frequency=0: expected an integer from 1 to 1000")
+    assert not (tmp_path / "run").exists()  # refused before the run folder is written
+    HighwayEnv(policy_frequency=5, simulation_frequency=5, duration=20, initial_lane_id=3)
+
+
+def test_highway_step_before_reset_raises_as_the_cone_envs_do():
+    for env in (make_highway_env(), parking.ParkingEnv(), countryroad.CountryRoadEnv()):
+        with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
+            env.step(np.zeros(env.action_space.shape, np.float32))
 
 
 def test_highway_truncates_at_duration():
