@@ -998,7 +998,8 @@ def _interrupt(signum, frame):
 
 def _take_lock(path):
     """Create the lock file `path` with this process's PID and host, or refuse in one line naming its holder."""
-    mine, host = f"{os.getpid()} {socket.gethostname()}\n", socket.gethostname()
+    host = socket.gethostname()
+    mine = f"{os.getpid()} {host} {_process_identity(os.getpid())}".strip() + "\n"
     for attempt in range(2):
         try:
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -1006,11 +1007,11 @@ def _take_lock(path):
             with contextlib.suppress(FileNotFoundError):  # its holder may have just removed it
                 with open(path) as f:
                     text = f.read()
-                pid, _, holder_host = text.strip().partition(" ")
+                pid, holder_host, identity = (text.split() + ["", "", ""])[:3]
                 if not (pid.isdigit() and holder_host):  # its holder is writing it, or it is not ours
                     raise ValueError(f"{path}: the folder is in use by another process ({text.strip()!r} in its lock; "
                                      "remove the lock if no process uses the folder)") from None
-                if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid))):
+                if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid), identity)):
                     raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run "
                                      "folder (remove the lock if that process is not an lffds run)") from None
                 print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
@@ -1022,7 +1023,22 @@ def _take_lock(path):
     raise ValueError(f"{path}: another process took the folder's lock at the same moment")
 
 
-def _alive(pid):
+def _process_identity(pid):
+    """The boot and start time of process `pid` ("" where /proc does not tell): a PID that a reboot or a later process
+    reuses is not the lock's holder."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            boot = f.read().strip()
+        with open(f"/proc/{pid}/stat") as f:
+            start = f.read().rpartition(")")[2].split()[19]  # field 22, the start time in clock ticks since boot
+    except (OSError, IndexError):
+        return ""
+    return f"{boot}:{start}"
+
+
+def _alive(pid, identity=""):
+    if identity and _process_identity(os.getpid()):  # /proc tells: alive only if it is the same process
+        return _process_identity(pid) == identity
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

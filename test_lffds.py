@@ -749,6 +749,13 @@ def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, fi
     _, _, err = run_cli("--resume", "--out", run)
     assert f"{run / 'lock'}: taking over the lock of PID {ended.pid}, which has ended" in err
     assert "is finished" in err and hashes(run) == files  # no lock is left behind
+    identity = lffds._process_identity(os.getppid())
+    if identity:  # where /proc tells: the holder is the PID of the same boot and start time, not a PID reused since
+        (run / "lock").write_text(f"{os.getppid()} {socket.gethostname()} {identity}\n")
+        refused(["--resume", "--out", run], f"in use by PID {os.getppid()}")
+        (run / "lock").write_text(f"{os.getppid()} {socket.gethostname()} {identity.split(':')[0]}:1\n")
+        _, _, err = run_cli("--resume", "--out", run)
+        assert f"taking over the lock of PID {os.getppid()}" in err and hashes(run) == files
     refused([*MINI, "--steps", "100", "--env-kw", "no_such_key=1", "--out", tmp_path / "a" / "b"], "no_such_key")
     assert not (tmp_path / "a").exists()  # a refused new run leaves no folder
 

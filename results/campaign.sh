@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The 100k-step results campaign (results/parking-100k, results/countryroad-100k): LFF-DS and DS, seeds 0-3, on
+# Parking, then on Country Road, each run 100k steps, evaluated and checkpointed (with its replay buffer) every 10k.
+#
+#   bash results/campaign.sh start COMMIT   # run or resume every unfinished run, two at a time, one thread each
+#   bash results/campaign.sh status         # each run's state: done, at step N, not started
+#   bash results/campaign.sh collect        # copy the runs' small files into results/*-100k/ (then commit them)
+#
+# The code runs from a git worktree of COMMIT outside the repository ($CAMPAIGN/code-COMMIT), so that work on main
+# cannot change the running code; the run folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its
+# log.txt. Every run of one task comes from one commit (recorded in its config.json). A run found with a checkpoint
+# is resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done. Ctrl-C or
+# SIGTERM to this script's process group stops the runs with a checkpoint each; `start` again continues them.
+set -euo pipefail
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
+STEPS=100000
+RUNS=()  # task-extractor-seed, in the order they start: LFF-DS and DS alternate, so partial results pair up
+for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
+  RUNS+=("$env-$ex-s$seed"); done; done; done
+
+state() {  # done | at step N | not started
+  local dir=$CAMPAIGN/$1
+  if [ -f "$dir/agent.pt" ]; then echo done
+  elif [ -f "$dir/evals.csv" ]; then echo "at step $(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1)" \
+    "(last eval $(tail -n +2 "$dir/evals.csv" | tail -1 | cut -d, -f1))"
+  else echo "not started"; fi
+}
+
+case ${1:-} in
+start)
+  commit=$(git -C "$REPO" rev-parse --short "${2:?usage: campaign.sh start COMMIT}")
+  code=$CAMPAIGN/code-$commit
+  mkdir -p "$CAMPAIGN"
+  [ -d "$code" ] || git -C "$REPO" worktree add --detach "$code" "$commit"
+  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run"; done |
+  xargs -P 2 -L 1 sh -c '
+    run=$0; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$code"'
+    set -- $(echo "$run" | tr - " ")
+    if [ -f "$dir/checkpoint.pt" ]; then
+      exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
+    fi
+    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps '"$STEPS"' --eval-every 10000 \
+      --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" >> "$dir/log.txt" 2>&1'
+  ;;
+status)
+  for run in "${RUNS[@]}"; do printf '%-24s %s\n' "$run" "$(state "$run")"; done ;;
+collect)
+  for run in "${RUNS[@]}"; do
+    src=$CAMPAIGN/$run; dst=$REPO/results/${run%%-*}-100k/$run
+    [ -f "$src/config.json" ] || continue
+    mkdir -p "$dst"
+    cp "$src/config.json" "$src/evals.csv" "$src/train.csv" "$dst/"
+    if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
+  done ;;
+*)
+  sed -n '2,13p' "$0"; exit 2 ;;
+esac
