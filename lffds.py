@@ -864,7 +864,7 @@ CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's co
 def provenance(device):
     """What ran a run, for its config.json (not settings: --resume does not match them): the git commit of this code
     ("-dirty" when one of CODE_FILES differs from it; None outside a git checkout or without git),
-    torch's version and the device."""
+    torch's version and the hardware (the device setting keeps its own key)."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         head, changes = (subprocess.run(["git", "-C", here, *args], capture_output=True, text=True, timeout=30,
@@ -879,7 +879,7 @@ def provenance(device):
         name = platform.processor() or platform.machine()
         with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:  # Linux names the model
             name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
-    return {"commit": commit, "torch": torch.__version__, "device": f"{device.type}: {name}"}
+    return {"commit": commit, "torch": torch.__version__, "hardware": f"{device.type}: {name}"}
 
 
 def config_dict(cfg):

@@ -686,7 +686,7 @@ def test_a_mid_episode_checkpoint_joins_no_two_episodes(tmp_path, monkeypatch):
     assert after["valid"][end - 1] and not after["valid"][end] and after["valid"][end + 1]
 
 
-def test_config_json_records_the_commit_torch_and_device_of_the_start(tmp_path, finished_run, monkeypatch):
+def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path, finished_run, monkeypatch):
     def git(*args):
         return subprocess.run(["git", "-C", HERE, *args], capture_output=True, text=True, check=True).stdout.strip()
 
@@ -697,7 +697,8 @@ def test_config_json_records_the_commit_torch_and_device_of_the_start(tmp_path, 
     except (OSError, subprocess.CalledProcessError):  # the suite runs outside a git checkout
         commit = None
     assert config["commit"] == commit
-    assert config["torch"] == torch.__version__ and config["device"].startswith("cpu: ")
+    assert config["torch"] == torch.__version__ and config["hardware"].startswith("cpu: ")
+    assert set(config) == {*lffds.SETTINGS, "commit", "torch", "hardware"} and config["device"] in lffds.DEVICES
     run = tmp_path / "run"  # resumed by other code: the commit of the start is kept, with a note
     shutil.copytree(finished_run, run)
     (run / "config.json").write_text(json.dumps({**config, "commit": "0123abc"}))
