@@ -22,11 +22,15 @@ for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; d
 state() {  # done | at step N | not started
   local dir=$CAMPAIGN/$1
   if [ -f "$dir/agent.pt" ]; then echo done
-  elif [ -f "$dir/evals.csv" ]; then echo "at step $(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1)" \
-    "(last eval $(tail -n +2 "$dir/evals.csv" | tail -1 | cut -d, -f1))"
+  elif [ -f "$dir/evals.csv" ]; then
+    local step ev
+    step=$(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1)
+    ev=$(tail -n +2 "$dir/evals.csv" | tail -1 | cut -d, -f1,3)
+    echo "at step ${step:-0} (last episode end); last evaluation (step,return): ${ev:-none}"
   else echo "not started"; fi
 }
 
+main() {  # parsed whole before it runs: editing this file cannot change a campaign in progress
 case ${1:-} in
 start)
   commit=$(git -C "$REPO" rev-parse --short "${2:?usage: campaign.sh start COMMIT}")
@@ -56,3 +60,6 @@ collect)
 *)
   sed -n '2,13p' "$0"; exit 2 ;;
 esac
+}
+main "$@"
+exit
