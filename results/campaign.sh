@@ -49,13 +49,24 @@ start)
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-24s %s\n' "$run" "$(state "$run")"; done ;;
-collect)
-  for run in "${RUNS[@]}"; do
-    src=$CAMPAIGN/$run; dst=$REPO/results/${run%%-*}-100k/$run
-    [ -f "$src/config.json" ] || continue
-    mkdir -p "$dst"
-    cp "$src/config.json" "$src/evals.csv" "$src/train.csv" "$dst/"
-    if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
+collect)  # the small files (no checkpoint, no buffer), and each task's runs.md: state, commit, hardware, rate
+  for task in parking countryroad; do
+    table=$REPO/results/$task-100k/runs.md
+    mkdir -p "$(dirname "$table")"
+    { echo "# $task-100k: the runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`)"; echo
+      echo "| run | state | commit | hardware | rate of its last progress line |"; echo "|---|---|---|---|---|"; } > "$table"
+    for run in "${RUNS[@]}"; do
+      [ "${run%%-*}" = "$task" ] || continue
+      src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
+      if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |" >> "$table"; continue; fi
+      mkdir -p "$dst"
+      cp "$src/config.json" "$src/evals.csv" "$src/train.csv" "$dst/"
+      if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
+      info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
+        "|", c.get("hardware") or "?")' "$src/config.json")
+      rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" 2>/dev/null | tail -1)
+      echo "| $run | $(state "$run") | $info | ${rate:-} |" >> "$table"
+    done
   done ;;
 *)
   sed -n '2,13p' "$0"; exit 2 ;;
