@@ -79,11 +79,12 @@ class EnvFacts(typing.NamedTuple):
 
 # One row per task, in the order of EnvFacts' columns. CNN channels: the cone envs' type 1, type 2 columns give the
 # original's images (Parking (2, 60, 60), every cone in channel 0; Country Road (2, 70, 75), one channel per cone
-# type); highway: presence, then dx, dy, dv_x, dv_y of the nearest vehicle.
+# type); highway: presence, then dx, dy, dv_x, dv_y, heading of the nearest vehicle.
 ENV_FACTS = {
     "parking":     EnvFacts(CONES_ARCH, 30.0, (-30, 30, -30, 30), (30, 30), 1.0, (3, 4), (), False, 100, None),
     "countryroad": EnvFacts(CONES_ARCH, 30.0, (-15, 60, -35, 35), (60, 60), 1.0, (3, 4), (), True, 100, None),
-    "highway":     EnvFacts(HIGHWAY_ARCH, 3.0, (-80, 80, -20, 20), (80, 20), 3.0, (0,), (1, 2, 3, 4), False, 200, 500),
+    "highway":     EnvFacts(HIGHWAY_ARCH, 3.0, (-80, 80, -20, 20), (80, 20), 3.0, (0,), (1, 2, 3, 4, 5), False, 200,
+                            500),
 }
 
 
@@ -1294,8 +1295,8 @@ def main(argv=None):
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
-# and the ego; the adapter sets the original's configuration, maps the action, builds the set observation in numpy
-# (highway-env's Kinematics goes through pandas) and gives the original's reward or eq. (6).
+# and the ego; the adapter sets the original's configuration, maps the action, builds the original's observation in
+# numpy (highway-env's Kinematics goes through pandas) and gives the original's reward or eq. (6).
 # ---------------------------------------------------------------------------------------------------------------------
 
 HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
@@ -1303,8 +1304,10 @@ HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (h
     "simulation_frequency": 10, "policy_frequency": 10, "duration": 40,  # Hz, Hz, s
     "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True,
                "acceleration_range": (-6.0, 6.0), "steering_range": (-math.pi / 20, math.pi / 20)},  # m/s^2, rad
-    # The original's observation; HighwayEnv builds its own (same ranges) and replaces this one.
-    "observation": {"type": "Kinematics", "vehicles_count": 100, "features": ["presence", "x", "y", "vx", "vy"],
+    # The original's observation (highway-paper.md): Kinematics' defaults otherwise (normalize, clip, relative, sorted,
+    # see_behind=False). HighwayEnv builds the same table in numpy (Kinematics goes through pandas).
+    "observation": {"type": "Kinematics", "vehicles_count": 100,
+                    "features": ["presence", "x", "y", "vx", "vy", "heading"],
                     "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]}},
 }
 HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}  # highway-env's cheapest; never read
@@ -1352,20 +1355,24 @@ class HighwayEnv(gymnasium.Env):
     | 1 | steering angle, applied at once | s pi/20 rad, positive towards higher y |
 
     ## Observation Space
-    `Dict(state=Box((4,)), objects=Box((N, 5)))`, float32, world frame, divided by the original's ranges: x 80 m,
-    y 20 m, v_x 30 m/s, v_y 15 m/s (velocity = speed times heading direction).
+    `Dict(state=Box((5,)), objects=Box((99, 6)))`, float32: highway-env's `Kinematics` observation as the original
+    configured it (highway-paper.md), built in numpy. World frame; x, y, v_x, v_y are divided by the original's ranges,
+    80 m, 20 m, 30 m/s, 15 m/s, and clipped to [-1, 1] (velocity = speed times heading direction); headings are raw.
 
     | key | index | meaning |
     |---|---|---|
-    | state | 0, 1 | ego x clipped to [-1, 1] (reads 1: the ego starts ~180 m down the road), ego y |
-    | state | 2, 3 | ego v_x, v_y (not clipped) |
+    | state | 0, 1 | ego x (reads 1: the ego starts ~180 m down the road), ego y |
+    | state | 2, 3 | ego v_x, v_y |
+    | state | 4 | ego heading, rad, not normalised |
     | objects | i, 0 | presence, exactly 1.0 or 0.0 |
-    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego, not clipped |
+    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego (other minus ego) |
+    | objects | i, 5 | that vehicle's heading, rad, absolute, not normalised |
 
-    A vehicle is seen when |dx| < 80 m and, with `see_behind=False` (Kinematics' default), dx > -2 car lengths
-    (-10 m); `see_behind=True` also shows those behind within 80 m. Present rows first, nearest first (Euclidean;
-    ties keep the simulator's order), then zero rows. N = vehicles_count + controlled_vehicles - 1 = 50; if more are
-    seen, the nearest N are kept, with one warning.
+    A vehicle is seen when |dx| < 80 m (the original zeroes the rows beyond) and, with `see_behind=False`
+    (Kinematics' default), dx > -2 ego lengths (-10 m); `see_behind=True` also shows those behind within 80 m. Present
+    rows first, sorted by the absolute lane distance |dx| (ties keep the simulator's order), then zero rows. 99 rows
+    whatever vehicles_count (the original's observation has 100 rows, the ego's first); if more are seen, the
+    nearest 99 are kept, with one warning.
 
     ## Rewards
     `reward="original"` (default, the code behind Table II): highway-env's reward, collision -1,
@@ -1374,7 +1381,8 @@ class HighwayEnv(gymnasium.Env):
     r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity along the lane (negative when reversing).
 
     ## Starting State
-    highway-env's random traffic; the ego in a random lane at 15 m/s. Same seed, same episode, bit for bit.
+    highway-env's random traffic; the ego in a random lane at 15 m/s, and the first observation shows it at 15 m/s
+    (the original's showed highway-env's 25 m/s start). Same seed, same episode, bit for bit.
 
     ## Episode End
     Terminated on a collision or off the road (more than half a lane outside the outer lanes; with
@@ -1409,12 +1417,12 @@ class HighwayEnv(gymnasium.Env):
         r = HIGHWAY_CONFIG["observation"]["features_range"]
         self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
         self.scale = 1.0 / self.feature_range
-        self.slots = max(1, self.config["vehicles_count"] + self.config["controlled_vehicles"] - 1)
+        self.slots = HIGHWAY_CONFIG["observation"]["vehicles_count"] - 1  # Kinematics' rows but the ego's
         self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
         self.steps, self.warned_overflow = 0, False
         self.observation_space = gymnasium.spaces.Dict({
-            "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
-            "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 5), np.float32),
+            "state": gymnasium.spaces.Box(-np.inf, np.inf, (5,), np.float32),
+            "objects": gymnasium.spaces.Box(-np.inf, np.inf, (self.slots, 6), np.float32),
         })
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
@@ -1455,31 +1463,32 @@ class HighwayEnv(gymnasium.Env):
         return np.clip(a, -1.0, 1.0).tolist()
 
     def _observe(self):
-        """The observation dict (see the class docstring), from the simulator's vehicles."""
+        """The observation dict (see the class docstring): Kinematics' table of the simulator's vehicles with the
+        original's far rows dropped, built in numpy. The plain form is highway-env's own `KinematicObservation` with
+        HIGHWAY_CONFIG's observation, then zero rows where |x| >= 1; a test holds the two equal."""
         ego, road = self.sim.vehicle, self.sim.road
-        ex, ey = ego.position
-        evx, evy = ego.speed * math.cos(ego.heading), ego.speed * math.sin(ego.heading)
-        state = np.array([min(1.0, max(-1.0, ex * self.scale[0])),
-                          ey * self.scale[1], evx * self.scale[2], evy * self.scale[3]], np.float32)
-        objects = np.zeros((self.slots, 5), np.float32)
-        others = [v for v in road.vehicles if v is not ego] + road.objects
-        if others:
-            kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in others])
-            rel = np.column_stack([kin[:, 0] - ex, kin[:, 1] - ey, kin[:, 2] * np.cos(kin[:, 3]) - evx,
-                                   kin[:, 2] * np.sin(kin[:, 3]) - evy])  # dx, dy m; dv_x, dv_y m/s
-            seen = np.abs(rel[:, 0]) < self.feature_range[0]
-            if not self.see_behind:  # as Kinematics' see_behind=False (straight road: lane distance = dx)
-                seen &= rel[:, 0] > -2.0 * ego.LENGTH
-            rel = rel[seen]
-            order = np.argsort(np.hypot(rel[:, 0], rel[:, 1]), kind="stable")
-            if len(order) > self.slots:
-                if not self.warned_overflow:
-                    warnings.warn(f"more vehicles seen than slots={self.slots}; keeping the nearest", stacklevel=2)
-                    self.warned_overflow = True
-                order = order[:self.slots]
-            objects[:len(order), 0] = 1.0
-            objects[:len(order), 1:] = rel[order] * self.scale
-        return {"state": state, "objects": objects}
+        vehicles = [ego] + [v for v in road.vehicles if v is not ego] + road.objects  # no road objects on highway-v0
+        kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in vehicles])  # m, m, m/s, rad
+        x, y, speed, heading = kin.T
+        table = np.column_stack([x, y, speed * np.cos(heading), speed * np.sin(heading), heading])
+        table[1:, :4] -= table[0, :4]  # relative to the ego; the heading stays absolute
+        table[:, :4] = np.clip(table[:, :4] * self.scale, -1.0, 1.0)  # normalised, then clipped as Kinematics does
+        table = table.astype(np.float32)
+        lane_distance = x[1:] - x[0]  # m: the lanes run along x from x = 0
+        seen = np.abs(table[1:, 0]) < 1.0  # the original zeroes the rows at |x| >= 1, |dx| >= 80 m
+        if not self.see_behind:  # Kinematics' see_behind=False: more than two ego lengths behind unseen
+            seen &= lane_distance > -2.0 * ego.LENGTH
+        # Kinematics' order: absolute lane distance, nearest first; the stable sort keeps the simulator's order on ties
+        order = np.flatnonzero(seen)[np.argsort(np.abs(lane_distance[seen]), kind="stable")]
+        if len(order) > self.slots:
+            if not self.warned_overflow:
+                warnings.warn(f"more vehicles seen than slots={self.slots}; keeping the nearest", stacklevel=2)
+                self.warned_overflow = True
+            order = order[:self.slots]
+        objects = np.zeros((self.slots, 6), np.float32)
+        objects[:len(order), 0] = 1.0
+        objects[:len(order), 1:] = table[1:][order]
+        return {"state": table[0], "objects": objects}
 
     def _info(self):
         """failure, speed (the ego's velocity along the lane at its position, m/s: v_x of eq. (6)), crashed, offroad."""

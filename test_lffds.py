@@ -47,6 +47,11 @@ HERE = Path(__file__).resolve().parent
 torch.set_num_threads(1)  # the suite runs beside other work on 2 cores
 
 
+# The envs' observation shapes (interfaces.md, the *-paper.md notes), env: (N slots, S state, F features per object);
+# the env-contract tests hold the envs to them.
+ENV_SHAPES = {"parking": (100, 2, 4), "countryroad": (100, 4, 4), "highway": (99, 5, 5)}
+
+
 def obs_space(n=100, s=2, f=4):
     return gymnasium.spaces.Dict({
         "state": gymnasium.spaces.Box(-np.inf, np.inf, (s,), np.float32),
@@ -146,13 +151,14 @@ def test_deepsets_empty_set_is_finite(deepsets):
 
 @pytest.mark.parametrize("env_name", lffds.ENVS)
 def test_lffds_and_ds_have_equal_parameter_counts(env_name):
-    space = obs_space(s=4) if env_name != "parking" else obs_space()
+    space = obs_space(*ENV_SHAPES[env_name])
     n = {k: lffds.count_parameters(lffds.make_extractor(k, space, env_name)) for k in ("lffds", "ds")}
     assert n["lffds"] == n["ds"]
 
 
 def test_highway_deepsets_has_table_iii_sizes():
-    ex = lffds.make_extractor("lffds", obs_space(n=50, s=4), "highway")
+    ex = lffds.make_extractor("lffds", obs_space(*ENV_SHAPES["highway"]), "highway")
+    assert ex.phi[0].linear.weight.shape == (128, 5)  # phi reads the five features after the presence flag
     widths = [m.out_features for m in ex.phi.modules() if isinstance(m, torch.nn.Linear)]
     assert widths == [128, 64, 256]
     assert [m.out_features for m in ex.rho if isinstance(m, torch.nn.Linear)] == [256, 256]
@@ -842,16 +848,12 @@ def test_help_lists_every_config_option_with_its_default():
 # the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS
 # =============================================================================================
 
-ENVS = {"parking": 2, "countryroad": 4, "highway": 4}  # env: S; F = 4, N = 100 in all three
-N_SLOTS, N_FEATURES = 100, 4
+ENVS = list(ENV_SHAPES)
 PHIS = ("lffds", "ds", "positional", "siren")
 
 
 def space(env_name):
-    return gymnasium.spaces.Dict({
-        "state": gymnasium.spaces.Box(-np.inf, np.inf, (ENVS[env_name],), np.float32),
-        "objects": gymnasium.spaces.Box(-np.inf, np.inf, (N_SLOTS, 1 + N_FEATURES), np.float32),
-    })
+    return obs_space(*ENV_SHAPES[env_name])
 
 
 B_CUT = {"parking": 30.0, "countryroad": 30.0, "highway": 3.0}
@@ -868,20 +870,21 @@ def extractor(name, env_name):
 def batch(env_name, size=16, seed=0, empty=False):
     """Observations as the envs emit them: present rows first, nearest first, empty rows zero."""
     g = torch.Generator().manual_seed(seed)
-    objects = torch.zeros(size, N_SLOTS, 1 + N_FEATURES)
-    state = torch.rand(size, ENVS[env_name], generator=g) * 2 - 1
+    n_slots, n_state, n_features = ENV_SHAPES[env_name]
+    objects = torch.zeros(size, n_slots, 1 + n_features)
+    state = torch.rand(size, n_state, generator=g) * 2 - 1
     if empty:
         return {"state": state, "objects": objects}
     (x_lo, x_hi, y_lo, y_hi), (sx, sy) = ENV_FACTS[env_name].box, ENV_FACTS[env_name].scale
     for b in range(size):
-        n = int(torch.randint(1, N_SLOTS + 1, (1,), generator=g))
+        n = int(torch.randint(1, n_slots + 1, (1,), generator=g))
         x = x_lo + (x_hi - x_lo) * torch.rand(n, generator=g)  # m
         y = y_lo + (y_hi - y_lo) * torch.rand(n, generator=g)  # m
         order = torch.hypot(x, y).argsort()
-        rows = torch.zeros(n, 1 + N_FEATURES)
+        rows = torch.zeros(n, 1 + n_features)
         rows[:, 0], rows[:, 1], rows[:, 2] = 1.0, x / sx, y / sy
         if env_name == "highway":
-            rows[:, 3:] = torch.rand(n, 2, generator=g) * 2 - 1
+            rows[:, 3:] = torch.rand(n, n_features - 2, generator=g) * 2 - 1  # dv_x, dv_y, heading
         else:
             left = torch.rand(n, generator=g) < 0.5
             rows[:, 3], rows[:, 4] = left.float(), (~left).float()
@@ -946,9 +949,10 @@ def test_flat_sees_presence_flag(env_name):
 
 
 def one_object(env_name, x, y, features):
-    """Object table (1, N, 5) with a single present object at (x, y) m."""
+    """Object table (1, N, 1 + F) with a single present object at (x, y) m."""
     sx, sy = ENV_FACTS[env_name].scale
-    objects = torch.zeros(1, N_SLOTS, 1 + N_FEATURES)
+    n_slots, _, n_features = ENV_SHAPES[env_name]
+    objects = torch.zeros(1, n_slots, 1 + n_features)
     objects[0, 0] = torch.tensor([1.0, x / sx, y / sy, *features])
     return objects
 
@@ -973,19 +977,19 @@ def test_cnn_grid_highway_cell_channels_and_nearest_wins():
     sx, sy = ENV_FACTS["highway"].scale
     # Two vehicles in the cell x in [40, 43) m, y in [-5, -2) m: row floor(16 / 3) = 5, col 40.
     # Both row orders: the grid must keep the nearer one by distance, whatever the row order.
-    near = torch.tensor([1.0, 40.5 / sx, -4.0 / sy, -0.5, 0.25])
-    far = torch.tensor([1.0, 42.5 / sx, -4.0 / sy, 0.5, -0.25])
-    objects = torch.zeros(2, N_SLOTS, 1 + N_FEATURES)
+    near = torch.tensor([1.0, 40.5 / sx, -4.0 / sy, -0.5, 0.25, 0.1])  # presence, dx, dy, dv_x, dv_y, heading
+    far = torch.tensor([1.0, 42.5 / sx, -4.0 / sy, 0.5, -0.25, -0.1])
+    objects = torch.zeros(2, 99, 6)
     objects[0, :2], objects[1, :2] = torch.stack([near, far]), torch.stack([far, near])
     for grid in net.grid(objects):
-        assert grid.shape == (5, 14, 54)
+        assert grid.shape == (6, 14, 54)  # presence, then every feature of the nearest vehicle
         torch.testing.assert_close(grid[:, 5, 40], near)
         assert grid[0].sum() == 1.0 and (grid[1:].abs().sum(dim=0) > 0).sum() == 1
 
 
 def test_cnn_grid_drops_outside_and_shares_cells():
     net = extractor("cnn", "parking")
-    objects = torch.zeros(2, N_SLOTS, 1 + N_FEATURES)
+    objects = torch.zeros(2, 100, 5)
     objects[0, :3] = torch.tensor([[1.0, 31 / 30, 0.0, 1.0, 0.0],      # beyond x_hi = 30 m
                                    [1.0, 0.0, -30.5 / 30, 1.0, 0.0],  # beyond y_lo = -30 m
                                    [0.0, 0.0, 0.0, 1.0, 0.0]])        # absent row
@@ -1048,8 +1052,9 @@ def test_siren_init_ranges():
 def test_parameter_counts(env_name):
     arch = ENV_FACTS[env_name].arch
     counts = {name: count_parameters(deep_sets(name, env_name)) for name in PHIS}
-    lff_layer = count_parameters(LFF(N_FEATURES, arch["phi"][0], B_CUT[env_name]))
-    assert lff_layer == (N_FEATURES + 1) * arch["phi"][0]
+    n_features = ENV_SHAPES[env_name][2]
+    lff_layer = count_parameters(LFF(n_features, arch["phi"][0], B_CUT[env_name]))
+    assert lff_layer == (n_features + 1) * arch["phi"][0]
     assert counts["lffds"] == counts["ds"] == counts["siren"]  # same widths, one Linear per layer
     assert counts["lffds"] - counts["positional"] == lff_layer
 
@@ -1362,6 +1367,9 @@ def test_env_spaces_and_object_table(any_env):
     name, env = any_env
     obs, info = env.reset(seed=0)
     assert env.action_space == gymnasium.spaces.Box(-1, 1, (CONTRACT_ENVS[name],), np.float32)
+    n_slots, n_state, n_features = ENV_SHAPES[name]
+    assert env.observation_space["state"].shape == (n_state,)
+    assert env.observation_space["objects"].shape == (n_slots, 1 + n_features)
     rng = np.random.default_rng(0)
     for _ in range(30):
         assert obs in env.observation_space and set(obs) == {"state", "objects"}
@@ -1453,21 +1461,28 @@ def highway_place(env, x, y, speed=20.0, heading=0.0):
     return v
 
 
-def highway_sort_rows(rows):
-    """Rows in lexicographic order, to compare two sets of vehicles."""
-    return rows[np.lexsort(rows.T[::-1])]
-
-
 def highway_alone(env):
     """Remove all traffic: the ego is the only vehicle left."""
     env.sim.road.vehicles = [env.vehicle]
 
 
+def highway_kinematics(env, see_behind=False):
+    """The plain form of the observation: highway-env's own Kinematics with the original's configuration, then the
+    original wrapper's zeroing of the rows at |x| >= 1 (highway-paper.md), as (state, objects)."""
+    from highway_env.envs.common.observation import KinematicObservation
+
+    config = {key: value for key, value in HIGHWAY_CONFIG["observation"].items() if key != "type"}
+    table = KinematicObservation(env.sim, see_behind=see_behind, **config).observe()
+    assert table.shape == (100, 6) and table[0, 0] == 1.0
+    table[1:][np.abs(table[1:, 1]) >= 1.0] = 0.0
+    return table[0, 1:], table[1:]
+
+
 def test_highway_spaces_and_layout():
     env = make_highway_env()
     assert env.observation_space == gymnasium.spaces.Dict({
-        "state": gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32),
-        "objects": gymnasium.spaces.Box(-np.inf, np.inf, (50, 5), np.float32),
+        "state": gymnasium.spaces.Box(-np.inf, np.inf, (5,), np.float32),
+        "objects": gymnasium.spaces.Box(-np.inf, np.inf, (99, 6), np.float32),
     })
     assert env.action_space == gymnasium.spaces.Box(-1, 1, (2,), np.float32)
     obs, info = env.reset(seed=3)
@@ -1479,61 +1494,88 @@ def test_highway_spaces_and_layout():
     k = int(presence.sum())
     assert k > 0 and np.all(presence[:k] == 1.0) and np.all(obs["objects"][k:] == 0.0)
     ego = env.vehicle
+    # The first observation shows the speed the ego drives at, 15 m/s, not highway-env's 25 m/s start (README).
     np.testing.assert_allclose(obs["state"], [1.0, ego.position[1] / 20, 15 * math.cos(ego.heading) / 30,
-                                              15 * math.sin(ego.heading) / 15], rtol=1e-6, atol=1e-7)
+                                              15 * math.sin(ego.heading) / 15, ego.heading], rtol=1e-6, atol=1e-7)
+    assert obs["state"][2] == 0.5
+
+
+def test_highway_observation_is_highway_envs_kinematics():
+    """The oracle: on seeded episodes of random actions, ours equals highway-env's own Kinematics with the
+    original's configuration after the original's zeroing of the far rows (highway-paper.md), to float32 precision."""
+    env, checked, seen_far = make_highway_env(), 0, 0
+    for seed in (0, 1, 2):
+        obs, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        for _ in range(50):
+            state, objects = highway_kinematics(env)
+            np.testing.assert_allclose(obs["state"], state, rtol=2**-23, atol=2**-24)
+            np.testing.assert_allclose(obs["objects"], objects, rtol=2**-23, atol=2**-24)
+            assert obs["objects"].shape == objects.shape == (99, 6)
+            ego = env.vehicle
+            seen_far += sum(abs(v.position[0] - ego.position[0]) >= 80 for v in env.sim.road.vehicles)
+            checked += 1
+            obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2) * [1.0, 0.3])
+            if terminated or truncated:
+                obs, _ = env.reset()
+    assert checked == 150 and seen_far > 0  # the zeroing was exercised
 
 
 @pytest.mark.parametrize("see_behind", [False, True])
-def test_highway_objects_match_simulator_and_kinematics(see_behind):
-    from highway_env.envs.common.observation import KinematicObservation
-
+def test_highway_objects_amid_traffic_and_see_behind(see_behind):
     env = make_highway_env(see_behind=see_behind)
     env.reset(seed=5)
     for _ in range(3):
-        env.step([0.2, 0.0])
+        env.step([0.2, 0.05])
     ego = env.vehicle
     xs = sorted(v.position[0] for v in env.sim.road.vehicles if v is not ego)
     ego.position[0] = xs[len(xs) // 2] + 2.5  # amid traffic, so vehicles lie behind too
-    obs = env._observe()["objects"]
-    rows = obs[obs[:, 0] == 1.0, 1:].astype(np.float64)
+    obs = env._observe()
+    state, objects = highway_kinematics(env, see_behind=see_behind)  # Kinematics' own see_behind
+    np.testing.assert_allclose(obs["state"], state, rtol=2**-23, atol=2**-24)
+    np.testing.assert_allclose(obs["objects"], objects, rtol=2**-23, atol=2**-24)
 
+    rows = obs["objects"][obs["objects"][:, 0] == 1.0, 1:].astype(np.float64)
     ex, ey = ego.position
     evx, evy = ego.velocity
-    expected = [((v.position[0] - ex) / 80, (v.position[1] - ey) / 20, (v.velocity[0] - evx) / 30,
-                 (v.velocity[1] - evy) / 15)
+    expected = [(v.position[0] - ex, v.position[1] - ey, v.velocity[0] - evx, v.velocity[1] - evy, v.heading)
                 for v in env.sim.road.vehicles if v is not ego and abs(v.position[0] - ex) < 80
                 and (see_behind or v.position[0] - ex > -2 * ego.LENGTH)]
-    assert len(rows) == len(expected) and (rows[:, 0] < 0).any() and (rows[:, 0] > 0).any()
-    assert see_behind or rows[:, 0].min() > -10 / 80  # unseen: more than two car lengths behind
-    np.testing.assert_allclose(highway_sort_rows(rows), np.array(sorted(expected)), rtol=1e-5, atol=1e-6)
-
-    # highway-env's own Kinematics (unclipped, same see_behind) agrees on the same vehicles.
-    kin = KinematicObservation(env.sim, features=["presence", "x", "y", "vx", "vy"], vehicles_count=100,
-                               features_range=HIGHWAY_CONFIG["observation"]["features_range"],
-                               clip=False, see_behind=see_behind).observe()[1:]
-    kin = kin[(kin[:, 0] == 1) & (np.abs(kin[:, 1]) < 1), 1:].astype(np.float64)
-    np.testing.assert_allclose(highway_sort_rows(rows), highway_sort_rows(kin), rtol=1e-5, atol=1e-6)
-
-    distance = np.hypot(rows[:, 0] * 80, rows[:, 1] * 20)  # m
-    assert np.all(np.diff(distance) >= 0)
+    expected = sorted(expected, key=lambda row: abs(row[0]))  # absolute lane distance, nearest first
+    expected = np.column_stack([np.clip(np.array(expected)[:, :4] / RANGES, -1, 1), np.array(expected)[:, 4]])
+    np.testing.assert_allclose(rows, expected, rtol=1e-6, atol=1e-7)
+    assert (rows[:, 0] < 0).any() and (rows[:, 0] > 0).any() and np.all(np.diff(np.abs(rows[:, 0])) >= 0)
+    assert see_behind == (rows[:, 0].min() < -10 / 80)  # unseen without see_behind: over two car lengths behind
 
 
-def test_highway_range_cut_order_and_overflow():
-    env = make_highway_env(vehicles_count=3, see_behind=True)
+def test_highway_clipping_range_cut_order_and_overflow():
+    env = make_highway_env(see_behind=True)
     env.reset(seed=0)
-    assert env.observation_space["objects"].shape == (3, 5)
+    assert env.observation_space["objects"].shape == (99, 6)
     highway_alone(env)
-    ex, ey = env.vehicle.position
-    for dx, dy in [(79.5, 4.0), (-79.5, 0.0), (80.5, 0.0), (-81.0, 0.0), (-300.0, 0.0)]:
-        highway_place(env, ex + dx, ey + dy)
-    obs = env._observe()["objects"]
-    np.testing.assert_allclose(obs[:, :3], [[1, -79.5 / 80, 0], [1, 79.5 / 80, 4 / 20], [0, 0, 0]],
-                               rtol=1e-6)
-    for dx in [10.0, 30.0, 20.0, -5.0]:
-        highway_place(env, ex + dx, ey + 4.0)
+    ego = env.vehicle
+    ego.heading = 0.1  # rad
+    ex, ey = ego.position
+    # (10, 8) is nearer than (11, 0) by lane distance, farther by Euclidean distance.
+    for dx, dy, speed, heading in [(11.0, 0.0, 15.0, 0.0), (10.0, 8.0, 15.0, -0.2), (79.5, 24.0, 60.0, 0.0),
+                                   (-79.5, 0.0, 15.0, 0.0), (80.0, 0.0, 15.0, 0.0), (-81.0, 0.0, 15.0, 0.0),
+                                   (-300.0, 0.0, 15.0, 0.0)]:
+        highway_place(env, ex + dx, ey + dy, speed=speed, heading=heading)
+    obs = env._observe()
+    evx, evy = 15 * math.cos(0.1), 15 * math.sin(0.1)  # m/s
+    np.testing.assert_allclose(obs["state"], [1.0, ey / 20, evx / 30, evy / 15, 0.1], rtol=1e-6)
+    np.testing.assert_allclose(obs["objects"][:5], [
+        [1, 10 / 80, 8 / 20, (15 * math.cos(-0.2) - evx) / 30, (15 * math.sin(-0.2) - evy) / 15, -0.2],
+        [1, 11 / 80, 0, (15 - evx) / 30, -evy / 15, 0],
+        [1, 79.5 / 80, 1, 1, -evy / 15, 0],  # dy 24 m, dv_x 45 m/s clipped to 1; a tie keeps the simulator's order
+        [1, -79.5 / 80, 0, (15 - evx) / 30, -evy / 15, 0],
+        [0, 0, 0, 0, 0, 0]], rtol=1e-6, atol=1e-7)  # |dx| of 80 m and beyond: no row
+    for i in range(96):
+        highway_place(env, ex + 20 + 0.5 * i, ey + 4.0)
     with pytest.warns(UserWarning, match="keeping the nearest"):
-        obs = env._observe()["objects"]
-    np.testing.assert_allclose(obs[:, 1], np.array([-5.0, 10.0, 20.0]) / 80, rtol=1e-6)
+        objects = env._observe()["objects"]
+    # 100 seen, the last by lane distance cut: the one at -79.5 m, after its tie at +79.5 m
+    assert objects[:, 0].sum() == 99 and objects[-1, 1] == pytest.approx(79.5 / 80) and np.all(objects[:, 1] > 0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         env._observe()
@@ -1650,7 +1692,7 @@ def test_highway_bad_actions_and_config():
 def test_highway_truncates_at_duration():
     env = make_highway_env(duration=1, vehicles_count=5)  # 1 s at 10 Hz: 10 steps
     env.reset(seed=0)
-    assert env.observation_space["objects"].shape == (5, 5)
+    assert env.observation_space["objects"].shape == (99, 6)  # the original's rows, whatever vehicles_count
     ends = [env.step([0.0, 0.0])[2:4] for _ in range(10)]
     assert ends == [(False, False)] * 9 + [(False, True)]
 
