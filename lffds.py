@@ -1296,7 +1296,8 @@ def main(argv=None):
 # ---------------------------------------------------------------------------------------------------------------------
 # Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
 # and the ego; the adapter sets the original's configuration, maps the action, builds the original's observation in
-# numpy (highway-env's Kinematics goes through pandas) and gives the original's reward or eq. (6).
+# numpy (highway-env's Kinematics goes through pandas) and gives the original's reward, closeness penalty included, or
+# eq. (6).
 # ---------------------------------------------------------------------------------------------------------------------
 
 HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
@@ -1376,9 +1377,11 @@ class HighwayEnv(gymnasium.Env):
 
     ## Rewards
     `reward="original"` (default, the code behind Table II): highway-env's reward, collision -1,
-    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road; without the
-    original wrapper's -0.2 when "dangerously close" (its definition is not known to us). `reward="eq6"` (the text):
-    r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity along the lane (negative when reversing).
+    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road; then -0.2 on a
+    step that does not fail and ends with the ego "dangerously close": its danger zone, its own rectangle 1 m longer at
+    each end and 0.2 m wider on each side (7 m x 2.4 m), overlaps another road vehicle's rectangle, once a step
+    (highway-paper.md). `reward="eq6"` (the text): r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity
+    along the lane (negative when reversing).
 
     ## Starting State
     highway-env's random traffic; the ego in a random lane at 15 m/s, and the first observation shows it at 15 m/s
@@ -1387,7 +1390,8 @@ class HighwayEnv(gymnasium.Env):
     ## Episode End
     Terminated on a collision or off the road (more than half a lane outside the outer lanes; with
     `offroad_terminal=False` leaving the road ends nothing): `info["failure"]` True. Truncated after duration x
-    policy_frequency = 400 steps (40 s). info: `failure`, `speed` (v_x along the lane, m/s), `crashed`, `offroad`.
+    policy_frequency = 400 steps (40 s). info: `failure`, `speed` (v_x along the lane, m/s), `crashed`, `offroad`,
+    `close` (the ego dangerously close, as above; penalised unless the step fails).
 
     ## Arguments
     `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
@@ -1400,6 +1404,8 @@ class HighwayEnv(gymnasium.Env):
     V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
     INITIAL_SPEED = 15.0  # m/s, ego speed after reset (the default 25 m/s start tends to crash at once)
     POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
+    CLOSE_PENALTY = 0.2  # the original's reward per dangerously close step (highway-paper.md)
+    DANGER_MARGIN = (1.0, 0.2)  # m, the danger zone's margin at the front and back, on each side
 
     def __init__(self, render_mode=None, reward="original", see_behind=False, **config):
         from highway_env.envs.highway_env import HighwayEnv as HighwaySim
@@ -1452,8 +1458,8 @@ class HighwayEnv(gymnasium.Env):
         info = self._info()
         if self.reward == "eq6":
             reward = -1.0 if info["failure"] else 0.4 * info["speed"] / self.V_MAX  # eq. (6)
-        else:
-            reward = float(sim_reward)  # HIGHWAY_ORIGINAL_REWARD
+        else:  # HIGHWAY_ORIGINAL_REWARD, then the original wrapper's closeness penalty (highway-paper.md, 5.)
+            reward = float(sim_reward) - (self.CLOSE_PENALTY if info["close"] and not info["failure"] else 0.0)
         return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
 
     def _check_action(self, action):
@@ -1490,14 +1496,41 @@ class HighwayEnv(gymnasium.Env):
         objects[:len(order), 1:] = table[1:][order]
         return {"state": table[0], "objects": objects}
 
+    def _is_close(self):
+        """The original wrapper's "dangerously close" (highway-paper.md, 1.-4.), checked on the positions at the end of
+        the step: the ego's danger zone, its rectangle enlarged by DANGER_MARGIN (7 m x 2.4 m) and rotated with its
+        heading, overlaps another road vehicle's rectangle now. Vehicles beyond highway-env's collision pre-check with
+        the ego's speed x dt are skipped first, as the original does."""
+        from highway_env import utils
+
+        ego, dt = self.sim.vehicle, 1.0 / self.config["policy_frequency"]  # s
+        others = [v for v in self.sim.road.vehicles if v is not ego]  # vehicles only, not static road objects
+        if not others:
+            return False
+        offset = np.array([v.position for v in others]) - ego.position  # m
+        reach = (ego.diagonal + np.array([v.diagonal for v in others])) / 2 + ego.speed * dt  # m, the pre-check
+        near = np.flatnonzero(np.sqrt((offset * offset).sum(axis=1)) <= reach)
+        if len(near) == 0:
+            return False
+        half_length, half_width = ego.LENGTH / 2 + self.DANGER_MARGIN[0], ego.WIDTH / 2 + self.DANGER_MARGIN[1]  # m
+        corners = np.array([[-half_length, -half_width], [-half_length, half_width],
+                            [half_length, half_width], [half_length, -half_width]])  # highway-env's polygon() order
+        c, s = math.cos(ego.heading), math.sin(ego.heading)
+        zone = corners @ np.array([[c, s], [-s, c]]) + ego.position  # rotated by the heading, about the ego's centre
+        zone = np.vstack([zone, zone[:1]])  # closed, as polygon() returns it
+        # The first value, "intersecting now"; the displacements only change "will intersect", which is not read.
+        return any(utils.are_polygons_intersecting(zone, others[i].polygon(), ego.velocity * dt,
+                                                   others[i].velocity * dt)[0] for i in near)
+
     def _info(self):
-        """failure, speed (the ego's velocity along the lane at its position, m/s: v_x of eq. (6)), crashed, offroad."""
+        """failure, speed (the ego's velocity along the lane at its position, m/s: v_x of eq. (6)), crashed, offroad,
+        close."""
         ego = self.sim.vehicle
         offroad = not ego.on_road
         lane_heading = ego.lane.heading_at(ego.lane.local_coordinates(ego.position)[0])  # rad
         return {"failure": bool(ego.crashed or (self.config["offroad_terminal"] and offroad)),
                 "speed": float(ego.speed * math.cos(ego.heading - lane_heading)),
-                "crashed": bool(ego.crashed), "offroad": offroad}
+                "crashed": bool(ego.crashed), "offroad": offroad, "close": self._is_close()}
 
     def render(self):
         if self.render_mode is None:

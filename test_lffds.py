@@ -1581,6 +1581,106 @@ def test_highway_clipping_range_cut_order_and_overflow():
         env._observe()
 
 
+def highway_rectangle(center, heading, length, width):
+    """Corners of a length x width rectangle (m) about center, rotated by heading (rad)."""
+    c, s = math.cos(heading), math.sin(heading)
+    return [(center[0] + c * u - s * v, center[1] + s * u + c * v)
+            for u in (-length / 2, length / 2) for v in (-width / 2, width / 2)]
+
+
+def highway_rectangles_overlap(a, b):
+    """Separating axes: two rectangles overlap (touching included) unless an edge normal of either separates them."""
+    for corners in (a, b):
+        for (x1, y1), (x2, y2) in ((corners[0], corners[1]), (corners[0], corners[2])):
+            normal = (y1 - y2, x2 - x1)
+            pa, pb = ([normal[0] * x + normal[1] * y for x, y in r] for r in (a, b))
+            if max(pa) < min(pb) or max(pb) < min(pa):
+                return False
+    return True
+
+
+def highway_dangerously_close(env):
+    """highway-paper.md's definition, read plainly: the 7 m x 2.4 m zone about the ego overlaps a road vehicle's
+    rectangle, vehicles beyond (diagonals / 2 + ego speed x 0.1 s) skipped."""
+    ego = env.vehicle
+    zone = highway_rectangle(ego.position, ego.heading, 7.0, 2.4)
+    return any(math.dist(v.position, ego.position) <= (ego.diagonal + v.diagonal) / 2 + ego.speed * 0.1
+               and highway_rectangles_overlap(zone, highway_rectangle(v.position, v.heading, v.LENGTH, v.WIDTH))
+               for v in env.sim.road.vehicles if v is not ego)
+
+
+@pytest.mark.parametrize("speed, dx, dy, heading, close", [
+    (15.0, 6.9, 0.0, 0.0, False), (15.0, 5.9, 0.0, 0.0, True), (15.0, 5.0, 0.0, 0.0, True),  # same lane
+    (0.0, 6.9, 0.0, 0.0, False), (0.0, 5.9, 0.0, 0.0, False), (0.0, 5.0, 0.0, 0.0, True),  # at rest: the pre-check
+    (15.0, 0.0, 4.0, 0.0, False),  # side by side in adjacent lanes: 1.2 m + 1 m < 4 m
+    (15.0, 0.0, 4.0, math.pi / 2, True),  # the zone turns with the ego's heading
+])
+def test_highway_dangerously_close_worked_figures(speed, dx, dy, heading, close):
+    """highway-paper.md's worked figures, built from highway-env's own Vehicle on the real road."""
+    env = make_highway_env()
+    env.reset(seed=0)
+    highway_alone(env)
+    ego = env.vehicle
+    ego.position, ego.heading, ego.speed = np.array([500.0, 4.0]), heading, speed
+    highway_place(env, 500.0 + dx, 4.0 + dy, speed=speed)
+    assert env._is_close() is close and highway_dangerously_close(env) is close
+
+
+def test_highway_close_counts_road_vehicles_only():
+    from highway_env.vehicle.objects import Obstacle
+
+    env = make_highway_env()
+    env.reset(seed=0)
+    highway_alone(env)
+    ego = env.vehicle
+    obstacle = Obstacle(env.sim.road, ego.position + [4.0, 0.0])  # 2 m long: its rear 0.5 m inside the zone
+    env.sim.road.objects.append(obstacle)
+    assert env._is_close() is False
+    env.sim.road.vehicles.append(obstacle)  # the same rectangle as a road vehicle is close
+    assert env._is_close() is True
+
+
+@pytest.mark.parametrize("reward", ["original", "eq6"])
+def test_highway_close_penalty_once_a_step(reward):
+    env = make_highway_env(reward=reward)
+    env.reset(seed=0)
+    highway_alone(env)
+    ego = env.vehicle
+    ego.heading = 0.0
+    for dx in (5.9, -5.9):  # one ahead, one behind, both as fast as the ego: close after the step too
+        highway_place(env, ego.position[0] + dx, ego.position[1], speed=15.0)
+    _, r, terminated, _, info = env.step([0.0, 0.0])
+    assert info["close"] and not terminated and ego.speed == 15.0
+    assert r == (0.4 * 15 / 30 if reward == "eq6" else pytest.approx(0.2 * (15 - 5) / 25 - 0.2, abs=1e-12))
+
+
+def test_highway_original_reward_is_highway_envs_minus_the_close_penalty():
+    """Seeded episodes, the ego tailgating: the reward is highway-env's own minus 0.2 exactly on the close steps that
+    do not fail, the close steps read by highway_dangerously_close."""
+    def tailgate(obs):  # accelerate towards 6 m behind the vehicle ahead in the ego's lane
+        rows = obs["objects"][obs["objects"][:, 0] == 1.0]
+        ahead = rows[(np.abs(rows[:, 2] * 20) < 2.0) & (rows[:, 1] > 0)]
+        if len(ahead) == 0:
+            return [1.0, 0.0]
+        d, dv = ahead[ahead[:, 1].argmin(), [1, 3]] * [80, 30]  # m, m/s
+        return [float(np.clip(0.6 * (d - 6.0) + dv, -1, 1)), 0.0]
+
+    env, closes = make_highway_env(), []
+    for seed, steps in ((2, 110), (1, 40)):  # close from step 91 on; close, then a crash
+        obs, _ = env.reset(seed=seed)
+        for _ in range(steps):
+            obs, reward, terminated, truncated, info = env.step(tailgate(obs))
+            close = highway_dangerously_close(env)
+            assert info["close"] is close
+            sim_reward = env.sim._reward(None)  # highway-env's, of the state after the step
+            assert sim_reward == highway_original_reward(env)
+            assert reward == sim_reward - (0.2 if close and not terminated else 0.0)
+            closes.append((close, terminated))
+            if terminated or truncated:
+                break
+    assert closes.count((True, False)) >= 15 and closes.count((False, False)) > 100 and closes[-1] == (True, True)
+
+
 def test_highway_reward_is_eq6_of_forward_speed():
     env = make_highway_env(reward="eq6")
     env.reset(seed=11)
@@ -1618,7 +1718,7 @@ def test_highway_original_reward_is_highway_envs_with_the_original_settings():
     rng = np.random.default_rng(0)
     for _ in range(8):
         _, reward, terminated, _, info = env.step(rng.uniform(-1, 1, 2) * [1.0, 0.3])
-        assert reward == pytest.approx(highway_original_reward(env), abs=1e-12)
+        assert not info["close"] and reward == pytest.approx(highway_original_reward(env), abs=1e-12)
         assert 0.0 <= reward <= 0.2 or terminated
         if terminated:
             break
@@ -1635,6 +1735,7 @@ def test_highway_crash_terminates_and_costs_one(reward):
     _, r, terminated, truncated, info = env.step([1.0, 0.0])
     assert terminated and not truncated
     assert info["failure"] and info["crashed"] and not info["offroad"]
+    assert info["close"]  # but a failing step pays no closeness penalty
     assert r == (-1.0 if reward == "eq6" else pytest.approx(-1.0 + 0.2 * (ego.speed - 5) / 25))
 
 
