@@ -1575,6 +1575,10 @@ def bench(cfg, seconds=10.0):
         n += 1
     env_rate = n / env_time
     print(f"env {cfg.env}: {env_rate:,.0f} steps/s (random actions, resets included)")
+    if cfg.env == "highway":
+        sim_rate = highway_env_rate(cfg.seed, seconds / 2)
+        print(f"highway-env's own loop with its Kinematics observation: {sim_rate:,.1f} steps/s (the same episodes); "
+              f"the adapter x{env_rate / sim_rate:.2f}")
 
     torch.manual_seed(cfg.seed)
     agent = SAC(cfg, env.observation_space, action_dim).to(device)
@@ -1601,6 +1605,29 @@ def bench(cfg, seconds=10.0):
     print(f"bench: env={cfg.env} updates_per_s={update_rate:.2f} env_steps_per_s={env_rate:.0f} "
           f"buffer_bytes_per_transition={per_transition:.0f}")
     return update_rate, env_rate, per_transition
+
+
+def highway_env_rate(seed, seconds):
+    """Steps/s of highway-env's own `highway-v0` loop with its Kinematics observation of HIGHWAY_CONFIG (pandas
+    included), what the adapter replaces: bench's random actions, mapped as HighwayEnv maps them, resets included, the
+    ego at 15 m/s after each reset, so the same seed drives the same episodes."""
+    from highway_env.envs.highway_env import HighwayEnv as HighwaySim
+
+    sim = HighwaySim(config=highway_config(HighwaySim.default_config(), {}))
+    rng = np.random.default_rng(seed)
+    sim.reset(seed=seed)
+    sim.vehicle.speed = HighwayEnv.INITIAL_SPEED
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        accel, steer = rng.uniform(-1, 1, 2).astype(np.float32).tolist()
+        if accel > 0.0:
+            accel *= HighwayEnv.POSITIVE_ACCEL_SCALE
+        _, _, terminated, truncated, _ = sim.step(np.array([accel, steer]))
+        if terminated or truncated:
+            sim.reset()
+            sim.vehicle.speed = HighwayEnv.INITIAL_SPEED
+        n += 1
+    return n / (time.perf_counter() - t0)
 
 
 # ---------------------------------------------------------------------------------------------------------------------

@@ -802,6 +802,13 @@ def test_bench_prints_the_figures_last():
                         r"buffer_bytes_per_transition=2045", last), last
 
 
+def test_bench_highway_sets_highway_envs_own_loop_beside_the_adapter():
+    _, stdout, _ = run_cli("--env", "highway", "--bench", "--bench-seconds", "1", "--batch-size", "8", "--threads", "1")
+    assert re.search(r"highway-env's own loop with its Kinematics observation: [0-9.]+ steps/s .*the adapter x[0-9.]+",
+                     stdout), stdout
+    assert stdout.strip().splitlines()[-1].startswith("bench: env=highway ")
+
+
 @pytest.mark.slow
 def test_seeded_runs_are_reproducible(tmp_path):
     rows = []
