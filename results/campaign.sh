@@ -49,10 +49,10 @@ start)
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-24s %s\n' "$run" "$(state "$run")"; done ;;
-collect)  # the small files (no checkpoint, no buffer), and each task's runs.md: state, commit, hardware, rate
+collect)  # the small files (no checkpoint, no buffer), and each task's README.md: state, commit, hardware, rate
   for task in parking countryroad; do
     compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue  # no run of this task has started
-    table=$REPO/results/$task-100k/runs.md
+    table=$REPO/results/$task-100k/README.md
     mkdir -p "$(dirname "$table")"
     { echo "# $task-100k: the runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`)"; echo
       echo "| run | state | commit | hardware | rate of its last progress line |"; echo "|---|---|---|---|---|"; } > "$table"
