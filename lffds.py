@@ -1,10 +1,20 @@
 """lffds: Learned Fourier Features + Deep Sets for automotive RL, with a compact SAC.
 
-A re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature Extractors in
-Automotive Reinforcement Learning" (ITSC 2023). The method, top to bottom: the configuration, the feature extractors
-(LFF of eq. (4)-(5), Deep Sets of eq. (3), the baselines), SAC with OU noise, the replay buffer, training and the
-command line. The appendix: the highway-env adapter, the benchmark and the experiments. Parking and Country Road are
-parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and `lffds/CountryRoad-v0`.
+A re-implementation of Schier, Reinders and Rosenhahn, "Learned Fourier Bases for Deep Set Feature
+Extractors in Automotive Reinforcement Learning" (ITSC 2023). Parking and Country Road are
+parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
+`lffds/CountryRoad-v0`.
+
+The method reads top to bottom in one stretch, each name defined before it is used:
+    lines READ_SETTINGS  the settings: Config (every hyper-parameter), ENV_FACTS (what differs per task)
+    lines READ_EXTRACTOR  the extractor: LFF (eq. (4)-(5)), SumOfReLU, DeepSets (eq. (3))
+    lines READ_SAC  SAC: Actor, Critic, the update (SAC.update), OU noise
+    lines READ_BUFFER  the replay buffer
+    lines READ_LOOP  the training loop (train_sac): act, step, store, sample, update, evaluate
+Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
+make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
+around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
+experiments). DeepSets lifts out with torch alone: copy mlp, LFF, SumOfReLU and DeepSets.
 
     python lffds.py --env parking                             # train LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -55,20 +65,22 @@ DEVICES = ("auto", "cpu", "cuda")
 CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": DEVICES}
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Configuration: one place for every setting; the command line is generated from it.
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
+# The settings: every hyper-parameter in Config, what differs per task in ENV_FACTS
+# -------------------------------------------------------------------------------------------------
 
-# Table III: the networks of the cone tasks (Parking, Country Road) and of Highway. CNN: convs (out channels, kernel
-# (rows, cols), stride (rows, cols)) + ReLU, no padding, then Flatten, FC(cnn_fc) + ReLU; rows run along y, columns
-# along x, so highway's 1 x 7 kernels slide along the road.
+# Table III: the networks of the cone tasks (Parking, Country Road) and of Highway. CNN: convs
+# (out channels, kernel (rows, cols), stride (rows, cols)) + ReLU, no padding, then Flatten,
+# FC(cnn_fc) + ReLU; rows run along y, columns along x, so highway's 1 x 7 kernels slide along
+# the road.
 CONES_ARCH = dict(phi=(64, 32, 128), rho=(128, 128), flat=(512, 256), state_fc=None, cnn_fc=256,
                   conv=((32, (8, 8), (4, 4)), (64, (4, 4), (2, 2)), (64, (3, 3), (1, 1))))
 HIGHWAY_ARCH = dict(phi=(128, 64, 256), rho=(256, 256), flat=(256, 256), state_fc=64, cnn_fc=256,
                     conv=((32, (1, 7), (1, 3)), (16, (1, 7), (1, 3)), (16, (2, 3), (1, 2))))
 
 
-class EnvFacts(typing.NamedTuple):
+@dataclass(frozen=True, kw_only=True)
+class EnvFacts:
     """What differs between the tasks: Config's per-env defaults and the extractors' sizes."""
 
     arch: dict  # Table III's networks
@@ -83,18 +95,35 @@ class EnvFacts(typing.NamedTuple):
     final_eval_episodes: int | None  # episodes of the final evaluation; None: eval_episodes
 
 
-# One row per task, in the order of EnvFacts' columns. CNN channels: the cone envs' type 1, type 2 columns give the
-# original's images (Parking (2, 60, 60), every cone in channel 0; Country Road (2, 70, 75), one channel per cone
+# One row per task. CNN channels: the cone envs' type 1, type 2 columns give the original's images
+# (Parking (2, 60, 60), every cone in channel 0; Country Road (2, 70, 75), one channel per cone
 # type); highway: presence, then dx, dy, dv_x, dv_y of the nearest vehicle.
 ENV_FACTS = {
-    "parking":     EnvFacts(CONES_ARCH, 30.0, (-30, 30, -30, 30), (30, 30), 1.0, (3, 4), (), False, 100, None),
-    "countryroad": EnvFacts(CONES_ARCH, 30.0, (-15, 60, -35, 35), (60, 60), 1.0, (3, 4), (), True, 100, None),
-    "highway":     EnvFacts(HIGHWAY_ARCH, 3.0, (-80, 80, -20, 20), (80, 20), 3.0, (0,), (1, 2, 3, 4), False, 200, 500),
+    "parking": EnvFacts(arch=CONES_ARCH, b_cut=30.0, box=(-30, 30, -30, 30), scale=(30, 30),
+                        grid_cell=1.0, grid_max=(3, 4), grid_nearest=(), ou=False,
+                        eval_episodes=100, final_eval_episodes=None),
+    "countryroad": EnvFacts(arch=CONES_ARCH, b_cut=30.0, box=(-15, 60, -35, 35), scale=(60, 60),
+                            grid_cell=1.0, grid_max=(3, 4), grid_nearest=(), ou=True,
+                            eval_episodes=100, final_eval_episodes=None),
+    "highway": EnvFacts(arch=HIGHWAY_ARCH, b_cut=3.0, box=(-80, 80, -20, 20), scale=(80, 20),
+                        grid_cell=3.0, grid_max=(0,), grid_nearest=(1, 2, 3, 4), ou=False,
+                        eval_episodes=200, final_eval_episodes=500),
 }
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _opt(default, help):
     return field(default=default, metadata={"help": help})
+
+
+def _check(name, value, ok, accepted):
+    if not ok:
+        raise ValueError(f"{name}={value!r} is not accepted: expected {accepted}")
+
+
+def _check_choice(name, value, choices):
+    _check(name, value, value in choices, "one of " + ", ".join(choices))
 
 
 @dataclass
@@ -129,44 +158,41 @@ class Config:
     env_kw: tuple[str, ...] = _opt((), "environment keyword override KEY=VALUE (repeatable)")
 
     def resolved(self):
-        """The config with the per-env defaults of ENV_FACTS filled in. Refuses unknown names, and values that
-        cannot run or would fail hours in (a crash, non-finite actions)."""
-        c = dataclasses.replace(self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw))
+        """The config with b_cut, ou, eval_episodes, final_eval_episodes left None taken from
+        ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and values that cannot run or
+        would fail hours in (a crash, non-finite actions)."""
         for name, choices in CHOICES.items():
-            _check_choice(name, getattr(c, name), choices)
-        facts = ENV_FACTS[c.env]
-        for name in ("b_cut", "ou", "eval_episodes"):
-            if getattr(c, name) is None:
-                setattr(c, name, getattr(facts, name))
-        if c.final_eval_episodes is None:
-            c.final_eval_episodes = facts.final_eval_episodes or c.eval_episodes
-        c.out = c.out or os.path.join("runs", f"{c.env}-{c.extractor}-s{c.seed}")
-        _check("grid_cell", c.grid_cell, c.grid_cell is None or c.extractor == "cnn", "only with --extractor cnn")
+            _check_choice(name, getattr(self, name), choices)
+        facts = ENV_FACTS[self.env]
+        eval_episodes = facts.eval_episodes if self.eval_episodes is None else self.eval_episodes
+        final_eval_episodes = self.final_eval_episodes
+        if final_eval_episodes is None:
+            final_eval_episodes = facts.final_eval_episodes or eval_episodes
+        c = dataclasses.replace(
+            self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw),
+            b_cut=facts.b_cut if self.b_cut is None else self.b_cut,
+            ou=facts.ou if self.ou is None else self.ou,
+            eval_episodes=eval_episodes, final_eval_episodes=final_eval_episodes,
+            out=self.out or os.path.join("runs", f"{self.env}-{self.extractor}-s{self.seed}"))
+        _check("grid_cell", c.grid_cell, c.grid_cell is None or c.extractor == "cnn",
+               "only with --extractor cnn")
+        positive = ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
+                    "final_eval_episodes", "checkpoint_every", "threads")
+        float32_normal = ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha")
         for names, ok, accepted in (
-                (("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes", "final_eval_episodes",
-                  "checkpoint_every", "threads"), lambda v: v > 0, "a positive integer"),
-                (("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha"),  # float32 normals
-                 lambda v: FLOAT32_TINY <= v < FLOAT32_MAX, f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
+                (positive, lambda v: v > 0, "a positive integer"),
+                (float32_normal, lambda v: FLOAT32_TINY <= v < FLOAT32_MAX,
+                 f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
                 (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
                 (("learning_starts",), lambda v: v >= 0, "an integer >= 0"),
-                (("seed", "eval_seed"), lambda v: 0 <= v < 2**63, "an integer from 0 to 2^63 - 1 (torch's seeds)")):
+                (("seed", "eval_seed"), lambda v: 0 <= v < 2**63,
+                 "an integer from 0 to 2^63 - 1 (torch's seeds)")):
             for name in names:
-                _check(name, getattr(c, name), getattr(c, name) is None or ok(getattr(c, name)), accepted)
+                value = getattr(c, name)
+                _check(name, value, value is None or ok(value), accepted)
         _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
         env_overrides(c)
         return c
-
-
-FLOAT32_TINY, FLOAT32_MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
-
-
-def _check(name, value, ok, accepted):
-    if not ok:
-        raise ValueError(f"{name}={value!r} is not accepted: expected {accepted}")
-
-
-def _check_choice(name, value, choices):
-    _check(name, value, value in choices, "one of " + ", ".join(choices))
 
 
 def env_overrides(cfg):
@@ -185,13 +211,14 @@ def env_overrides(cfg):
 def make_env(env_name, render_mode=None, **overrides):
     """The paper's three tasks as gymnasium envs with the set observation {state, objects}."""
     _check_choice("env", env_name, ENVS)
-    env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv, "highway": HighwayEnv}
+    env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv,
+                 "highway": HighwayEnv}
     return env_class[env_name](render_mode=render_mode, **overrides)
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Feature extractors: LFF and Deep Sets, then the baselines
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
+# The extractor: LFF (eq. (4)-(5)) as phi's first layer, Deep Sets (eq. (3)); torch alone
+# -------------------------------------------------------------------------------------------------
 
 def mlp(in_features, sizes):
     """FC + ReLU layers of the given widths (Table III: every layer but LFF uses ReLU)."""
@@ -207,93 +234,488 @@ class LFF(nn.Module):
 
     def __init__(self, in_features, out_features, b_cut):
         super().__init__()
-        self.b_cut = b_cut
         self.linear = nn.Linear(in_features, out_features)
         # eq. (5) writes W ~ N(0, b_cut / d) as if b_cut / d were the variance; the original
         # code (and so this one) uses it as the standard deviation.
         nn.init.normal_(self.linear.weight, std=b_cut / in_features)
         nn.init.uniform_(self.linear.bias, -1.0, 1.0)
 
-    def forward(self, x):
+    def forward(self, x):                                                 # (..., in_features)
         # pi folded into the small weights, not multiplied into the (rows, out) activations
-        return torch.sin(F.linear(x, math.pi * self.linear.weight, math.pi * self.linear.bias))
+        weight = math.pi * self.linear.weight                             # (out, in)
+        bias = math.pi * self.linear.bias                                 # (out,)
+        return torch.sin(F.linear(x, weight, bias))                       # (..., out_features)
+
+
+class SumOfReLU(torch.autograd.Function):
+    """s_b = sum_n relu(x_bn W^T + c) for x of shape (B * N, K): phi's last FC + ReLU and the sum
+    of eq. (3) in one function.
+
+    The (B * N, D) activations are the largest tensor of an update. On the CPU they are made and
+    summed a chunk of samples at a time, so they stay in the core's cache, and the backward makes
+    them again instead of storing them: the same numbers as autograd's, up to the order of the
+    sums over chunks."""
+
+    CHUNK_ROWS = 1024  # (1024, 128) float32 activations and their gradient: 1 MiB, within a 2 MiB L2
+
+    @staticmethod
+    def chunks(x, weight, bias, batch):
+        """(x's rows, relu(x W^T + c) as (b, N, D)) for chunks of b samples; one chunk on a GPU."""
+        x = x.view(batch, x.shape[0] // batch, x.shape[1])                # (B, N, K)
+        if x.is_cuda:
+            samples_per_chunk = batch
+        else:
+            samples_per_chunk = max(1, SumOfReLU.CHUNK_ROWS // max(1, x.shape[1]))
+        for chunk in x.split(samples_per_chunk):                          # (b, N, K)
+            rows = chunk.flatten(0, 1)                                    # (b * N, K)
+            # mm, then the bias: faster than addmm's bias path on these shapes (README, Speed)
+            h = torch.mm(rows, weight.t()).add_(bias).clamp_min_(0.0)     # (b * N, D)
+            yield rows, h.view(*chunk.shape[:2], len(bias))               # (b, N, D)
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, batch):
+        ctx.save_for_backward(x, weight, bias)
+        return torch.cat([h.sum(1) for _, h in SumOfReLU.chunks(x, weight, bias, batch)])  # (B, D)
+
+    @staticmethod
+    def backward(ctx, grad_sum):                                          # (B, D)
+        x, weight, bias = ctx.saved_tensors
+        grad_x = []
+        grad_w = torch.zeros_like(weight)                                 # (D, K)
+        grad_b = torch.zeros_like(bias)                                   # (D,)
+        first_sample = 0  # of the chunk, in the batch
+        for rows, h in SumOfReLU.chunks(x, weight, bias, len(grad_sum)):
+            # ReLU's own backward kernel, fed each sample's gradient broadcast over its rows
+            grad = grad_sum[first_sample:first_sample + len(h)].unsqueeze(1).expand_as(h)
+            grad_h = torch.ops.aten.threshold_backward(grad, h, 0.0).flatten(0, 1)  # (b * N, D)
+            grad_x.append(grad_h @ weight)                                # (b * N, K)
+            grad_w.addmm_(grad_h.t(), rows)
+            grad_b += grad_h.sum(0)
+            first_sample += len(h)
+        return torch.cat(grad_x), grad_w, grad_b, None
 
 
 class DeepSets(nn.Module):
     """Deep Sets, eq. (3) and Fig. 2: z = concat(rho(sum over present objects of phi(x_i)), state').
 
-    phi sees each present object's features (not its presence flag); the sum runs over present
-    objects only, because zero padding is not neutral for LFF (sin(pi b) != 0 for a zero row).
+    Input {"objects": (B, N, 1 + F), "state": (B, S)}: each object row is a presence flag (1 for
+    an object, 0 for an empty slot), then its F features. Output z: (B, features_dim). phi sees
+    each present object's features (not its flag); the sum runs over present objects only,
+    because zero padding is not neutral for LFF (sin(pi b) != 0 for a zero row).
+
+    From plain sizes: phi = LFF(F -> phi_sizes[0]) then FC + ReLU layers phi_sizes[1:] (LFF-DS);
+    `phi` may be any other module from (..., F) to (..., phi_sizes[-1]) (b_cut is then unused).
+    rho: FC + ReLU layers rho_sizes; state' = FC(state_fc) + ReLU of the state (None: the state).
     """
 
-    def __init__(self, phi, phi_out, rho_sizes, state_dim, state_fc):
+    def __init__(self, n_features, phi_sizes, rho_sizes, state_dim, b_cut=30.0, state_fc=None,
+                 phi=None):
         super().__init__()
+        if phi is None:
+            lff = LFF(n_features, phi_sizes[0], b_cut)
+            phi = nn.Sequential(lff, *mlp(phi_sizes[0], tuple(phi_sizes[1:])))
         self.phi = phi
-        self.rho = mlp(phi_out, rho_sizes)
+        self.rho = mlp(phi_sizes[-1], rho_sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
-        self.out_dim = rho_sizes[-1] + (state_fc or state_dim)
+        self.features_dim = rho_sizes[-1] + (state_fc or state_dim)  # the name SB3 reads
         # the same sum, faster on the CPU, when phi ends in FC + ReLU (see SumOfReLU)
-        self.fused = isinstance(phi[-1], nn.ReLU) and isinstance(phi[-2], nn.Linear)
+        self.fused = (isinstance(phi, nn.Sequential) and len(phi) >= 2
+                      and isinstance(phi[-2], nn.Linear) and isinstance(phi[-1], nn.ReLU))
 
     def forward(self, obs):
         objects = obs["objects"]                                          # (B, N, 1 + F)
-        present = objects[..., :1]                                        # (B, N, 1): 1 for an object, 0 empty
+        present = objects[..., :1]                                        # (B, N, 1): 1 or 0
         features = objects[..., 1:]                                       # (B, N, F)
         if self.fused:
-            pooled = self.fused_sum(features, present)
+            pooled = self.fused_sum(features, present)                    # (B, D)
         else:
             pooled = (self.phi(features) * present).sum(1)                # (B, D): eq. (3)
-        return torch.cat([self.rho(pooled), self.state_net(obs["state"])], dim=-1)
+        z_objects = self.rho(pooled)                                      # (B, rho_sizes[-1])
+        z_state = self.state_net(obs["state"])                            # (B, state_fc or S)
+        return torch.cat([z_objects, z_state], dim=-1)                    # (B, features_dim)
 
     def fused_sum(self, features, present):
-        """eq. (3)'s masked sum without the (B, N, D) mask pass: empty slots are zeroed, so each adds exactly phi(0)
-        to the plain sum over all N slots, and phi(0) is subtracted once per empty slot."""
+        """eq. (3)'s masked sum without the (B, N, D) mask pass: empty slots are zeroed, so each
+        adds exactly phi(0) to the plain sum over all N slots, and phi(0) is subtracted once per
+        empty slot."""
         batch, slots, width = features.shape
         rows = (features * present).reshape(batch * slots, width)         # (B * N, F)
         last = self.phi[-2]
-        pooled = SumOfReLU.apply(self.phi[:-2](rows), last.weight, last.bias, batch)  # (B, D)
+        hidden = self.phi[:-2](rows)                                      # (B * N, K)
+        pooled = SumOfReLU.apply(hidden, last.weight, last.bias, batch)   # (B, D)
         empty = slots - present.sum(1)                                    # (B, 1)
-        return pooled - empty * self.phi(rows.new_zeros(1, width))
+        return pooled - empty * self.phi(rows.new_zeros(1, width))        # (B, D)
 
 
-class SumOfReLU(torch.autograd.Function):
-    """s_b = sum_n relu(x_bn W^T + c) for x of shape (B * N, K): phi's last FC + ReLU and the sum of eq. (3).
+# -------------------------------------------------------------------------------------------------
+# Soft Actor-Critic (Haarnoja et al. 2018) and Ornstein-Uhlenbeck noise, with the settings of
+# Stable-Baselines3 (the original's) where the paper is silent
+# -------------------------------------------------------------------------------------------------
 
-    The (B * N, D) activations are the largest tensor of an update. On the CPU they are made and summed a chunk of
-    samples at a time, so they stay in the core's cache, and the backward makes them again instead of storing them:
-    the same numbers as autograd's, up to the order of the sums over chunks."""
+LOG_STD_MIN = -20.0
+LOG_STD_MAX = 2.0
 
-    CHUNK_ROWS = 1024  # (1024, 128) float32 activations and their gradient: 1 MiB, within a core's 2 MiB L2
 
-    @staticmethod
-    def chunks(x, weight, bias, batch):
-        """(x's rows, relu(x W^T + c) as (b, N, D)) for chunks of b samples; one chunk on a GPU."""
-        x = x.view(batch, x.shape[0] // batch, x.shape[1])
-        per = batch if x.is_cuda else max(1, SumOfReLU.CHUNK_ROWS // max(1, x.shape[1]))
-        for chunk in x.split(per):
-            rows = chunk.flatten(0, 1)
-            # mm, then the bias: addmm's bias path takes twice as long on these shapes
-            yield rows, torch.mm(rows, weight.t()).add_(bias).clamp_min_(0.0).view(*chunk.shape[:2], len(bias))
+class Actor(nn.Module):
+    """pi(a | s): a tanh-squashed Gaussian on an MLP head over its own feature extractor."""
 
-    @staticmethod
-    def forward(ctx, x, weight, bias, batch):
-        ctx.save_for_backward(x, weight, bias)
-        return torch.cat([h.sum(1) for _, h in SumOfReLU.chunks(x, weight, bias, batch)])
+    def __init__(self, extractor, action_dim, hidden):
+        super().__init__()
+        self.extractor = extractor
+        self.trunk = mlp(extractor.features_dim, hidden)
+        self.mean = nn.Linear(hidden[-1], action_dim)
+        self.log_std = nn.Linear(hidden[-1], action_dim)
 
-    @staticmethod
-    def backward(ctx, grad_sum):
-        x, weight, bias = ctx.saved_tensors
-        grad_x, grad_w, grad_b, done = [], torch.zeros_like(weight), torch.zeros_like(bias), 0
-        for rows, h in SumOfReLU.chunks(x, weight, bias, len(grad_sum)):
-            # ReLU's own backward kernel, fed each sample's gradient broadcast over its rows
-            grad = grad_sum[done:done + len(h)].unsqueeze(1).expand_as(h)
-            grad_h = torch.ops.aten.threshold_backward(grad, h, 0.0).flatten(0, 1)
-            grad_x.append(grad_h @ weight)
-            grad_w.addmm_(grad_h.t(), rows)
-            grad_b += grad_h.sum(0)
-            done += len(h)
-        return torch.cat(grad_x), grad_w, grad_b, None
+    def forward(self, obs, deterministic=False):
+        """Action in [-1, 1]^A and its log-probability (None when deterministic: tanh(mean))."""
+        h = self.trunk(self.extractor(obs))                               # (B, hidden[-1])
+        mean = self.mean(h)                                               # (B, A)
+        if deterministic:
+            return torch.tanh(mean), None
+        std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX).exp()       # (B, A)
+        u = mean + torch.randn_like(mean) * std                           # (B, A): as rsample
+        action = torch.tanh(u)                                            # (B, A)
+        # log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2 + 1e-6): SB3's squashed
+        # Gaussian, written as torch's Normal.log_prob and SB3 compute it; the 1e-6 keeps
+        # saturated actions finite (see the README's decisions)
+        log_normal = -((u - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
+        log_prob = log_normal.sum(-1)                                     # (B,)
+        log_prob = log_prob - torch.log(1 - action**2 + 1e-6).sum(-1)     # (B,)
+        return action, log_prob
 
+
+class Critic(nn.Module):
+    """Twin soft Q-functions Q_1, Q_2 (s, a) on one feature extractor, as in SB3 (the original)."""
+
+    def __init__(self, extractor, action_dim, hidden):
+        super().__init__()
+        self.extractor = extractor
+        in_features = extractor.features_dim + action_dim
+        self.q = nn.ModuleList(nn.Sequential(mlp(in_features, hidden), nn.Linear(hidden[-1], 1))
+                               for _ in range(2))
+
+    def heads(self, features, action):
+        """(2, B): both Q values of the actions, from already extracted features."""
+        x = torch.cat([features, action], dim=-1)                         # (B, features_dim + A)
+        return torch.stack([q(x).squeeze(-1) for q in self.q])            # (2, B)
+
+    def forward(self, obs, action):
+        return self.heads(self.extractor(obs), action)
+
+
+@contextlib.contextmanager
+def frozen(module):
+    """Build the graph without the module's parameters: no gradient reaches them."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+def adam_step(optimizer, loss):
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
+@torch.no_grad()
+def soft_update(target, source, tau):
+    """Polyak averaging theta' <- (1 - tau) theta' + tau theta, in SB3's arithmetic (scale, then
+    add), fused."""
+    target_params = list(target.parameters())
+    torch._foreach_mul_(target_params, 1.0 - tau)
+    torch._foreach_add_(target_params, list(source.parameters()), alpha=tau)
+
+
+class SAC(nn.Module):
+    """Actor, twin critics, target critics and the entropy coefficient, with one update rule.
+
+    new_extractor(): a fresh feature extractor (a module with features_dim, e.g. DeepSets), called
+    once for the actor and once for the critic (make_sac gives cfg.extractor's)."""
+
+    def __init__(self, cfg, action_dim, new_extractor):
+        super().__init__()
+        self.gamma = cfg.gamma
+        self.tau = cfg.tau
+        self.actor = Actor(new_extractor(), action_dim, cfg.hidden)
+        self.critic = Critic(new_extractor(), action_dim, cfg.hidden)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
+        self.target_entropy = -float(action_dim)
+        fused = {"fused": True} if torch.__version__ >= "2.4" else {}
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, **fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, **fused)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+        # whether batches may drop trailing empty object slots (trim_objects); Flat reads them all
+        self.drop_empty_slots = cfg.extractor != "flat"
+
+    def optimizers(self):
+        return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
+
+    def critic_target_value(self, reward, next_obs, terminated, alpha):
+        """y = r + (1 - terminated) gamma (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi: (B,).
+
+        A time-limit truncation still bootstraps from s'; only termination (failure) stops it.
+        """
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor(next_obs)             # (B, A), (B,)
+            next_q = self.critic_target(next_obs, next_action).amin(0)    # (B,)
+            next_value = next_q - alpha * next_log_prob                   # (B,)
+            return reward + (1.0 - terminated) * self.gamma * next_value
+
+    def update(self, batch):
+        """One gradient step, exactly as Stable-Baselines3's SAC.train() (the original's): entropy
+        coefficient, critic, actor, targets, each loss with its own backward and step.
+        Batch: (obs, action (B, A), reward (B,), next_obs, terminated (B,))."""
+        obs, action, reward, next_obs, terminated = batch
+        # 1. a ~ pi(. | s) from the actor before its step; its noise is drawn first
+        new_action, log_prob = self.actor(obs)                            # (B, A), (B,)
+        # 2. the entropy coefficient: alpha as before its step, then its step towards the target
+        # entropy -dim(A)
+        alpha = self.log_alpha.detach().exp()
+        alpha_loss = -(self.log_alpha * (log_prob + self.target_entropy).detach()).mean()
+        adam_step(self.alpha_opt, alpha_loss)
+        # 3. the soft Bellman target with that alpha; a' ~ pi(. | s') draws the second noise
+        target = self.critic_target_value(reward, next_obs, terminated, alpha)  # (B,)
+        # 4. the critic: both Q heads regress on the target, 0.5 x the sum of the two MSEs
+        q = self.critic(obs, action)                                      # (2, B)
+        critic_loss = 0.5 * sum(F.mse_loss(q_j, target) for q_j in q)
+        adam_step(self.critic_opt, critic_loss)
+        # 5. the actor: alpha log pi(a | s) - min_j Q_j(s, a) through the critic after its step.
+        # Only a needs a gradient (SB3's backward also fills the critic's, which its next step
+        # discards): the features without one, the heads frozen.
+        with torch.no_grad():
+            features = self.critic.extractor(obs)                         # (B, features_dim)
+        with frozen(self.critic.q):
+            q_new = self.critic.heads(features, new_action).amin(0)       # (B,)
+        actor_loss = (alpha * log_prob - q_new).mean()
+        adam_step(self.actor_opt, actor_loss)
+        # 6. Polyak averaging of the target critics
+        soft_update(self.critic_target, self.critic, self.tau)
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "alpha": alpha}
+
+    @torch.no_grad()
+    def act(self, obs, deterministic=False):
+        action, _ = self.actor(obs, deterministic)
+        return action                                                     # (B, A)
+
+
+class OUNoise:
+    """Ornstein-Uhlenbeck noise dx = theta (mu - x) dt + sigma dW, Euler-Maruyama as SB3's; reset
+    to mu. Stationary variance sigma^2 / (2 theta) (exactly sigma^2 dt / (1 - (1 - theta dt)^2)
+    for the discrete recursion)."""
+
+    def __init__(self, dim, rng, mu=0.0, sigma=0.2, theta=0.15, dt=0.1):
+        self.dim = dim
+        self.rng = rng
+        self.mu = mu
+        self.sigma = sigma
+        self.theta = theta
+        self.dt = dt
+        self.reset()
+
+    def reset(self):
+        self.x = np.full(self.dim, self.mu)
+
+    def __call__(self):
+        self.x = (self.x + self.theta * (self.mu - self.x) * self.dt
+                  + self.sigma * math.sqrt(self.dt) * self.rng.standard_normal(self.dim))
+        return self.x
+
+
+# -------------------------------------------------------------------------------------------------
+# Replay buffer: every observation stored once
+# -------------------------------------------------------------------------------------------------
+
+def trim_objects(obs):
+    """obs with its object table cut after the last slot that any observation of the batch uses.
+
+    Deep Sets gives the same result either way. Highway puts present rows first, so nearly all its
+    empty rows go; the cone envs' array order keeps the empty slots before the cut. Made on the
+    host: no device sync.
+    """
+    used = np.flatnonzero(obs["objects"][..., 0].any(0))
+    return dict(obs, objects=obs["objects"][:, :used[-1] + 1 if used.size else 0])
+
+
+def to_torch(x, device):
+    if isinstance(x, dict):
+        return {k: to_torch(v, device) for k, v in x.items()}
+    tensor = torch.as_tensor(x, dtype=torch.float32)
+    if torch.device(device).type == "cuda":  # from pinned memory the copy does not stall the host
+        tensor = tensor.pin_memory()
+    return tensor.to(device, non_blocking=True)
+
+
+def rng_state(rng):
+    """A numpy Generator's state in types that torch.load(weights_only=True) accepts."""
+    return json.dumps(rng.bit_generator.state)
+
+
+def set_rng_state(rng, state):
+    rng.bit_generator.state = json.loads(state)
+
+
+class ReplayBuffer:
+    """A ring of observation slots; transition i goes from slot i to slot i + 1, so each
+    observation is stored once. An episode's final observation starts no transition (valid[i]
+    False): the ring has 1 % more slots, plus two."""
+
+    def __init__(self, capacity, observation_space, action_dim, seed=0):
+        self.slots = capacity + capacity // 100 + 2
+        self.capacity = capacity
+        self.keys = tuple(observation_space.spaces)
+        self.obs = {k: np.zeros((self.slots,) + observation_space[k].shape, np.float32)
+                    for k in self.keys}                                   # (slots, ...) each
+        self.action = np.zeros((self.slots, action_dim), np.float32)
+        self.reward = np.zeros(self.slots, np.float32)
+        self.terminated = np.zeros(self.slots, np.float32)
+        self.valid = np.zeros(self.slots, bool)
+        self.pos = 0  # the slot of the next transition
+        self.filled = 0  # slots below it have been written
+        self.episode_start = True  # the next add begins an episode
+        self.rng = np.random.default_rng(seed)
+
+    def _arrays(self):
+        return {**{"obs." + k: v for k, v in self.obs.items()}, "action": self.action,
+                "reward": self.reward, "terminated": self.terminated, "valid": self.valid}
+
+    @property
+    def nbytes(self):
+        return sum(a.nbytes for a in self._arrays().values())
+
+    def __len__(self):
+        return int(self.valid.sum())
+
+    def _write_obs(self, slot, obs):
+        for k in self.keys:
+            self.obs[k][slot] = obs[k]
+        self.valid[slot] = False  # a fresh slot starts no transition until its action arrives
+
+    def add(self, obs, action, reward, terminated, next_obs, episode_end):
+        """Store one step; `episode_end` = terminated or truncated."""
+        if self.episode_start:
+            self._write_obs(self.pos, obs)
+        i = self.pos
+        self.action[i] = action
+        self.reward[i] = reward
+        self.terminated[i] = terminated
+        self.valid[i] = True
+        nxt = (i + 1) % self.slots
+        self._write_obs(nxt, next_obs)
+        # The final observation keeps its slot; the next episode starts in the slot after it.
+        self.pos = (nxt + 1) % self.slots if episode_end else nxt
+        self.episode_start = episode_end
+        self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
+
+    def end_episode(self):
+        """End the stored episode here (training stopped mid-episode): the next add starts anew."""
+        if not self.episode_start:
+            self.pos = (self.pos + 1) % self.slots
+            self.episode_start = True
+
+    def sample_indices(self, n):
+        """n slot indices of stored transitions, uniformly, with replacement."""
+        idx = np.empty(0, np.int64)
+        while idx.size < n:
+            draw = self.rng.integers(0, self.filled, size=2 * n)
+            idx = np.concatenate([idx, draw[self.valid[draw]]])
+        return idx[:n]
+
+    def get(self, idx):
+        """(obs, action, reward, next_obs, terminated) of the transitions starting at idx."""
+        nxt = (idx + 1) % self.slots
+        obs = {k: self.obs[k][idx] for k in self.keys}
+        next_obs = {k: self.obs[k][nxt] for k in self.keys}
+        return obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
+
+    def sample(self, n, device, drop_empty_slots=False):
+        """A batch as tensors on `device`; `drop_empty_slots` cuts the object tables (see
+        trim_objects). (obs, action (n, A), reward (n,), next_obs, terminated (n,))."""
+        obs, action, reward, next_obs, terminated = self.get(self.sample_indices(n))
+        if drop_empty_slots:
+            obs = trim_objects(obs)
+            next_obs = trim_objects(next_obs)
+        return (to_torch(obs, device), to_torch(action, device), to_torch(reward, device),
+                to_torch(next_obs, device), to_torch(terminated, device))
+
+    def state_dict(self, with_data):
+        state = {"pos": self.pos, "filled": self.filled, "episode_start": self.episode_start,
+                 "rng": rng_state(self.rng)}
+        if with_data:  # the slots past `filled` are zeros
+            state["data"] = {name: torch.from_numpy(array[:self.filled])
+                             for name, array in self._arrays().items()}
+        return state
+
+    def load_state_dict(self, state):
+        set_rng_state(self.rng, state["rng"])
+        if "data" in state:  # without the data the buffer refills from an empty ring
+            self.pos = state["pos"]
+            self.filled = state["filled"]
+            self.episode_start = state["episode_start"]
+            for name, array in self._arrays().items():
+                array[:self.filled] = state["data"][name].numpy()
+
+
+# -------------------------------------------------------------------------------------------------
+# The training loop
+# -------------------------------------------------------------------------------------------------
+
+def train_sac(run):
+    """SAC's training loop (Haarnoja et al. 2018, Algorithm 1, one gradient step per env step),
+    from run.step to run.cfg.steps. `run` holds the env, the agent, the replay buffer, the counters
+    and the run folder's hooks (Trainer, below): evaluate writes an evals.csv row, end_episode a
+    train.csv row and the periodic checkpoint, require_finite stops a diverged run, and a SIGINT or
+    SIGTERM sets stop_signal, which ends the loop after the current step."""
+    cfg = run.cfg
+    while True:
+        # evaluate every eval_every steps and after the last: deterministic episodes
+        if run.eval_due():
+            run.evaluate()
+        if run.stop_signal or run.step >= cfg.steps:
+            return
+        # 1. act: uniform random actions until warmup_end (learning_starts), then a ~ pi(. | s)
+        if run.step < run.warmup_end:
+            action = run.rng.uniform(-1.0, 1.0, run.action_dim).astype(np.float32)  # (A,)
+        else:
+            obs = {k: torch.as_tensor(v, device=run.device)[None] for k, v in run.obs.items()}
+            action = run.agent.act(obs)[0].cpu().numpy()                  # (A,)
+            if run.noise is not None:  # OU noise on the sampled action, clipped to the box
+                action = np.clip(action + run.noise(), -1.0, 1.0).astype(np.float32)
+        run.require_finite("action", action)
+        # 2. step the env
+        next_obs, reward, terminated, truncated, info = run.env.step(action)
+        run.require_finite("observation or reward", reward, *next_obs.values())
+        # 3. store the transition (terminated, not truncated, ends the bootstrap)
+        run.buffer.add(run.obs, action, reward, terminated, next_obs, terminated or truncated)
+        run.episode.add(reward, info)
+        run.step += 1
+        # 4. sample a batch, one gradient step (SAC.update)
+        if run.step > run.warmup_end:
+            batch = run.buffer.sample(cfg.batch_size, run.device, run.agent.drop_empty_slots)
+            run.losses = run.agent.update(batch)
+        # 5. the next state: a new episode after a terminal or truncated step
+        if terminated or truncated:
+            run.end_episode(info)
+            run.obs, _ = run.env.reset()
+            if run.noise is not None:
+                run.noise.reset()
+        else:
+            run.obs = next_obs
+        run.show_progress()
+
+
+# === End of the method ===========================================================================
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The baseline extractors (Table II, V): Flat, CNN, Positional+DS, SIREN+DS; make_extractor, make_sac
+# ---------------------------------------------------------------------------------------------------------------------
 
 class FlatExtractor(nn.Module):
     """Flat of Table II: FC + ReLU layers `sizes` on the flattened object table, presence flags included, in the env's
@@ -305,7 +727,7 @@ class FlatExtractor(nn.Module):
         state_dim = observation_space["state"].shape[0]
         self.net = mlp(math.prod(observation_space["objects"].shape), sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
-        self.out_dim = sizes[-1] + (state_fc or state_dim)
+        self.features_dim = sizes[-1] + (state_fc or state_dim)
 
     def forward(self, obs):
         return torch.cat([self.net(obs["objects"].flatten(1)), self.state_net(obs["state"])], dim=-1)
@@ -348,7 +770,7 @@ class CNNExtractor(nn.Module):
             channels = out_channels
         self.net = nn.Sequential(*layers, nn.Flatten(), *mlp(channels * rows * cols, (arch["cnn_fc"],)))
         self.state_net = mlp(state_dim, (arch["state_fc"],)) if arch["state_fc"] else nn.Identity()
-        self.out_dim = arch["cnn_fc"] + (arch["state_fc"] or state_dim)
+        self.features_dim = arch["cnn_fc"] + (arch["state_fc"] or state_dim)
 
     def grid(self, objects):
         """Occupancy grid (B, C, H, W) of an object table (B, N, 1 + F), on its device and dtype."""
@@ -424,22 +846,18 @@ class SirenLayer(nn.Module):
 
 
 def make_phi(name, in_features, sizes, b_cut):
-    """Item encoder phi of a Deep Sets variant and its output width (Tables III and V): layers of the widths `sizes`,
-    the first one LFF (lffds, no activation after it), FC + ReLU (ds) or the PositionalEncoding (positional); SIREN
-    layers throughout (siren). b_cut sets the band of LFF's initial spectrum and of the positional encoding."""
+    """Item encoder phi of a Deep Sets variant other than LFF-DS (DeepSets' own phi; Tables III and V):
+    layers of the widths `sizes`, FC + ReLU (ds), the PositionalEncoding then FC + ReLU (positional), SIREN layers
+    throughout (siren). b_cut sets the band of the positional encoding."""
     first, rest = sizes[0], tuple(sizes[1:])
-    if name == "lffds":
-        phi = nn.Sequential(LFF(in_features, first, b_cut), *mlp(first, rest))
-    elif name == "ds":
-        phi = mlp(in_features, sizes)
-    elif name == "positional":
-        phi = nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
-    elif name == "siren":
+    if name == "ds":
+        return mlp(in_features, sizes)
+    if name == "positional":
+        return nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
+    if name == "siren":
         widths = (in_features, *sizes)
-        phi = nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
-    else:
-        raise ValueError(f"no Deep Sets item encoder named {name!r}")
-    return phi, sizes[-1]
+        return nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
+    raise ValueError(f"no Deep Sets item encoder named {name!r}")
 
 
 def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None):
@@ -452,9 +870,17 @@ def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None
         return FlatExtractor(observation_space, arch["flat"], arch["state_fc"])
     if name == "cnn":
         return CNNExtractor(observation_space, env_name, grid_cell)
-    phi, phi_out = make_phi(name, observation_space["objects"].shape[1] - 1, arch["phi"],
-                            facts.b_cut if b_cut is None else b_cut)
-    return DeepSets(phi, phi_out, arch["rho"], observation_space["state"].shape[0], arch["state_fc"])
+    n_features = observation_space["objects"].shape[1] - 1  # less the presence flag
+    b_cut = facts.b_cut if b_cut is None else b_cut
+    phi = None if name == "lffds" else make_phi(name, n_features, arch["phi"], b_cut)
+    return DeepSets(n_features, arch["phi"], arch["rho"], observation_space["state"].shape[0], b_cut,
+                    state_fc=arch["state_fc"], phi=phi)
+
+
+def make_sac(cfg, observation_space, action_dim):
+    """SAC with cfg.extractor's extractors (one for the actor, one for the critic) for the observation space."""
+    return SAC(cfg, action_dim, lambda: make_extractor(cfg.extractor, observation_space, cfg.env, cfg.b_cut,
+                                                       cfg.grid_cell))
 
 
 def count_parameters(module):
@@ -462,293 +888,7 @@ def count_parameters(module):
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Soft Actor-Critic (Haarnoja et al. 2018) and Ornstein-Uhlenbeck noise, with the settings of Stable-Baselines3 (the
-# original's) where the paper is silent
-# ---------------------------------------------------------------------------------------------------------------------
-
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
-
-
-class Actor(nn.Module):
-    """pi(a | s): a tanh-squashed Gaussian on an MLP head over its own feature extractor."""
-
-    def __init__(self, extractor, action_dim, hidden):
-        super().__init__()
-        self.extractor = extractor
-        self.trunk = mlp(extractor.out_dim, hidden)
-        self.mean = nn.Linear(hidden[-1], action_dim)
-        self.log_std = nn.Linear(hidden[-1], action_dim)
-
-    def forward(self, obs, deterministic=False):
-        """Action in [-1, 1]^A and its log-probability (None when deterministic: tanh(mean))."""
-        h = self.trunk(self.extractor(obs))                               # (B, hidden[-1])
-        mean = self.mean(h)                                               # (B, A)
-        if deterministic:
-            return torch.tanh(mean), None
-        std = self.log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX).exp()       # (B, A)
-        u = mean + torch.randn_like(mean) * std                           # reparametrised, as torch's Normal.rsample
-        action = torch.tanh(u)
-        # log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2 + 1e-6): SB3's squashed Gaussian, written as torch's
-        # Normal.log_prob and SB3 compute it; the 1e-6 keeps saturated actions finite (see the README's decisions)
-        log_prob = (-((u - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))).sum(-1)
-        log_prob = log_prob - torch.log(1 - action**2 + 1e-6).sum(-1)     # (B,)
-        return action, log_prob
-
-
-class Critic(nn.Module):
-    """Twin soft Q-functions Q_1, Q_2 (s, a) on one feature extractor, as in SB3 (the original)."""
-
-    def __init__(self, extractor, action_dim, hidden):
-        super().__init__()
-        self.extractor = extractor
-        self.q = nn.ModuleList(nn.Sequential(mlp(extractor.out_dim + action_dim, hidden), nn.Linear(hidden[-1], 1))
-                               for _ in range(2))
-
-    def heads(self, features, action):
-        """(2, B): both Q values of the actions, from already extracted features."""
-        x = torch.cat([features, action], dim=-1)
-        return torch.stack([q(x).squeeze(-1) for q in self.q])
-
-    def forward(self, obs, action):
-        return self.heads(self.extractor(obs), action)
-
-
-@contextlib.contextmanager
-def frozen(module):
-    """Build the graph without the module's parameters: no gradient reaches them."""
-    params = [p for p in module.parameters() if p.requires_grad]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p in params:
-            p.requires_grad_(True)
-
-
-class SAC(nn.Module):
-    """Actor, twin critics, target critics and the entropy coefficient, with one update rule."""
-
-    def __init__(self, cfg, observation_space, action_dim):
-        super().__init__()
-        def extractor():
-            return make_extractor(cfg.extractor, observation_space, cfg.env, cfg.b_cut,
-                                  cfg.grid_cell)
-        self.gamma, self.tau = cfg.gamma, cfg.tau
-        self.actor = Actor(extractor(), action_dim, cfg.hidden)
-        self.critic = Critic(extractor(), action_dim, cfg.hidden)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
-        self.target_entropy = -float(action_dim)
-        fused = {"fused": True} if torch.__version__ >= "2.4" else {}
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, **fused)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, **fused)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
-        self.trim = cfg.extractor != "flat"  # batches may drop trailing empty slots; Flat reads all
-
-    def optimizers(self):
-        return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
-
-    def critic_target_value(self, reward, next_obs, terminated, alpha):
-        """y = r + (1 - terminated) gamma (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi: (B,).
-
-        A time-limit truncation still bootstraps from s'; only termination (failure) stops it.
-        """
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor(next_obs)
-            next_q = self.critic_target(next_obs, next_action).amin(0) - alpha * next_log_prob
-            return reward + (1.0 - terminated) * self.gamma * next_q
-
-    def update(self, batch):
-        """One gradient step, exactly as Stable-Baselines3's SAC.train() (the original's): entropy coefficient, critic,
-        actor, targets, each loss with its own backward and step. Batch: (obs, action, reward, next_obs, terminated)."""
-        obs, action, reward, next_obs, terminated = batch
-        # 1. a ~ pi(. | s) from the actor before its step; its noise is drawn first
-        new_action, log_prob = self.actor(obs)                            # (B, A), (B,)
-        # 2. the entropy coefficient: alpha as before its step, then its step towards the target entropy -dim(A)
-        alpha = self.log_alpha.detach().exp()
-        alpha_loss = -(self.log_alpha * (log_prob + self.target_entropy).detach()).mean()
-        adam_step(self.alpha_opt, alpha_loss)
-        # 3. the soft Bellman target with that alpha; a' ~ pi(. | s') draws the second noise
-        target = self.critic_target_value(reward, next_obs, terminated, alpha)  # (B,)
-        # 4. the critic: both Q heads regress on the target, 0.5 x the sum of the two MSEs
-        q = self.critic(obs, action)                                      # (2, B)
-        critic_loss = 0.5 * sum(F.mse_loss(q_j, target) for q_j in q)
-        adam_step(self.critic_opt, critic_loss)
-        # 5. the actor: alpha log pi(a | s) - min_j Q_j(s, a) through the critic after its step. Only a needs a
-        # gradient (SB3's backward also fills the critic's, which its next step discards): the features without one,
-        # the heads frozen.
-        with torch.no_grad():
-            features = self.critic.extractor(obs)                         # (B, out_dim)
-        with frozen(self.critic.q):
-            q_new = self.critic.heads(features, new_action).amin(0)       # (B,)
-        actor_loss = (alpha * log_prob - q_new).mean()
-        adam_step(self.actor_opt, actor_loss)
-        # 6. Polyak averaging of the target critics
-        soft_update(self.critic_target, self.critic, self.tau)
-        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(), "alpha": alpha}
-
-    @torch.no_grad()
-    def act(self, obs, deterministic=False):
-        action, _ = self.actor(obs, deterministic)
-        return action
-
-
-def adam_step(optimizer, loss):
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-
-
-@torch.no_grad()
-def soft_update(target, source, tau):
-    """Polyak averaging theta' <- (1 - tau) theta' + tau theta, in SB3's arithmetic (scale, then add), fused."""
-    target_params = list(target.parameters())
-    torch._foreach_mul_(target_params, 1.0 - tau)
-    torch._foreach_add_(target_params, list(source.parameters()), alpha=tau)
-
-
-class OUNoise:
-    """Ornstein-Uhlenbeck noise dx = theta (mu - x) dt + sigma dW, Euler-Maruyama as SB3's; reset to mu. Stationary
-    variance sigma^2 / (2 theta) (exactly sigma^2 dt / (1 - (1 - theta dt)^2) for the discrete recursion)."""
-
-    def __init__(self, dim, rng, mu=0.0, sigma=0.2, theta=0.15, dt=0.1):
-        self.dim, self.rng = dim, rng
-        self.mu, self.sigma, self.theta, self.dt = mu, sigma, theta, dt
-        self.reset()
-
-    def reset(self):
-        self.x = np.full(self.dim, self.mu)
-
-    def __call__(self):
-        self.x = (self.x + self.theta * (self.mu - self.x) * self.dt
-                  + self.sigma * math.sqrt(self.dt) * self.rng.standard_normal(self.dim))
-        return self.x
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Replay buffer: every observation stored once
-# ---------------------------------------------------------------------------------------------------------------------
-
-class ReplayBuffer:
-    """A ring of observation slots; transition i goes from slot i to slot i + 1, so each observation is stored once.
-    An episode's final observation starts no transition (valid[i] False): the ring has 1 % more slots, plus two."""
-
-    def __init__(self, capacity, observation_space, action_dim, seed=0):
-        self.slots = capacity + capacity // 100 + 2
-        self.capacity = capacity
-        self.keys = tuple(observation_space.spaces)
-        self.obs = {k: np.zeros((self.slots,) + observation_space[k].shape, np.float32) for k in self.keys}
-        self.action = np.zeros((self.slots, action_dim), np.float32)
-        self.reward = np.zeros(self.slots, np.float32)
-        self.terminated = np.zeros(self.slots, np.float32)
-        self.valid = np.zeros(self.slots, bool)
-        self.pos, self.filled, self.episode_start = 0, 0, True
-        self.rng = np.random.default_rng(seed)
-
-    def _arrays(self):
-        return {**{"obs." + k: v for k, v in self.obs.items()}, "action": self.action, "reward": self.reward,
-                "terminated": self.terminated, "valid": self.valid}
-
-    @property
-    def nbytes(self):
-        return sum(a.nbytes for a in self._arrays().values())
-
-    def __len__(self):
-        return int(self.valid.sum())
-
-    def _write_obs(self, slot, obs):
-        for k in self.keys:
-            self.obs[k][slot] = obs[k]
-        self.valid[slot] = False  # a fresh slot starts no transition until its action arrives
-
-    def add(self, obs, action, reward, terminated, next_obs, episode_end):
-        """Store one step; `episode_end` = terminated or truncated."""
-        if self.episode_start:
-            self._write_obs(self.pos, obs)
-        i = self.pos
-        self.action[i], self.reward[i], self.terminated[i] = action, reward, terminated
-        self.valid[i] = True
-        nxt = (i + 1) % self.slots
-        self._write_obs(nxt, next_obs)
-        # The final observation keeps its slot; the next episode starts in the slot after it.
-        self.pos = (nxt + 1) % self.slots if episode_end else nxt
-        self.episode_start = episode_end
-        self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
-
-    def end_episode(self):
-        """End the stored episode here (training stopped mid-episode): the next add starts a new one."""
-        if not self.episode_start:
-            self.pos, self.episode_start = (self.pos + 1) % self.slots, True
-
-    def sample_indices(self, n):
-        """n slot indices of stored transitions, uniformly, with replacement."""
-        idx = np.empty(0, np.int64)
-        while idx.size < n:
-            draw = self.rng.integers(0, self.filled, size=2 * n)
-            idx = np.concatenate([idx, draw[self.valid[draw]]])
-        return idx[:n]
-
-    def get(self, idx):
-        """(obs, action, reward, next_obs, terminated) of the transitions starting at idx."""
-        nxt = (idx + 1) % self.slots
-        obs = {k: self.obs[k][idx] for k in self.keys}
-        next_obs = {k: self.obs[k][nxt] for k in self.keys}
-        return obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
-
-    def sample(self, n, device, trim=False):
-        """A batch as tensors on `device`; `trim` cuts the object tables (see trim_objects)."""
-        obs, action, reward, next_obs, terminated = self.get(self.sample_indices(n))
-        if trim:
-            obs, next_obs = trim_objects(obs), trim_objects(next_obs)
-        return (to_torch(obs, device), to_torch(action, device), to_torch(reward, device),
-                to_torch(next_obs, device), to_torch(terminated, device))
-
-    def state_dict(self, with_data):
-        state = {"pos": self.pos, "filled": self.filled, "episode_start": self.episode_start,
-                 "rng": rng_state(self.rng)}
-        if with_data:  # the slots past `filled` are zeros
-            state["data"] = {name: torch.from_numpy(array[:self.filled]) for name, array in self._arrays().items()}
-        return state
-
-    def load_state_dict(self, state):
-        set_rng_state(self.rng, state["rng"])
-        if "data" in state:  # without the data the buffer refills from an empty ring
-            self.pos, self.filled, self.episode_start = state["pos"], state["filled"], state["episode_start"]
-            for name, array in self._arrays().items():
-                array[:self.filled] = state["data"][name].numpy()
-
-
-def trim_objects(obs):
-    """obs with its object table cut after the last slot that any observation of the batch uses.
-
-    Deep Sets gives the same result either way. Highway puts present rows first, so nearly all its empty rows go;
-    the cone envs' array order keeps the empty slots before the cut. Made on the host: no device sync.
-    """
-    used = np.flatnonzero(obs["objects"][..., 0].any(0))
-    return dict(obs, objects=obs["objects"][:, :used[-1] + 1 if used.size else 0])
-
-
-def to_torch(x, device):
-    if isinstance(x, dict):
-        return {k: to_torch(v, device) for k, v in x.items()}
-    tensor = torch.as_tensor(x, dtype=torch.float32)
-    if torch.device(device).type == "cuda":  # from pinned memory the copy does not stall the host
-        tensor = tensor.pin_memory()
-    return tensor.to(device, non_blocking=True)
-
-
-def rng_state(rng):
-    """A numpy Generator's state in types that torch.load(weights_only=True) accepts."""
-    return json.dumps(rng.bit_generator.state)
-
-
-def set_rng_state(rng, state):
-    rng.bit_generator.state = json.loads(state)
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Training: evaluation, run folder, checkpoints, the loop
+# The run folder around the loop: evaluation, files, checkpoints, the lock, Trainer (train_sac's hooks)
 # ---------------------------------------------------------------------------------------------------------------------
 
 EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean", "dx", "dy", "dyaw",
@@ -977,15 +1117,16 @@ def run_lock(folder, new):
         os.makedirs(folder, exist_ok=True)
     elif not os.path.isdir(folder):
         raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read ({folder} is no folder)")
-    path, held = os.path.join(folder, "lock"), False
+    path = os.path.join(folder, "lock")
+    lock_taken = False
     previous = signal.signal(signal.SIGTERM, _interrupt)  # outside training SIGTERM unwinds as Ctrl-C does
     try:
         _take_lock(path)
-        held = True
+        lock_taken = True
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
-        if held:
+        if lock_taken:
             os.unlink(path)
         for made_folder in made:
             with contextlib.suppress(OSError):  # not empty: a run's files are in it
@@ -1060,31 +1201,39 @@ def _remove_stale_lock(path, text):
 
 
 class Trainer:
-    """SAC on one environment, written out in the order of the algorithm (see `train`)."""
+    """The run folder around train_sac: the loop's state (env, agent, buffer, counters) and its hooks
+    (evaluations, episode rows, checkpoints, finite checks, progress), signals, resume."""
 
     def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
         self.cfg = cfg = cfg.resolved()
         self.device = pick_device(cfg)
         self.run = Run(cfg.out)
         if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
-            held = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
-            if held:
-                raise ValueError(f"{cfg.out} holds a run ({', '.join(held)}): continue it with --resume, or choose "
-                                 "another --out")
+            run_files = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
+            if run_files:
+                raise ValueError(f"{cfg.out} holds a run ({', '.join(run_files)}): continue it with --resume, or "
+                                 "choose another --out")
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
         self.eval_envs = [make_env(cfg.env, **overrides) for _ in range(n_eval)]
         space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
         torch.manual_seed(cfg.seed)
-        self.agent = SAC(cfg, space, self.action_dim).to(self.device)
+        self.agent = make_sac(cfg, space, self.action_dim).to(self.device)
         self.buffer = ReplayBuffer(cfg.buffer_size, space, self.action_dim, seed=cfg.seed)
         self.rng = np.random.default_rng(cfg.seed + 1)  # random actions and OU noise
         self.noise = OUNoise(self.action_dim, self.rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt) if cfg.ou else None
-        self.step, self.episodes, self.last_eval, self.eval_step = 0, 0, None, 0
+        self.step = 0  # environment steps taken
+        self.episodes = 0  # episodes ended
+        self.episode = Episode()  # the current one's return and length, for train.csv
+        self.last_eval = None  # the last evaluation's mean return
+        self.eval_step = 0  # the step of the last evaluation written
         self.last_checkpoint = None  # the step of the checkpoint on disk
         self.warmup_end = cfg.learning_starts  # random actions before it, updates after it
-        self.losses, self.stop, self.evaluating = None, None, False
+        self.losses = None  # the last update's, checked before saves and evaluations
+        self.stop_signal = None  # the name of the signal that stops training
+        self.evaluating = False
+        self.progress = None  # the rate line, while training
         if checkpoint is None:
             self.obs, _ = self.env.reset(seed=cfg.seed)
             os.makedirs(cfg.out, exist_ok=True)
@@ -1107,7 +1256,7 @@ class Trainer:
 
     def save(self):
         """checkpoint.pt, never of a diverged state: the one on disk is the last good one."""
-        self.check_finite()
+        self.check_weights_finite()
         save_atomic(self.state_dict(), self.run.checkpoint, "lffds-checkpoint")
         self.last_checkpoint = self.step
 
@@ -1127,8 +1276,11 @@ class Trainer:
             raise ValueError(f"{self.run.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
                              f"({type(e).__name__}: {' '.join(str(e).split())})") from None
         self.buffer.end_episode()  # saved mid-episode, that episode ends there
-        for key in ("step", "episodes", "last_eval", "eval_step", "warmup_end"):
-            setattr(self, key, state[key])
+        self.step = state["step"]
+        self.episodes = state["episodes"]
+        self.last_eval = state["last_eval"]
+        self.eval_step = state["eval_step"]
+        self.warmup_end = state["warmup_end"]
         self.last_checkpoint = self.step
         # step 0 starts as a new run; later the env's RNG continues (exactly, if saved at an episode end)
         self.obs, _ = self.env.reset(seed=self.cfg.seed)
@@ -1147,55 +1299,17 @@ class Trainer:
                   "config.json keeps the first", file=sys.stderr)
         self.run.start(self.cfg, self.step, self.eval_step, origin)
 
-    # -- the loop ----------------------------------------------------------------------------------------------------
-    def policy_action(self):
-        if self.step < self.warmup_end:
-            return self.rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)
-        obs = {k: torch.as_tensor(v, device=self.device)[None] for k, v in self.obs.items()}
-        action = self.agent.act(obs)[0].cpu().numpy()
-        if self.noise is not None:  # OU noise on the sampled action, clipped to the box
-            action = np.clip(action + self.noise(), -1.0, 1.0).astype(np.float32)
-        return action
-
+    # -- around the loop ---------------------------------------------------------------------------------------------
     def train(self):
-        """Train up to cfg.steps. SIGINT or SIGTERM stops it after the current step with a checkpoint (an evaluation
-        at once; it is redone on resume). Returns the last evaluation's mean return, or None when stopped before."""
-        cfg, episode, progress = self.cfg, Episode(), Progress(self.cfg.steps, self.step)
-        progress.show(self.step, self.last_eval, self.episodes)
+        """train_sac up to cfg.steps, then the last checkpoint and agent.pt. SIGINT or SIGTERM stops it after the
+        current step with a checkpoint (an evaluation at once; it is redone on resume). Returns the last evaluation's
+        mean return, or None when stopped before."""
+        cfg = self.cfg
+        self.progress = Progress(cfg.steps, self.step)
+        self.progress.show(self.step, self.last_eval, self.episodes)
         handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
-            while not self.stop:
-                if self.eval_due():
-                    with contextlib.suppress(KeyboardInterrupt):
-                        self.evaluate()
-                if self.stop or self.step >= cfg.steps:
-                    break
-                # 1. act, 2. step the env, 3. store the transition
-                action = self.policy_action()
-                if not np.isfinite(action).all():
-                    raise self.diverged("action")
-                next_obs, reward, terminated, truncated, info = self.env.step(action)
-                if not (np.isfinite(reward) and all(np.isfinite(v).all() for v in next_obs.values())):
-                    raise self.diverged("observation or reward")
-                self.buffer.add(self.obs, action, reward, terminated, next_obs, terminated or truncated)
-                episode.add(reward, info)
-                self.step += 1
-                # 4. one gradient step on a sampled batch
-                if self.step > self.warmup_end:
-                    self.losses = self.agent.update(self.buffer.sample(cfg.batch_size, self.device, self.agent.trim))
-                if terminated or truncated:
-                    self.episodes += 1
-                    self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}", episode.length,
-                                                     int(bool(info.get("failure")))))
-                    episode = Episode()
-                    if self.step - self.last_checkpoint >= cfg.checkpoint_every:
-                        self.save()
-                    self.obs, _ = self.env.reset()
-                    if self.noise is not None:
-                        self.noise.reset()
-                else:
-                    self.obs = next_obs
-                progress.show(self.step, self.last_eval, self.episodes)
+            train_sac(self)
             self.save()
             finished = self.step >= cfg.steps and not self.eval_due()
             if finished:
@@ -1207,33 +1321,57 @@ class Trainer:
         if finished:
             return self.last_eval
         redo = ", its evaluation is redone on resume" if self.eval_due() else ""
-        print(f"{self.stop}: stopped at step {self.step:,}{redo}; saved {self.run.checkpoint}; continue with: "
+        print(f"{self.stop_signal}: stopped at step {self.step:,}{redo}; saved {self.run.checkpoint}; continue with: "
               f"python lffds.py --resume --out {cfg.out}", file=sys.stderr)
         return None
 
     def on_signal(self, signum, frame):
         """Stop after this step, an evaluation at once; a second signal only repeats it (checkpoints stay whole)."""
-        self.stop = signal.Signals(signum).name
+        self.stop_signal = signal.Signals(signum).name
         if self.evaluating:
             self.evaluating = False
             raise KeyboardInterrupt
 
+    # -- the loop's hooks --------------------------------------------------------------------------------------------
     def eval_due(self):
         """Whether this step's evaluation is still to be written (or a signal cut it short)."""
-        s = self.step
-        return self.eval_step < s and (s % self.cfg.eval_every == 0 or s == self.cfg.steps)
+        step = self.step
+        return self.eval_step < step and (step % self.cfg.eval_every == 0 or step == self.cfg.steps)
 
     def evaluate(self):
-        self.check_finite()
+        """One evals.csv row of cfg.eval_episodes episodes (final_eval_episodes at the last step); a signal cuts it
+        short, unwritten."""
+        self.check_weights_finite()
         n = self.cfg.final_eval_episodes if self.step == self.cfg.steps else self.cfg.eval_episodes
         self.evaluating = True
-        row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
-        self.evaluating = False
-        self.run.append(self.run.evals, [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
-        self.last_eval, self.eval_step = float(row["return_mean"]), self.step
+        with contextlib.suppress(KeyboardInterrupt):
+            row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
+            self.evaluating = False
+            self.run.append(self.run.evals,
+                            [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
+            self.last_eval = float(row["return_mean"])
+            self.eval_step = self.step
+
+    def end_episode(self, info):
+        """The ended episode's train.csv row; a checkpoint when checkpoint_every steps have passed since the last."""
+        self.episodes += 1
+        episode = self.episode
+        self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}", episode.length,
+                                         int(bool(info.get("failure")))))
+        self.episode = Episode()
+        if self.step - self.last_checkpoint >= self.cfg.checkpoint_every:
+            self.save()
+
+    def show_progress(self):
+        self.progress.show(self.step, self.last_eval, self.episodes)
 
     # -- divergence --------------------------------------------------------------------------------------------------
-    def check_finite(self):
+    def require_finite(self, what, *values):
+        """Stop the run (diverged) unless every value (arrays, numbers) is finite."""
+        if not all(np.isfinite(v).all() for v in values):
+            raise self.diverged(what)
+
+    def check_weights_finite(self):
         """Raise unless the last losses and the parameters are finite (a host sync: only before saves, evaluations)."""
         values = [torch.as_tensor(v) for v in (self.losses or {}).values()] + list(self.agent.parameters())
         if not torch.stack([torch.isfinite(v).all() for v in values]).all():
@@ -1275,7 +1413,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
-    agent = SAC(cfg, env.observation_space, state["action_dim"])
+    agent = make_sac(cfg, env.observation_space, state["action_dim"])
     load_weights(agent, state["model"], path)
     return agent.to(device), cfg, env
 
@@ -1286,6 +1424,7 @@ def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
 
 COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors")
 SETTINGS = tuple(f.name for f in dataclasses.fields(Config))
+ENV_FACT_NAMES = {f.name for f in dataclasses.fields(EnvFacts)}
 OPTIONS = {  # the options each command reads besides its own; training reads every setting
     None: SETTINGS, "resume": SETTINGS, "bench": SETTINGS + ("bench_seconds",),
     "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video", "render"),
@@ -1309,7 +1448,7 @@ def build_parser():
         if isinstance(kind, types.UnionType):
             kind = next(a for a in typing.get_args(kind) if a is not type(None))
         help = f.metadata["help"]
-        if f.name in EnvFacts._fields:  # the per-env default, from ENV_FACTS
+        if f.name in ENV_FACT_NAMES:  # the per-env default, from ENV_FACTS
             per_env = (f"{env} {getattr(facts, f.name)}" for env, facts in ENV_FACTS.items())
             help += f" (default: {', '.join(per_env)})".replace("None", "as --eval-episodes")
         if kind is bool:
@@ -1342,13 +1481,13 @@ def build_parser():
 
 
 def parse_command_line(parser, argv):
-    """(args, given): every option, defaults filled in, and only those the command line gave."""
+    """(args, given_options): every option, defaults filled in; only those the command line gave."""
     defaults = vars(parser.parse_args([]))
     unset = object()  # no default can be it: tells an option given its default from an omitted one
     parsed = parser.parse_args(argv, argparse.Namespace(
         **{k: unset for k in defaults if k != "env_kw"}))  # env_kw appends: its default is None
-    given = {k: v for k, v in vars(parsed).items() if v is not unset and v is not None}
-    return argparse.Namespace(**{**defaults, **given}), given
+    given_options = {k: v for k, v in vars(parsed).items() if v is not unset and v is not None}
+    return argparse.Namespace(**{**defaults, **given_options}), given_options
 
 
 def resume_config(settings, folder):
@@ -1385,7 +1524,7 @@ def list_extractors():
         env.close()
 
 
-def eval_command(args, given):
+def eval_command(args, given_options):
     """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
     if args.render and args.video:
         raise ValueError("--render and --video cannot be combined: a window or a gif")
@@ -1395,10 +1534,10 @@ def eval_command(args, given):
         _check("video", args.video, os.path.isdir(folder) and os.access(folder, os.W_OK),
                f"a file in a folder that exists and can be written ({folder})")
     render_mode = "human" if args.render else "rgb_array" if args.video else None
-    changes = {k: given[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given}
-    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given.get("env_kw", ()), **changes)
-    if given.get("env", cfg.env) != cfg.env:
-        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given['env']} does not match")
+    changes = {k: given_options[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given_options}
+    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given_options.get("env_kw", ()), **changes)
+    if given_options.get("env", cfg.env) != cfg.env:
+        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given_options['env']} does not match")
     device = pick_device(cfg)
     agent.to(device)
     n, frames, envs = cfg.eval_episodes, [] if args.video else None, [env]
@@ -1420,26 +1559,26 @@ def eval_command(args, given):
     return row
 
 
-def run_command(args, given):
-    commands = [c for c in COMMANDS if c in given]
+def run_command(args, given_options):
+    commands = [c for c in COMMANDS if c in given_options]
     if len(commands) > 1:
         raise ValueError(f"{' and '.join(map(flag, commands))}: one command at a time")
     command = commands[0] if commands else None
-    stray = [flag(k) for k in given if k not in COMMANDS and k not in OPTIONS[command]]
-    if stray:
-        raise ValueError(f"{', '.join(stray)}: not an option of {flag(command) if command else 'training'}")
-    _check("out", given.get("out"), given.get("out") != "", "a path")
+    foreign_options = [flag(k) for k in given_options if k not in COMMANDS and k not in OPTIONS[command]]
+    if foreign_options:
+        raise ValueError(f"{', '.join(foreign_options)}: not an option of {flag(command) if command else 'training'}")
+    _check("out", given_options.get("out"), given_options.get("out") != "", "a path")
     if command == "list_extractors":
         return list_extractors()
     if command == "eval":
-        return eval_command(args, given)
+        return eval_command(args, given_options)
     if command == "report":
         text = report(args.report, args.out or "report", n_boot=args.n_boot)
         print(text)
         return text
     if command == "activations":
         return activations_command(args.activations, args.out or "activations.png")
-    settings = {k: v for k, v in given.items() if k in SETTINGS}
+    settings = {k: v for k, v in given_options.items() if k in SETTINGS}
     if command == "bench":
         return bench(config_from_dict(settings), args.bench_seconds)
     folder = settings["out"] if "out" in settings else config_from_dict(settings).resolved().out
@@ -1461,7 +1600,7 @@ def run_command(args, given):
 
 def keep_freed_pages():
     """Let glibc keep the pages of freed tensors: by default it returns them to the OS, and each update faults them
-    in again (3,400 page faults, 4 ms of a 60 ms Parking update). Other C libraries: nothing changes."""
+    in again (the README's Speed section gives the cost). Other C libraries: nothing changes."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
@@ -1473,9 +1612,9 @@ def keep_freed_pages():
 def main(argv=None):
     keep_freed_pages()
     parser = build_parser()
-    args, given = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+    args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
     try:
-        return run_command(args, given)
+        return run_command(args, given_options)
     except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
         parser.exit(2, f"{parser.prog}: error: {e}\n")
     except FloatingPointError as e:  # a diverged run
@@ -1753,15 +1892,15 @@ def bench(cfg, seconds=10.0):
     print(f"env {cfg.env}: {env_rate:,.0f} steps/s (random actions, resets included)")
 
     torch.manual_seed(cfg.seed)
-    agent = SAC(cfg, env.observation_space, action_dim).to(device)
+    agent = make_sac(cfg, env.observation_space, action_dim).to(device)
     cuda = device.type == "cuda"
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     for _ in range(3):  # warm-up
-        agent.update(buffer.sample(cfg.batch_size, device, agent.trim))
+        agent.update(buffer.sample(cfg.batch_size, device, agent.drop_empty_slots))
     sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2:
-        agent.update(buffer.sample(cfg.batch_size, device, agent.trim))
+        agent.update(buffer.sample(cfg.batch_size, device, agent.drop_empty_slots))
         n += 1
     sync()
     update_rate = n / (time.perf_counter() - t0)

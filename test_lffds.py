@@ -142,7 +142,7 @@ def test_deepsets_is_sum_of_phi_over_present_objects(deepsets):
 def test_deepsets_empty_set_is_finite(deepsets):
     obs = random_obs(4, n_present=0)
     z = deepsets(obs)
-    assert z.shape == (4, deepsets.out_dim) and torch.isfinite(z).all()
+    assert z.shape == (4, deepsets.features_dim) and torch.isfinite(z).all()
     torch.testing.assert_close(z[:, -2:], obs["state"])  # parking: state passes through
 
 
@@ -158,7 +158,7 @@ def test_highway_deepsets_has_table_iii_sizes():
     widths = [m.out_features for m in ex.phi.modules() if isinstance(m, torch.nn.Linear)]
     assert widths == [128, 64, 256]
     assert [m.out_features for m in ex.rho if isinstance(m, torch.nn.Linear)] == [256, 256]
-    assert ex.out_dim == 256 + 64  # static state through FC(64)
+    assert ex.features_dim == 256 + 64  # static state through FC(64)
 
 
 def test_make_extractor_rejects_unknown_names():
@@ -177,7 +177,7 @@ def test_make_extractor_rejects_unknown_names():
 def small_sac(env="parking", **kw):
     cfg = lffds.Config(env=env, **kw).resolved()
     torch.manual_seed(0)
-    return lffds.SAC(cfg, obs_space(), action_dim=2), cfg
+    return lffds.make_sac(cfg, obs_space(), action_dim=2), cfg
 
 
 def random_batch(n=32, seed=0, terminated=None):
@@ -353,7 +353,7 @@ def test_one_update_is_sb3s_update(sb3_reference):
     maker, data, sac = sb3_reference
     initial = maker.trained_parameters(sac)
     torch.manual_seed(int(data["update_seeds"][0]))
-    losses = sac.update(maker.batch(data, 0, sac.trim))
+    losses = sac.update(maker.batch(data, 0, sac.drop_empty_slots))
     ours = [losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()]
     np.testing.assert_allclose(ours, data["losses"][0], rtol=1e-5)
     mine, theirs = maker.trained_parameters(sac), sb3_parameters(data, "first")
@@ -370,7 +370,7 @@ def test_twenty_updates_stay_with_sb3(sb3_reference):
     maker, data, sac = sb3_reference
     for k, seed in enumerate(data["update_seeds"]):
         torch.manual_seed(int(seed))
-        losses = sac.update(maker.batch(data, k, sac.trim))
+        losses = sac.update(maker.batch(data, k, sac.drop_empty_slots))
     np.testing.assert_allclose([losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()],
                                data["losses"][-1], rtol=1e-3)
     apart = maker.distance(maker.trained_parameters(sac), sb3_parameters(data, "last"))
@@ -496,19 +496,19 @@ MINI = ["--env", "parking", "--extractor", "ds", "--hidden", "16", "--batch-size
 def signal_during_step(monkeypatch, step, signum=signal.SIGINT):
     """Send `signum` to this process during training step `step`, and once more while the
     checkpoint it asks for is written (bytes out, not yet in place: the worst moment)."""
-    sent, real_action, real_fsync = [], lffds.Trainer.policy_action, os.fsync
+    sent, real_show_progress, real_fsync = [], lffds.Trainer.show_progress, os.fsync
 
-    def policy_action(self):
-        if self.step + 1 == step:
+    def show_progress(self):  # the last hook of a step
+        if self.step == step:
             sent.append(os.kill(os.getpid(), signum))
-        return real_action(self)
+        return real_show_progress(self)
 
     def fsync(fd):
         if len(sent) == 1:
             sent.append(os.kill(os.getpid(), signum))
         return real_fsync(fd)
 
-    monkeypatch.setattr(lffds.Trainer, "policy_action", policy_action)
+    monkeypatch.setattr(lffds.Trainer, "show_progress", show_progress)
     monkeypatch.setattr(os, "fsync", fsync)
     return sent
 
@@ -1122,7 +1122,7 @@ def test_extractor_shape_finite_and_gradients(name, env_name):
     net = extractor(name, env_name)
     for obs in (batch(env_name), batch(env_name, empty=True)):
         out = net(obs)
-        assert out.shape == (16, net.out_dim) and torch.isfinite(out).all()
+        assert out.shape == (16, net.features_dim) and torch.isfinite(out).all()
     out = net(batch(env_name, seed=1))
     out.square().mean().backward()
     grads = [p.grad for p in net.parameters()]
@@ -1130,12 +1130,12 @@ def test_extractor_shape_finite_and_gradients(name, env_name):
     assert any(g.abs().sum() > 0 for g in grads)
 
 
-def test_out_dims_follow_table_iii():
+def test_features_dims_follow_table_iii():
     # rho / FC output width plus state' (the state itself on the cone envs, FC(64) on highway).
     expected = {"parking": (128 + 2, 256 + 2), "countryroad": (128 + 4, 256 + 4), "highway": (256 + 64, 256 + 64)}
     for env_name, (ds_dim, baseline_dim) in expected.items():
-        assert deep_sets("positional", env_name).out_dim == deep_sets("siren", env_name).out_dim == ds_dim
-        assert extractor("flat", env_name).out_dim == extractor("cnn", env_name).out_dim == baseline_dim
+        assert deep_sets("positional", env_name).features_dim == deep_sets("siren", env_name).features_dim == ds_dim
+        assert extractor("flat", env_name).features_dim == extractor("cnn", env_name).features_dim == baseline_dim
 
 
 @pytest.mark.parametrize("env_name", ["parking", "countryroad"])
@@ -1266,7 +1266,7 @@ def test_siren_init_ranges():
     assert hidden.linear.weight.abs().max() <= bound and hidden.linear.weight.abs().max() > 0.9 * bound
     x = torch.rand(5, 4)
     torch.testing.assert_close(first(x), torch.sin(30.0 * (x @ w.T + first.linear.bias)))
-    phi, _ = make_phi("siren", 4, (64, 32, 128), 30.0)
+    phi = make_phi("siren", 4, (64, 32, 128), 30.0)
     assert [type(m) for m in phi] == [SirenLayer] * 3 and phi[0].linear.weight.abs().max() <= 1 / 4
 
 
