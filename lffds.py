@@ -6,23 +6,23 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
 The method reads top to bottom in one stretch, each name defined before it is used:
-    lines READ_SETTINGS  the settings: Config (every hyper-parameter), ENV_FACTS (what differs per task)
-    lines READ_EXTRACTOR  the extractor: LFF (eq. (4)-(5)), SumOfReLU, DeepSets (eq. (3))
-    lines READ_SAC  SAC: Actor, Critic, the update (SAC.update), OU noise
-    lines READ_BUFFER  the replay buffer
-    lines READ_LOOP  the training loop (train_sac): act, step, store, sample, update, evaluate
+    lines 68-216    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 219-347   the extractor: LFF (eq. (4)-(5)), SumOfReLU, DeepSets (eq. (3))
+    lines 350-529   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 532-663   the replay buffer: ReplayBuffer
+    lines 666-711   the training loop, train_sac: act, step, store, sample, update, evaluate
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
 make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
 around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
 experiments). DeepSets lifts out with torch alone: copy mlp, LFF, SumOfReLU and DeepSets.
 
-    python lffds.py --env parking                             # train LFF-DS on Parking, the paper's settings
+    python lffds.py --env parking                         # LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
-    python lffds.py --resume --out runs/parking-lffds-s0      # continue a stopped run
+    python lffds.py --resume --out runs/parking-lffds-s0  # continue a stopped run
     python lffds.py --eval runs/parking-lffds-s0/agent.pt --video parking.gif
-    python lffds.py --env parking --bench                     # env steps/s, SAC updates/s, replay bytes
-    python lffds.py --report runs --out report                # Tables II, IV, V and Fig. 4-6 of the runs
-    python lffds.py --help                                    # every option with its default
+    python lffds.py --env parking --bench                 # env steps/s, updates/s, replay bytes
+    python lffds.py --report runs --out report            # Tables II, IV, V, Fig. 4-6 of the runs
+    python lffds.py --help                                # every option with its default
 """
 import argparse
 import contextlib
@@ -47,7 +47,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-if __name__ == "__main__":  # Ctrl-C while the libraries below load (seconds): exit 130 as later, without a traceback
+if __name__ == "__main__":  # Ctrl-C while the libraries below load: exit 130 as later, no traceback
     signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(130))
 
 import gymnasium
@@ -159,8 +159,8 @@ class Config:
 
     def resolved(self):
         """The config with b_cut, ou, eval_episodes, final_eval_episodes left None taken from
-        ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and values that cannot run or
-        would fail hours in (a crash, non-finite actions)."""
+        ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and
+        values that cannot run or would fail hours in (a crash, non-finite actions)."""
         for name, choices in CHOICES.items():
             _check_choice(name, getattr(self, name), choices)
         facts = ENV_FACTS[self.env]
@@ -196,7 +196,7 @@ class Config:
 
 
 def env_overrides(cfg):
-    """`--env-kw KEY=VALUE` strings to keyword arguments (values parsed as JSON when they can be)."""
+    """`--env-kw KEY=VALUE` strings to keyword arguments (values parsed as JSON where they can)."""
     overrides = {}
     for item in cfg.env_kw:
         key, sep, text = item.partition("=")
@@ -256,7 +256,7 @@ class SumOfReLU(torch.autograd.Function):
     them again instead of storing them: the same numbers as autograd's, up to the order of the
     sums over chunks."""
 
-    CHUNK_ROWS = 1024  # (1024, 128) float32 activations and their gradient: 1 MiB, within a 2 MiB L2
+    CHUNK_ROWS = 1024  # (1024, 128) float32 activations and gradient: 1 MiB, within a 2 MiB L2
 
     @staticmethod
     def chunks(x, weight, bias, batch):
@@ -378,7 +378,8 @@ class Actor(nn.Module):
         # log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2 + 1e-6): SB3's squashed
         # Gaussian, written as torch's Normal.log_prob and SB3 compute it; the 1e-6 keeps
         # saturated actions finite (see the README's decisions)
-        log_normal = -((u - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
+        log_normal = (-((u - mean) ** 2) / (2 * std**2) - std.log()
+                      - math.log(math.sqrt(2 * math.pi)))                 # (B, A)
         log_prob = log_normal.sum(-1)                                     # (B,)
         log_prob = log_prob - torch.log(1 - action**2 + 1e-6).sum(-1)     # (B,)
         return action, log_prob
@@ -457,7 +458,7 @@ class SAC(nn.Module):
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
 
     def critic_target_value(self, reward, next_obs, terminated, alpha):
-        """y = r + (1 - terminated) gamma (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi: (B,).
+        """y = r + (1 - terminated) gamma (min_j Q'_j(s', a') - alpha log pi(a' | s')), a' ~ pi.
 
         A time-limit truncation still bootstraps from s'; only termination (failure) stops it.
         """

@@ -170,6 +170,95 @@ def test_make_extractor_rejects_unknown_names():
         lffds.make_env("carla")
 
 
+def test_deepsets_from_plain_sizes_is_make_extractors_lffds():
+    """The constructor needs no env name: Parking's sizes give make_extractor's extractor, weight for weight."""
+    torch.manual_seed(0)
+    plain = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    torch.manual_seed(0)
+    made = lffds.make_extractor("lffds", obs_space(), "parking")
+    assert plain.features_dim == made.features_dim == 128 + 2 and plain.fused
+    assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), made.state_dict().values()))
+    assert list(plain.state_dict()) == list(made.state_dict())
+
+
+class OneLayerPhi(torch.nn.Module):  # an item encoder of one's own: no nn.Sequential, no trailing FC + ReLU
+    def __init__(self):
+        super().__init__()
+        self.layer = torch.nn.Linear(4, 16)
+
+    def forward(self, x):
+        return torch.tanh(self.layer(x))
+
+
+@pytest.mark.parametrize("phi", [OneLayerPhi(), torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh()),
+                                 torch.nn.Sequential(lffds.LFF(4, 16, 30.0))])
+def test_deepsets_takes_any_module_as_phi(phi):
+    extractor = lffds.DeepSets(4, (16,), (8,), 2, phi=phi)
+    assert not extractor.fused and extractor.features_dim == 8 + 2
+    obs = random_obs(3, n_present=5)
+    expected = torch.cat([extractor.rho(phi(obs["objects"][:, :5, 1:]).sum(1)), obs["state"]], -1)
+    torch.testing.assert_close(extractor(obs), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_deepsets_lifts_out_with_torch_alone():
+    """mlp, LFF, SumOfReLU and DeepSets pasted into a namespace of math and torch only: the same extractor."""
+    source = "\n\n".join(inspect.getsource(getattr(lffds, name)) for name in ("mlp", "LFF", "SumOfReLU", "DeepSets"))
+    namespace = {}
+    exec("import math\nimport torch\nimport torch.nn as nn\nimport torch.nn.functional as F\n\n" + source, namespace)
+    torch.manual_seed(0)
+    pasted = namespace["DeepSets"](4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    torch.manual_seed(0)
+    ours = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    obs = random_obs(4, n_present=7)
+    assert torch.equal(pasted(obs), ours(obs))
+
+
+def readme_snippets():
+    """The python blocks of the README's section "The extractor in other projects"."""
+    text = (HERE / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("## The extractor in other projects"):]
+    section = section[:section.index("\n## ", 1)]
+    return re.findall(r"```python\n(.*?)```", section, re.S)
+
+
+def test_readme_runs_deepsets_in_plain_pytorch():
+    plain = [block for block in readme_snippets() if "stable_baselines3" not in block]
+    assert len(plain) == 1 and "DeepSets(" in plain[0]
+    exec(compile(plain[0], "README.md", "exec"), {})
+
+
+@pytest.mark.slow
+def test_readme_runs_deepsets_in_stable_baselines3():
+    sb3 = [block for block in readme_snippets() if "stable_baselines3" in block]
+    assert len(sb3) == 1 and "features_extractor_class=deep_sets" in sb3[0]
+    pytest.importorskip("stable_baselines3")
+    namespace = {}
+    exec(compile(sb3[0], "README.md", "exec"), namespace)
+    assert namespace["model"].num_timesteps == 150
+    assert isinstance(namespace["model"].actor.features_extractor, lffds.DeepSets)
+
+
+def test_docstring_gives_the_reading_path():
+    """The module docstring's line ranges are the method's sections, in order, each within 100 columns; every name
+    it lists is defined in its range."""
+    lines = inspect.getsource(lffds).split("\n")
+    path = [re.match(r"    lines (\d+)-(\d+) +(.*)", line) for line in lffds.__doc__.split("\n")]
+    path = [(int(m[1]), int(m[2]), m[3]) for m in path if m]
+    end = next(i + 1 for i, line in enumerate(lines) if line.startswith("# === End of the method"))
+    assert path[0][0] < path[-1][1] < end and len(path) == 5
+    for (first, last, _), (following, _, _) in zip(path, path[1:] + [(end, 0, "")]):
+        assert lines[first - 1].startswith("# ---") and lines[first].startswith("# ")  # a section banner
+        assert first < last < following and not "".join(lines[last:following - 1]).strip()
+    for first, last, names in path:
+        for name in re.findall(r"\b([A-Z][A-Za-z_]+|[a-z]+_[a-z_]+)\b", names):
+            if hasattr(lffds, name):
+                start = inspect.getsourcelines(getattr(lffds, name))[1] if callable(getattr(lffds, name)) else next(
+                    i + 1 for i, line in enumerate(lines) if line.startswith(f"{name} = "))
+                assert first <= start <= last, (name, start, first, last)
+    too_long = [i + 1 for i, line in enumerate(lines[:end]) if len(line) > 100]
+    assert not too_long, f"lines longer than 100 columns in the method: {too_long}"
+
+
 # ---------------------------------------------------------------------------------------------
 # SAC
 # ---------------------------------------------------------------------------------------------
