@@ -168,13 +168,13 @@ class Config:
         final_eval_episodes = self.final_eval_episodes
         if final_eval_episodes is None:
             final_eval_episodes = facts.final_eval_episodes or eval_episodes
-        c = dataclasses.replace(
+        cfg = dataclasses.replace(
             self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw),
             b_cut=facts.b_cut if self.b_cut is None else self.b_cut,
             ou=facts.ou if self.ou is None else self.ou,
             eval_episodes=eval_episodes, final_eval_episodes=final_eval_episodes,
             out=self.out or os.path.join("runs", f"{self.env}-{self.extractor}-s{self.seed}"))
-        _check("grid_cell", c.grid_cell, c.grid_cell is None or c.extractor == "cnn",
+        _check("grid_cell", cfg.grid_cell, cfg.grid_cell is None or cfg.extractor == "cnn",
                "only with --extractor cnn")
         positive = ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
                     "final_eval_episodes", "checkpoint_every", "threads")
@@ -188,11 +188,11 @@ class Config:
                 (("seed", "eval_seed"), lambda v: 0 <= v < 2**63,
                  "an integer from 0 to 2^63 - 1 (torch's seeds)")):
             for name in names:
-                value = getattr(c, name)
+                value = getattr(cfg, name)
                 _check(name, value, value is None or ok(value), accepted)
-        _check("hidden", c.hidden, c.hidden and min(c.hidden) > 0, "positive sizes")
-        env_overrides(c)
-        return c
+        _check("hidden", cfg.hidden, cfg.hidden and min(cfg.hidden) > 0, "positive sizes")
+        env_overrides(cfg)
+        return cfg
 
 
 def env_overrides(cfg):
@@ -607,12 +607,12 @@ class ReplayBuffer:
         self.reward[i] = reward
         self.terminated[i] = terminated
         self.valid[i] = True
-        nxt = (i + 1) % self.slots
-        self._write_obs(nxt, next_obs)
+        next_slot = (i + 1) % self.slots
+        self._write_obs(next_slot, next_obs)
         # The final observation keeps its slot; the next episode starts in the slot after it.
-        self.pos = (nxt + 1) % self.slots if episode_end else nxt
+        self.pos = (next_slot + 1) % self.slots if episode_end else next_slot
         self.episode_start = episode_end
-        self.filled = max(self.filled, nxt + 1) if nxt > i else self.slots
+        self.filled = max(self.filled, next_slot + 1) if next_slot > i else self.slots
 
     def end_episode(self):
         """End the stored episode here (training stopped mid-episode): the next add starts anew."""
@@ -630,9 +630,9 @@ class ReplayBuffer:
 
     def get(self, idx):
         """(obs, action, reward, next_obs, terminated) of the transitions starting at idx."""
-        nxt = (idx + 1) % self.slots
+        next_slots = (idx + 1) % self.slots
         obs = {k: self.obs[k][idx] for k in self.keys}
-        next_obs = {k: self.obs[k][nxt] for k in self.keys}
+        next_obs = {k: self.obs[k][next_slots] for k in self.keys}
         return obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
 
     def sample(self, n, device, drop_empty_slots=False):
@@ -1208,7 +1208,7 @@ class Trainer:
     def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
         self.cfg = cfg = cfg.resolved()
         self.device = pick_device(cfg)
-        self.run = Run(cfg.out)
+        self.files = Run(cfg.out)
         if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
             run_files = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
             if run_files:
@@ -1239,7 +1239,7 @@ class Trainer:
             self.obs, _ = self.env.reset(seed=cfg.seed)
             os.makedirs(cfg.out, exist_ok=True)
             self.save()  # step 0: a run killed at any moment has a checkpoint to resume
-            self.run.start(cfg, 0, 0, provenance(self.device))
+            self.files.start(cfg, 0, 0, provenance(self.device))
         else:
             self.resume(checkpoint)
 
@@ -1258,12 +1258,12 @@ class Trainer:
     def save(self):
         """checkpoint.pt, never of a diverged state: the one on disk is the last good one."""
         self.check_weights_finite()
-        save_atomic(self.state_dict(), self.run.checkpoint, "lffds-checkpoint")
+        save_atomic(self.state_dict(), self.files.checkpoint, "lffds-checkpoint")
         self.last_checkpoint = self.step
 
     def resume(self, state):
         """Continue from a loaded checkpoint.pt; nothing is written before all of it has been taken in."""
-        load_weights(self.agent, state["model"], self.run.checkpoint)
+        load_weights(self.agent, state["model"], self.files.checkpoint)
         try:
             for name, opt in self.agent.optimizers().items():
                 opt.load_state_dict(state["optimizers"][name])
@@ -1274,7 +1274,7 @@ class Trainer:
             set_rng_state(self.rng, state["rng"]["numpy"])
             env_rng = state["rng"]["env"]
         except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:  # a hand-made or foreign checkpoint
-            raise ValueError(f"{self.run.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
+            raise ValueError(f"{self.files.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
                              f"({type(e).__name__}: {' '.join(str(e).split())})") from None
         self.buffer.end_episode()  # saved mid-episode, that episode ends there
         self.step = state["step"]
@@ -1293,12 +1293,12 @@ class Trainer:
             print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
                   "actions refill it before the updates go on", file=sys.stderr)
         now = provenance(self.device)
-        started = read_config(self.run.config) if os.path.exists(self.run.config) else now
+        started = read_config(self.files.config) if os.path.exists(self.files.config) else now
         origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
         if origin["commit"] != now["commit"]:
-            print(f"{self.run.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
+            print(f"{self.files.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
                   "config.json keeps the first", file=sys.stderr)
-        self.run.start(self.cfg, self.step, self.eval_step, origin)
+        self.files.start(self.cfg, self.step, self.eval_step, origin)
 
     # -- around the loop ---------------------------------------------------------------------------------------------
     def train(self):
@@ -1315,14 +1315,14 @@ class Trainer:
             finished = self.step >= cfg.steps and not self.eval_due()
             if finished:
                 save_atomic({"config": config_dict(cfg), "step": self.step, "action_dim": self.action_dim,
-                             "model": self.agent.state_dict()}, self.run.agent, "lffds-agent")
+                             "model": self.agent.state_dict()}, self.files.agent, "lffds-agent")
         finally:
             for s, handler in handlers.items():
                 signal.signal(s, handler)
         if finished:
             return self.last_eval
         redo = ", its evaluation is redone on resume" if self.eval_due() else ""
-        print(f"{self.stop_signal}: stopped at step {self.step:,}{redo}; saved {self.run.checkpoint}; continue with: "
+        print(f"{self.stop_signal}: stopped at step {self.step:,}{redo}; saved {self.files.checkpoint}; continue with: "
               f"python lffds.py --resume --out {cfg.out}", file=sys.stderr)
         return None
 
@@ -1348,8 +1348,8 @@ class Trainer:
         with contextlib.suppress(KeyboardInterrupt):
             row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
             self.evaluating = False
-            self.run.append(self.run.evals,
-                            [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
+            self.files.append(self.files.evals,
+                              [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
             self.last_eval = float(row["return_mean"])
             self.eval_step = self.step
 
@@ -1357,8 +1357,8 @@ class Trainer:
         """The ended episode's train.csv row; a checkpoint when checkpoint_every steps have passed since the last."""
         self.episodes += 1
         episode = self.episode
-        self.run.append(self.run.train, (self.step, self.episodes, f"{episode.ret:.6g}", episode.length,
-                                         int(bool(info.get("failure")))))
+        self.files.append(self.files.train, (self.step, self.episodes, f"{episode.ret:.6g}", episode.length,
+                                             int(bool(info.get("failure")))))
         self.episode = Episode()
         if self.step - self.last_checkpoint >= self.cfg.checkpoint_every:
             self.save()
@@ -1384,7 +1384,7 @@ class Trainer:
         cause = (f"the env's settings (env_kw {list(c.env_kw)})" if what == "observation or reward"
                  else f"a setting too large: b_cut={c.b_cut:g}, init_alpha={c.init_alpha:g}, lr={c.lr:g}")
         kept = ("nothing was saved" if self.last_checkpoint is None else
-                f"{self.run.checkpoint} keeps step {self.last_checkpoint:,}, the last good state")
+                f"{self.files.checkpoint} keeps step {self.last_checkpoint:,}, the last good state")
         return FloatingPointError(f"non-finite {what} at step {self.step:,}, likely from {cause}: training stopped; "
                                   f"{kept}")
 
