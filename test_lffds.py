@@ -147,7 +147,7 @@ def test_deepsets_is_sum_of_phi_over_present_objects(deepsets):
 def test_deepsets_empty_set_is_finite(deepsets):
     obs = random_obs(4, n_present=0)
     z = deepsets(obs)
-    assert z.shape == (4, deepsets.out_dim) and torch.isfinite(z).all()
+    assert z.shape == (4, deepsets.features_dim) and torch.isfinite(z).all()
     torch.testing.assert_close(z[:, -2:], obs["state"])  # parking: state passes through
 
 
@@ -164,7 +164,7 @@ def test_highway_deepsets_has_table_iii_sizes():
     widths = [m.out_features for m in ex.phi.modules() if isinstance(m, torch.nn.Linear)]
     assert widths == [128, 64, 256]
     assert [m.out_features for m in ex.rho if isinstance(m, torch.nn.Linear)] == [256, 256]
-    assert ex.out_dim == 256 + 64  # static state through FC(64)
+    assert ex.features_dim == 256 + 64  # static state through FC(64)
 
 
 def test_make_extractor_rejects_unknown_names():
@@ -176,6 +176,95 @@ def test_make_extractor_rejects_unknown_names():
         lffds.make_env("carla")
 
 
+def test_deepsets_from_plain_sizes_is_make_extractors_lffds():
+    """The constructor needs no env name: Parking's sizes give make_extractor's extractor, weight for weight."""
+    torch.manual_seed(0)
+    plain = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    torch.manual_seed(0)
+    made = lffds.make_extractor("lffds", obs_space(), "parking")
+    assert plain.features_dim == made.features_dim == 128 + 2 and plain.fused
+    assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), made.state_dict().values()))
+    assert list(plain.state_dict()) == list(made.state_dict())
+
+
+class OneLayerPhi(torch.nn.Module):  # an item encoder of one's own: no nn.Sequential, no trailing FC + ReLU
+    def __init__(self):
+        super().__init__()
+        self.layer = torch.nn.Linear(4, 16)
+
+    def forward(self, x):
+        return torch.tanh(self.layer(x))
+
+
+@pytest.mark.parametrize("phi", [OneLayerPhi(), torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh()),
+                                 torch.nn.Sequential(lffds.LFF(4, 16, 30.0))])
+def test_deepsets_takes_any_module_as_phi(phi):
+    extractor = lffds.DeepSets(4, (16,), (8,), 2, phi=phi)
+    assert not extractor.fused and extractor.features_dim == 8 + 2
+    obs = random_obs(3, n_present=5)
+    expected = torch.cat([extractor.rho(phi(obs["objects"][:, :5, 1:]).sum(1)), obs["state"]], -1)
+    torch.testing.assert_close(extractor(obs), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_deepsets_lifts_out_with_torch_alone():
+    """mlp, LFF, SumOfReLU and DeepSets pasted into a namespace of math and torch only: the same extractor."""
+    source = "\n\n".join(inspect.getsource(getattr(lffds, name)) for name in ("mlp", "LFF", "SumOfReLU", "DeepSets"))
+    namespace = {}
+    exec("import math\nimport torch\nimport torch.nn as nn\nimport torch.nn.functional as F\n\n" + source, namespace)
+    torch.manual_seed(0)
+    pasted = namespace["DeepSets"](4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    torch.manual_seed(0)
+    ours = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    obs = random_obs(4, n_present=7)
+    assert torch.equal(pasted(obs), ours(obs))
+
+
+def readme_snippets():
+    """The python blocks of the README's section "The extractor in other projects"."""
+    text = (HERE / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("## The extractor in other projects"):]
+    section = section[:section.index("\n## ", 1)]
+    return re.findall(r"```python\n(.*?)```", section, re.S)
+
+
+def test_readme_runs_deepsets_in_plain_pytorch():
+    plain = [block for block in readme_snippets() if "stable_baselines3" not in block]
+    assert len(plain) == 1 and "DeepSets(" in plain[0]
+    exec(compile(plain[0], "README.md", "exec"), {})
+
+
+@pytest.mark.slow
+def test_readme_runs_deepsets_in_stable_baselines3():
+    sb3 = [block for block in readme_snippets() if "stable_baselines3" in block]
+    assert len(sb3) == 1 and "features_extractor_class=deep_sets" in sb3[0]
+    pytest.importorskip("stable_baselines3")
+    namespace = {}
+    exec(compile(sb3[0], "README.md", "exec"), namespace)
+    assert namespace["model"].num_timesteps == 150
+    assert isinstance(namespace["model"].actor.features_extractor, lffds.DeepSets)
+
+
+def test_docstring_gives_the_reading_path():
+    """The module docstring's line ranges are the method's sections, in order, each within 100 columns; every name
+    it lists is defined in its range."""
+    lines = inspect.getsource(lffds).split("\n")
+    path = [re.match(r"    lines (\d+)-(\d+) +(.*)", line) for line in lffds.__doc__.split("\n")]
+    path = [(int(m[1]), int(m[2]), m[3]) for m in path if m]
+    end = next(i + 1 for i, line in enumerate(lines) if line.startswith("# === End of the method"))
+    assert path[0][0] < path[-1][1] < end and len(path) == 5
+    for (first, last, _), (following, _, _) in zip(path, path[1:] + [(end, 0, "")]):
+        assert lines[first - 1].startswith("# ---") and lines[first].startswith("# ")  # a section banner
+        assert first < last < following and not "".join(lines[last:following - 1]).strip()
+    for first, last, names in path:
+        for name in re.findall(r"\b([A-Z][A-Za-z_]+|[a-z]+_[a-z_]+)\b", names):
+            if hasattr(lffds, name):
+                start = inspect.getsourcelines(getattr(lffds, name))[1] if callable(getattr(lffds, name)) else next(
+                    i + 1 for i, line in enumerate(lines) if line.startswith(f"{name} = "))
+                assert first <= start <= last, (name, start, first, last)
+    too_long = [i + 1 for i, line in enumerate(lines[:end]) if len(line) > 100]
+    assert not too_long, f"lines longer than 100 columns in the method: {too_long}"
+
+
 # ---------------------------------------------------------------------------------------------
 # SAC
 # ---------------------------------------------------------------------------------------------
@@ -183,7 +272,7 @@ def test_make_extractor_rejects_unknown_names():
 def small_sac(env="parking", **kw):
     cfg = lffds.Config(env=env, **kw).resolved()
     torch.manual_seed(0)
-    return lffds.SAC(cfg, obs_space(), action_dim=2), cfg
+    return lffds.make_sac(cfg, obs_space(), action_dim=2), cfg
 
 
 def random_batch(n=32, seed=0, terminated=None):
@@ -359,7 +448,7 @@ def test_one_update_is_sb3s_update(sb3_reference):
     maker, data, sac = sb3_reference
     initial = maker.trained_parameters(sac)
     torch.manual_seed(int(data["update_seeds"][0]))
-    losses = sac.update(maker.batch(data, 0, sac.trim))
+    losses = sac.update(maker.batch(data, 0, sac.drop_empty_slots))
     ours = [losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()]
     np.testing.assert_allclose(ours, data["losses"][0], rtol=1e-5)
     mine, theirs = maker.trained_parameters(sac), sb3_parameters(data, "first")
@@ -376,7 +465,7 @@ def test_twenty_updates_stay_with_sb3(sb3_reference):
     maker, data, sac = sb3_reference
     for k, seed in enumerate(data["update_seeds"]):
         torch.manual_seed(int(seed))
-        losses = sac.update(maker.batch(data, k, sac.trim))
+        losses = sac.update(maker.batch(data, k, sac.drop_empty_slots))
     np.testing.assert_allclose([losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()],
                                data["losses"][-1], rtol=1e-3)
     apart = maker.distance(maker.trained_parameters(sac), sb3_parameters(data, "last"))
@@ -502,19 +591,19 @@ MINI = ["--env", "parking", "--extractor", "ds", "--hidden", "16", "--batch-size
 def signal_during_step(monkeypatch, step, signum=signal.SIGINT):
     """Send `signum` to this process during training step `step`, and once more while the
     checkpoint it asks for is written (bytes out, not yet in place: the worst moment)."""
-    sent, real_action, real_fsync = [], lffds.Trainer.policy_action, os.fsync
+    sent, real_show_progress, real_fsync = [], lffds.Trainer.show_progress, os.fsync
 
-    def policy_action(self):
-        if self.step + 1 == step:
+    def show_progress(self):  # the last hook of a step
+        if self.step == step:
             sent.append(os.kill(os.getpid(), signum))
-        return real_action(self)
+        return real_show_progress(self)
 
     def fsync(fd):
         if len(sent) == 1:
             sent.append(os.kill(os.getpid(), signum))
         return real_fsync(fd)
 
-    monkeypatch.setattr(lffds.Trainer, "policy_action", policy_action)
+    monkeypatch.setattr(lffds.Trainer, "show_progress", show_progress)
     monkeypatch.setattr(os, "fsync", fsync)
     return sent
 
@@ -1132,7 +1221,7 @@ def test_extractor_shape_finite_and_gradients(name, env_name):
     net = extractor(name, env_name)
     for obs in (batch(env_name), batch(env_name, empty=True)):
         out = net(obs)
-        assert out.shape == (16, net.out_dim) and torch.isfinite(out).all()
+        assert out.shape == (16, net.features_dim) and torch.isfinite(out).all()
     out = net(batch(env_name, seed=1))
     out.square().mean().backward()
     grads = [p.grad for p in net.parameters()]
@@ -1140,12 +1229,12 @@ def test_extractor_shape_finite_and_gradients(name, env_name):
     assert any(g.abs().sum() > 0 for g in grads)
 
 
-def test_out_dims_follow_table_iii():
+def test_features_dims_follow_table_iii():
     # rho / FC output width plus state' (the state itself on the cone envs, FC(64) on highway).
     expected = {"parking": (128 + 2, 256 + 2), "countryroad": (128 + 4, 256 + 4), "highway": (256 + 64, 256 + 64)}
     for env_name, (ds_dim, baseline_dim) in expected.items():
-        assert deep_sets("positional", env_name).out_dim == deep_sets("siren", env_name).out_dim == ds_dim
-        assert extractor("flat", env_name).out_dim == extractor("cnn", env_name).out_dim == baseline_dim
+        assert deep_sets("positional", env_name).features_dim == deep_sets("siren", env_name).features_dim == ds_dim
+        assert extractor("flat", env_name).features_dim == extractor("cnn", env_name).features_dim == baseline_dim
 
 
 @pytest.mark.parametrize("env_name", ["parking", "countryroad"])
@@ -1277,7 +1366,7 @@ def test_siren_init_ranges():
     assert hidden.linear.weight.abs().max() <= bound and hidden.linear.weight.abs().max() > 0.9 * bound
     x = torch.rand(5, 4)
     torch.testing.assert_close(first(x), torch.sin(30.0 * (x @ w.T + first.linear.bias)))
-    phi, _ = make_phi("siren", 4, (64, 32, 128), 30.0)
+    phi = make_phi("siren", 4, (64, 32, 128), 30.0)
     assert [type(m) for m in phi] == [SirenLayer] * 3 and phi[0].linear.weight.abs().max() <= 1 / 4
 
 
