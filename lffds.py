@@ -1996,7 +1996,7 @@ REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positi
                  "lffds": "LFF-DS"}  # the tables' rows, in order
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2), ("dyaw", "Δyaw [deg] ↓", 2),
-                  ("r_pose", "r_pose ↑", 3))
+                  ("r_pose", "r_pose ↑", 3), ("failure_rate", "failure rate ↓ (not in the paper's table)", 2))
 
 
 def iqm(scores):
@@ -2192,7 +2192,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     if skipped:
         text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
     text += _agent_table(groups, TABLE2_ROWS, "Table II: final evaluation return")
-    pose_agents = [g for g in groups if g["env"] == "parking" and any(g["final"][m] for m, _, _ in TABLE4_METRICS)]
+    pose_agents = [g for g in groups if g["env"] == "parking" and g["final"]["dx"]]
     if pose_agents:
         rows = [[title] + [_format(g["final"][m], d) for g in pose_agents] for m, title, d in TABLE4_METRICS]
         text += ["", "## Table IV: final pose on Parking", "",

@@ -1566,7 +1566,14 @@ def test_report_tables_match_independent_iqm(tmp_path):
     assert t2["DS"]["Country Road"] == "-"
 
     t4 = table(text, "Table IV")
-    assert list(t4) == ["Δx [m] ↓", "Δy [m] ↓", "Δyaw [deg] ↓", "r_pose ↑"]
+    failure = "failure rate ↓ (not in the paper's table)"
+    assert list(t4) == ["Δx [m] ↓", "Δy [m] ↓", "Δyaw [deg] ↓", "r_pose ↑", failure]
+    ds_failures = [float(lffds.csv_rows(run / "evals.csv")[-1][4]) for run in Path(root).rglob("*")
+                   if (run / "config.json").exists() and
+                   json.loads((run / "config.json").read_text())["env"] == "parking" and
+                   json.loads((run / "config.json").read_text())["extractor"] == "ds"]
+    assert len(ds_failures) == 4 and len(set(ds_failures)) > 1  # each DS run's last evaluation
+    assert parse(t4[failure]["DS"])[0] == pytest.approx(trimmed(ds_failures), abs=0.006)
     # the synthetic pose depends on the seed only, so each run's final pose is known
     dx_lffds = [0.1 * (s + 1) for s in range(5)]
     assert parse(t4["Δx [m] ↓"]["LFF-DS"])[0] == pytest.approx(trimmed(dx_lffds), abs=0.006)
