@@ -899,7 +899,8 @@ EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward per 
 RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")  # may change on --resume
 FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "eval_step", "warmup_end", "action_dim",
                                    "model", "optimizers", "buffer", "rng"),
-             "lffds-agent": ("config", "step", "action_dim", "model")}  # what each kind of file holds
+             "lffds-agent": ("config", "step", "action_dim", "model"),
+             "lffds-actor": ("config", "step", "action_dim", "actor")}  # what each kind of file holds
 FILE_KINDS = tuple(FILE_KEYS)
 
 
@@ -1408,28 +1409,44 @@ class Progress:
 
 
 def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
-    """The agent of a checkpoint or agent file, its config (env_kw added to its env keywords, other fields replaced by
-    `changes`) and its env."""
+    """The agent of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other fields
+    replaced by `changes`) and its env. An actor file holds the policy alone: its critics keep their initial weights."""
     state = load_file(path)
     saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     agent = make_sac(cfg, env.observation_space, state["action_dim"])
-    load_weights(agent, state["model"], path)
+    if "actor" in state:
+        load_weights(agent.actor, state["actor"], path)
+    else:
+        load_weights(agent, state["model"], path)
     return agent.to(device), cfg, env
+
+
+def export_actor(path, out):
+    """--export-actor: the policy of a checkpoint or agent file alone (what --eval, --video and --activations use), a
+    quarter of an agent file's size, to `out`, which must not exist yet."""
+    _check("out", out, not os.path.lexists(out), "a path where no file is yet")
+    state = load_file(path, ("lffds-checkpoint", "lffds-agent"))
+    agent, _, _ = load_agent(path)
+    actor = {"config": state["config"], "step": state["step"], "action_dim": state["action_dim"],
+             "actor": agent.actor.state_dict()}
+    save_atomic(actor, out, "lffds-actor")
+    print(f"{out}: the actor of {path} at step {state['step']:,}, {os.path.getsize(out):,} bytes")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------------------------------------
 
-COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors")
+COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors", "export_actor")
 SETTINGS = tuple(f.name for f in dataclasses.fields(Config))
 ENV_FACT_NAMES = {f.name for f in dataclasses.fields(EnvFacts)}
 OPTIONS = {  # the options each command reads besides its own; training reads every setting
     None: SETTINGS, "resume": SETTINGS, "bench": SETTINGS + ("bench_seconds",),
     "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video", "render"),
-    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": ()}
+    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": (), "export_actor": ("out",)}
 
 
 def flag(name):
@@ -1464,7 +1481,8 @@ def build_parser():
     commands.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint, "
                           f"with its settings; only {', '.join(flag(k) for k in RESUMABLE if k != 'out')} "
                           "may change")
-    commands.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a saved agent (checkpoint.pt or agent.pt) on "
+    commands.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a saved agent (checkpoint.pt, agent.pt or an "
+                          "actor file) on "
                           "its env with its settings; --env must match, --env-kw adds to its env keywords, "
                           "--eval-episodes, --eval-seed, --device, --threads replace its own")
     commands.add_argument("--bench", action="store_true",
@@ -1476,6 +1494,8 @@ def build_parser():
     commands.add_argument("--report", nargs="+", metavar="RUNS_DIR", help="tables (report.md) and figures of the runs "
                           "below these folders, written to --out (default: report)")
     commands.add_argument("--n-boot", type=int, default=50_000, help="with --report: bootstrap resamples per cell")
+    commands.add_argument("--export-actor", metavar="CHECKPOINT", help="write the actor alone of a checkpoint.pt or "
+                          "agent.pt (enough for --eval, --video, --activations) to --out (default: actor.pt)")
     commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT", help="Fig. 7: the item encoder phi of "
                           "agents on a grid of object positions, saved to --out (default: activations.png)")
     return parser
@@ -1579,6 +1599,8 @@ def run_command(args, given_options):
         return text
     if command == "activations":
         return activations_command(args.activations, args.out or "activations.png")
+    if command == "export_actor":
+        return export_actor(args.export_actor, args.out or "actor.pt")
     settings = {k: v for k, v in given_options.items() if k in SETTINGS}
     if command == "bench":
         return bench(config_from_dict(settings), args.bench_seconds)

@@ -1043,6 +1043,21 @@ def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
     refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
 
 
+def test_an_exported_actor_evaluates_as_its_agent_and_is_a_fraction_of_its_size(finished_run, tmp_path):
+    agent, actor = finished_run / "agent.pt", tmp_path / "actor.pt"
+    run_cli("--export-actor", agent, "--out", actor)
+    assert lffds.load_file(actor)["actor"].keys() == lffds.load_agent(agent)[0].actor.state_dict().keys()
+    assert actor.stat().st_size < 0.5 * agent.stat().st_size
+    rows = [lffds.main(["--eval", str(path), "--eval-episodes", "3"]) for path in (agent, actor)]
+    assert rows[0]["returns"] == rows[1]["returns"]
+    refused(["--export-actor", agent, "--out", actor], "out=", "no file is yet")  # never overwrites
+    refused(["--export-actor", actor, "--out", tmp_path / "again.pt"], "an lffds-actor file")
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    shutil.copy(actor, run / "checkpoint.pt")
+    refused(["--resume", "--out", run, "--steps", "150"], "an lffds-actor file, expected lffds-checkpoint")
+
+
 def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path, monkeypatch):
     monkeypatch.setattr(lffds, "evaluate", lambda *args, **kwargs: pytest.fail("evaluated"))
     agent = finished_run / "agent.pt"
