@@ -1411,7 +1411,11 @@ class Progress:
 def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
     """The agent of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other fields
     replaced by `changes`) and its env. An actor file holds the policy alone: its critics keep their initial weights."""
-    state = load_file(path)
+    return agent_of_state(load_file(path), path, device, render_mode, env_kw, **changes)
+
+
+def agent_of_state(state, path, device="cpu", render_mode=None, env_kw=(), **changes):
+    """load_agent's work on a state already loaded from `path`."""
     saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
@@ -1428,7 +1432,7 @@ def export_actor(path, out):
     quarter of an agent file's size, to `out`, which must not exist yet."""
     _check("out", out, not os.path.lexists(out), "a path where no file is yet")
     state = load_file(path, ("lffds-checkpoint", "lffds-agent"))
-    agent, _, _ = load_agent(path)
+    agent, _, _ = agent_of_state(state, path)  # the file is read and verified once
     actor = {"config": state["config"], "step": state["step"], "action_dim": state["action_dim"],
              "actor": agent.actor.state_dict()}
     save_atomic(actor, out, "lffds-actor")
