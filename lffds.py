@@ -895,7 +895,7 @@ def count_parameters(module):
 EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean", "dx", "dy", "dyaw",
                "r_pose", "returns")
 TRAIN_HEADER = ("step", "episode", "return", "length", "failure")
-EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward per step
+EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward of this many rows per step
 RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")  # may change on --resume
 FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "eval_step", "warmup_end", "action_dim",
                                    "model", "optimizers", "buffer", "rng"),
@@ -947,21 +947,29 @@ def summarise(step, episodes):
 @torch.no_grad()
 def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
     """n_episodes deterministic episodes (the mean action) on seeds first_seed, first_seed + 1, ..., up to len(envs)
-    in lockstep with one batched forward per step. With `frames` (a list), the first env's frames go to it."""
+    in lockstep with one batched forward per step. With `frames` (a list), the first env's frames go to it.
+
+    The batch keeps EVAL_WAVE rows however many episodes run (an ended or unused episode's row stays as it was):
+    matrix products round otherwise for other batch sizes (other kernels, on the CPU below about 4 rows), and the
+    closed loop grows those last-bit differences into other episodes. With one shape, an episode's actions depend on
+    its seed alone, not on the episodes beside it: `--eval --eval-episodes 1` replays the evaluations' episode 0."""
     agent.eval()
     episodes = []
     for first in range(0, n_episodes, len(envs)):
         wave = envs[:min(len(envs), n_episodes - first)]
         obs = [env.reset(seed=first_seed + first + i)[0] for i, env in enumerate(wave)]
+        batch = {k: np.zeros((max(EVAL_WAVE, len(envs)), *v.shape), np.float32) for k, v in obs[0].items()}
         stats = [Episode() for _ in wave]
         alive = list(range(len(wave)))
         while alive:
             if frames is not None and first == 0 and 0 in alive:
                 frames.append(wave[0].render())
-            batch = {k: np.stack([obs[i][k] for i in alive]) for k in obs[0]}
+            for i in alive:
+                for k, rows in batch.items():
+                    rows[i] = obs[i][k]
             actions = agent.act(to_torch(batch, device), deterministic=True).cpu().numpy()
-            for i, action in zip(list(alive), actions):
-                obs[i], reward, terminated, truncated, info = wave[i].step(action)
+            for i in list(alive):
+                obs[i], reward, terminated, truncated, info = wave[i].step(actions[i])
                 stats[i].add(reward, info)
                 if terminated or truncated:
                     alive.remove(i)
