@@ -545,7 +545,6 @@ def test_an_evaluation_episode_does_not_depend_on_the_episodes_beside_it():
     # closed loop grows last-bit differences: with a batch of the episodes still running, 3 of the shipped
     # 100k-step LFF-DS agent's first 4 Parking episodes ended otherwise alone than in one wave (episode 0: 2.52 with
     # a cone hit alone, 3.61 in the campaign's evaluation). Each episode must depend on its seed alone.
-    torch.set_num_threads(1)
     agent, cfg, _ = lffds.load_agent(HERE / "results" / "parking-100k" / "parking-lffds-actor.pt")
     together = lffds.evaluate(agent, [lffds.make_env("parking") for _ in range(4)], 4, 0, "cpu")
     alone = [lffds.evaluate(agent, [lffds.make_env("parking")], 1, seed, "cpu") for seed in range(4)]
