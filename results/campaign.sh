@@ -2,19 +2,22 @@
 # The 100k-step results campaign (results/parking-100k, results/countryroad-100k): LFF-DS and DS, seeds 0-3, on
 # Parking, then on Country Road, each run 100k steps, evaluated and checkpointed (with its replay buffer) every 10k.
 #
-#   bash results/campaign.sh start COMMIT   # run or resume every unfinished run, two at a time, one thread each
-#   bash results/campaign.sh status         # each run's state: done, at step N, not started
-#   bash results/campaign.sh collect        # copy the runs' small files into results/*-100k/ (then commit them)
+#   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one thread each
+#   bash results/campaign.sh status    # each run's state: done, at step N, not started
+#   bash results/campaign.sh collect   # copy the runs' small files into results/*-100k/ (then commit them)
 #
-# The code runs from a git worktree of COMMIT outside the repository ($CAMPAIGN/code-COMMIT), so that work on main
-# cannot change the running code; the run folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its
-# log.txt. Every run of one task comes from one commit (recorded in its config.json). A run found with a checkpoint
-# is resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done. Ctrl-C or
+# Each task runs from one commit (COMMIT below, recorded in each run's config.json), checked out as a git worktree
+# outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change the running code; the run
+# folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its log.txt. A run found with a checkpoint is
+# resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done. Ctrl-C or
 # SIGTERM to this script's process group stops the runs with a checkpoint each; `start` again continues them.
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
+# Parking started at 8033e5c. Country Road runs from 36c2038, the first commit whose evaluation forwards a fixed
+# batch of 100 rows (4ba6b9d), so that each evaluation episode depends on its seed alone; training is the same.
+declare -A COMMIT=([parking]=8033e5c [countryroad]=36c2038)
 RUNS=()  # task-extractor-seed, in the order they start: LFF-DS and DS alternate, so partial results pair up
 for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
   RUNS+=("$env-$ex-s$seed"); done; done; done
@@ -33,13 +36,15 @@ state() {  # done | at step N | not started
 main() {  # parsed whole before it runs: editing this file cannot change a campaign in progress
 case ${1:-} in
 start)
-  commit=$(git -C "$REPO" rev-parse --short "${2:?usage: campaign.sh start COMMIT}")
-  code=$CAMPAIGN/code-$commit
+  [ $# -eq 1 ] || { echo "campaign.sh start takes no argument: each task's commit is COMMIT in $0" >&2; exit 2; }
   mkdir -p "$CAMPAIGN"
-  [ -d "$code" ] || git -C "$REPO" worktree add --detach "$code" "$commit"
-  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run"; done |
+  for task in parking countryroad; do
+    code=$CAMPAIGN/code-${COMMIT[$task]}
+    [ -d "$code" ] || git -C "$REPO" worktree add --detach "$code" "${COMMIT[$task]}"
+  done
+  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[${run%%-*}]}"; done |
   xargs -P 2 -L 1 sh -c '
-    run=$0; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$code"'
+    run=$0; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
     set -- $(echo "$run" | tr - " ")
     if [ -f "$dir/checkpoint.pt" ]; then
       exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
