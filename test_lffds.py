@@ -543,10 +543,10 @@ def test_evaluation_summary_follows_the_originals_definitions():
 
 def test_an_evaluation_episode_does_not_depend_on_the_episodes_beside_it():
     # Matrix products take other code paths, rounding otherwise, for other batch sizes (here below 4 rows), and a
-    # closed loop grows last-bit differences: with a batch of the episodes still running, 3 of the shipped
-    # 100k-step LFF-DS agent's first 4 Parking episodes ended otherwise alone than in one wave (episode 0: 2.52 with
+    # closed loop grows last-bit differences: with a batch of the episodes still running, 3 of the 100k-step
+    # LFF-DS seed-0 agent's first 4 Parking episodes ended otherwise alone than in one wave (episode 0: 2.52 with
     # a cone hit alone, 3.61 in the campaign's evaluation). Each episode must depend on its seed alone.
-    agent, _, _ = lffds.load_agent(HERE / "results" / "parking-100k" / "parking-lffds-actor.pt")
+    agent, _, _ = lffds.load_agent(HERE / "results" / "parking-100k" / "parking-lffds-s0" / "agent.pt")
     together = lffds.evaluate(agent, [lffds.make_env("parking") for _ in range(4)], 4, 0, "cpu")
     alone = [lffds.evaluate(agent, [lffds.make_env("parking")], 1, seed, "cpu") for seed in range(4)]
     assert [row["returns"] for row in alone] == together["returns"].split()
