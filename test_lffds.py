@@ -356,17 +356,18 @@ def test_fast_update_matches_the_plain_formulation(extractor):
 def test_after_keep_freed_pages_an_update_reuses_the_pages_of_the_last():
     """glibc's defaults give the pages of an update's large tensors back to the OS, so that each update faults in
     thousands again (6.5 MB activations here); main() keeps them: most warm updates fault in none (the heap still
-    grows now and then while it settles)."""
+    grows now and then while it settles: measured, by 100-3,400 pages in up to 5 of the updates after the first
+    three; without keep_freed_pages every update faults in 1,600-19,000)."""
     import resource
     lffds.keep_freed_pages()
     sac, _ = small_sac()
     batch = random_batch(256)
     faults = []
-    for _ in range(8):
+    for _ in range(20):
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         sac.update(batch)
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-    assert np.median(faults[3:]) < 100, faults
+    assert np.median(faults[4:]) < 100, faults  # 16 warm updates: the settling ones cannot reach the median
 
 
 def test_soft_update_is_polyak_average():
