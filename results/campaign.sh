@@ -15,8 +15,8 @@ set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
-# Parking started at 8033e5c. Country Road runs from 36c2038, the first commit whose evaluation forwards a fixed
-# batch of 100 rows (4ba6b9d), so that each evaluation episode depends on its seed alone; training is the same.
+# Parking started at 8033e5c. Country Road runs from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of
+# 100 rows, so that each evaluation episode depends on its seed alone); training is the same at both.
 declare -A COMMIT=([parking]=8033e5c [countryroad]=36c2038)
 RUNS=()  # task-extractor-seed, in the order they start: LFF-DS and DS alternate, so partial results pair up
 for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
@@ -38,9 +38,8 @@ case ${1:-} in
 start)
   [ $# -eq 1 ] || { echo "campaign.sh start takes no argument: each task's commit is COMMIT in $0" >&2; exit 2; }
   mkdir -p "$CAMPAIGN"
-  for task in parking countryroad; do
-    code=$CAMPAIGN/code-${COMMIT[$task]}
-    [ -d "$code" ] || git -C "$REPO" worktree add --detach "$code" "${COMMIT[$task]}"
+  for commit in "${COMMIT[@]}"; do
+    [ -d "$CAMPAIGN/code-$commit" ] || git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
   for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[${run%%-*}]}"; done |
   xargs -P 2 -L 1 sh -c '
