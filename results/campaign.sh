@@ -9,7 +9,8 @@
 # Each task runs from one commit (COMMIT below, recorded in each run's config.json), checked out as a git worktree
 # outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change the running code; the run
 # folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its log.txt. A run found with a checkpoint is
-# resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done. Ctrl-C or
+# resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done, and so is one
+# whose agent.pt is committed under results/ (`start` copies its small files into $CAMPAIGN). Ctrl-C or
 # SIGTERM to this script's process group stops the runs with a checkpoint each; `start` again continues them.
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -38,6 +39,11 @@ case ${1:-} in
 start)
   [ $# -eq 1 ] || { echo "campaign.sh start takes no argument: each task's commit is COMMIT in $0" >&2; exit 2; }
   mkdir -p "$CAMPAIGN"
+  for run in "${RUNS[@]}"; do  # a run finished and committed on another machine is done here too
+    kept=$REPO/results/${run%%-*}-100k/$run
+    if [ -f "$kept/agent.pt" ] && [ ! -f "$CAMPAIGN/$run/agent.pt" ]; then
+      mkdir -p "$CAMPAIGN/$run"; cp "$kept"/{config.json,evals.csv,train.csv,agent.pt} "$CAMPAIGN/$run/"; fi
+  done
   for commit in "${COMMIT[@]}"; do
     [ -d "$CAMPAIGN/code-$commit" ] || git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
@@ -74,7 +80,7 @@ collect)  # the small files (no checkpoint, no buffer), and each task's README.m
     done
   done ;;
 *)
-  sed -n '2,13p' "$0"; exit 2 ;;
+  sed -n '2,14p' "$0"; exit 2 ;;
 esac
 }
 main "$@"
