@@ -64,6 +64,7 @@ collect)  # the small files (no checkpoint, no buffer), and each task's README.m
     compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue  # no run of this task has started
     table=$REPO/results/$task-100k/README.md
     mkdir -p "$(dirname "$table")"
+    old=$(cat "$table" 2>/dev/null || true)  # the rates of runs finished on another machine (no log.txt here)
     { echo "# $task-100k: the runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`)"; echo
       echo "| run | state | commit | hardware | rate of its last progress line |"; echo "|---|---|---|---|---|"; } > "$table"
     for run in "${RUNS[@]}"; do
@@ -75,7 +76,8 @@ collect)  # the small files (no checkpoint, no buffer), and each task's README.m
       if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
       info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
         "|", c.get("hardware") or "?")' "$src/config.json")
-      rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" 2>/dev/null | tail -1)
+      if [ -f "$src/log.txt" ]; then rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" | tail -1 || true)
+      else rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true); fi
       echo "| $run | $(state "$run") | $info | ${rate:-} |" >> "$table"
     done
   done ;;
