@@ -16,6 +16,7 @@ set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
+SMALL=(config.json evals.csv train.csv)  # what results/ keeps of a run, with agent.pt once it is done
 # Parking started at 8033e5c. Country Road runs from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of
 # 100 rows, so that each evaluation episode depends on its seed alone); training is the same at both.
 declare -A COMMIT=([parking]=8033e5c [countryroad]=36c2038)
@@ -42,7 +43,7 @@ start)
   for run in "${RUNS[@]}"; do  # a run finished and committed on another machine is done here too
     kept=$REPO/results/${run%%-*}-100k/$run
     if [ -f "$kept/agent.pt" ] && [ ! -f "$CAMPAIGN/$run/agent.pt" ]; then
-      mkdir -p "$CAMPAIGN/$run"; cp "$kept"/{config.json,evals.csv,train.csv,agent.pt} "$CAMPAIGN/$run/"; fi
+      mkdir -p "$CAMPAIGN/$run"; (cd "$kept" && cp "${SMALL[@]}" agent.pt "$CAMPAIGN/$run/"); fi
   done
   for commit in "${COMMIT[@]}"; do
     [ -d "$CAMPAIGN/code-$commit" ] || git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
@@ -72,7 +73,7 @@ collect)  # the small files (no checkpoint, no buffer), and each task's README.m
       src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
       if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |" >> "$table"; continue; fi
       mkdir -p "$dst"
-      cp "$src/config.json" "$src/evals.csv" "$src/train.csv" "$dst/"
+      (cd "$src" && cp "${SMALL[@]}" "$dst/")
       if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
       info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
         "|", c.get("hardware") or "?")' "$src/config.json")
