@@ -7,14 +7,14 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 
 The method reads top to bottom in one stretch, each name defined before it is used:
     lines 68-216    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 219-347   the extractor: LFF (eq. (4)-(5)), SumOfReLU, DeepSets (eq. (3))
-    lines 350-529   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 532-663   the replay buffer: ReplayBuffer
-    lines 666-711   the training loop, train_sac: act, step, store, sample, update, evaluate
+    lines 219-283   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 286-463   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 466-583   the replay buffer: ReplayBuffer
+    lines 586-631   the training loop, train_sac: act, step, store, sample, update, evaluate
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
 make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
 around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
-experiments). DeepSets lifts out with torch alone: copy mlp, LFF, SumOfReLU and DeepSets.
+experiments). DeepSets lifts out with torch alone: copy mlp, LFF and DeepSets.
 
     python lffds.py --env parking                         # LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -247,54 +247,6 @@ class LFF(nn.Module):
         return torch.sin(F.linear(x, weight, bias))                       # (..., out_features)
 
 
-class SumOfReLU(torch.autograd.Function):
-    """s_b = sum_n relu(x_bn W^T + c) for x of shape (B * N, K): phi's last FC + ReLU and the sum
-    of eq. (3) in one function.
-
-    The (B * N, D) activations are the largest tensor of an update. On the CPU they are made and
-    summed a chunk of samples at a time, so they stay in the core's cache, and the backward makes
-    them again instead of storing them: the same numbers as autograd's, up to the order of the
-    sums over chunks."""
-
-    CHUNK_ROWS = 1024  # (1024, 128) float32 activations and gradient: 1 MiB, within a 2 MiB L2
-
-    @staticmethod
-    def chunks(x, weight, bias, batch):
-        """(x's rows, relu(x W^T + c) as (b, N, D)) for chunks of b samples; one chunk on a GPU."""
-        x = x.view(batch, x.shape[0] // batch, x.shape[1])                # (B, N, K)
-        if x.is_cuda:
-            samples_per_chunk = batch
-        else:
-            samples_per_chunk = max(1, SumOfReLU.CHUNK_ROWS // max(1, x.shape[1]))
-        for chunk in x.split(samples_per_chunk):                          # (b, N, K)
-            rows = chunk.flatten(0, 1)                                    # (b * N, K)
-            # mm, then the bias: faster than addmm's bias path on these shapes (README, Speed)
-            h = torch.mm(rows, weight.t()).add_(bias).clamp_min_(0.0)     # (b * N, D)
-            yield rows, h.view(*chunk.shape[:2], len(bias))               # (b, N, D)
-
-    @staticmethod
-    def forward(ctx, x, weight, bias, batch):
-        ctx.save_for_backward(x, weight, bias)
-        return torch.cat([h.sum(1) for _, h in SumOfReLU.chunks(x, weight, bias, batch)])  # (B, D)
-
-    @staticmethod
-    def backward(ctx, grad_sum):                                          # (B, D)
-        x, weight, bias = ctx.saved_tensors
-        grad_x = []
-        grad_w = torch.zeros_like(weight)                                 # (D, K)
-        grad_b = torch.zeros_like(bias)                                   # (D,)
-        first_sample = 0  # of the chunk, in the batch
-        for rows, h in SumOfReLU.chunks(x, weight, bias, len(grad_sum)):
-            # ReLU's own backward kernel, fed each sample's gradient broadcast over its rows
-            grad = grad_sum[first_sample:first_sample + len(h)].unsqueeze(1).expand_as(h)
-            grad_h = torch.ops.aten.threshold_backward(grad, h, 0.0).flatten(0, 1)  # (b * N, D)
-            grad_x.append(grad_h @ weight)                                # (b * N, K)
-            grad_w.addmm_(grad_h.t(), rows)
-            grad_b += grad_h.sum(0)
-            first_sample += len(h)
-        return torch.cat(grad_x), grad_w, grad_b, None
-
-
 class DeepSets(nn.Module):
     """Deep Sets, eq. (3) and Fig. 2: z = concat(rho(sum over present objects of phi(x_i)), state').
 
@@ -318,33 +270,17 @@ class DeepSets(nn.Module):
         self.rho = mlp(phi_sizes[-1], rho_sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
         self.features_dim = rho_sizes[-1] + (state_fc or state_dim)  # the name SB3 reads
-        # the same sum, faster on the CPU, when phi ends in FC + ReLU (see SumOfReLU)
-        self.fused = (isinstance(phi, nn.Sequential) and len(phi) >= 2
-                      and isinstance(phi[-2], nn.Linear) and isinstance(phi[-1], nn.ReLU))
 
     def forward(self, obs):
         objects = obs["objects"]                                          # (B, N, 1 + F)
-        present = objects[..., :1]                                        # (B, N, 1): 1 or 0
-        features = objects[..., 1:]                                       # (B, N, F)
-        if self.fused:
-            pooled = self.fused_sum(features, present)                    # (B, D)
-        else:
-            pooled = (self.phi(features) * present).sum(1)                # (B, D): eq. (3)
+        # eq. (3): phi of each present object's features, added into its own sample's sum
+        sample, slot = objects[..., 0].nonzero(as_tuple=True)             # (P,) each: present rows
+        phi_x = self.phi(objects[sample, slot, 1:])                       # (P, D)
+        pooled = phi_x.new_zeros(len(objects), phi_x.shape[1])            # (B, D)
+        pooled.index_add_(0, sample, phi_x)                               # row p into sample[p]
         z_objects = self.rho(pooled)                                      # (B, rho_sizes[-1])
         z_state = self.state_net(obs["state"])                            # (B, state_fc or S)
         return torch.cat([z_objects, z_state], dim=-1)                    # (B, features_dim)
-
-    def fused_sum(self, features, present):
-        """eq. (3)'s masked sum without the (B, N, D) mask pass: empty slots are zeroed, so each
-        adds exactly phi(0) to the plain sum over all N slots, and phi(0) is subtracted once per
-        empty slot."""
-        batch, slots, width = features.shape
-        rows = (features * present).reshape(batch * slots, width)         # (B * N, F)
-        last = self.phi[-2]
-        hidden = self.phi[:-2](rows)                                      # (B * N, K)
-        pooled = SumOfReLU.apply(hidden, last.weight, last.bias, batch)   # (B, D)
-        empty = slots - present.sum(1)                                    # (B, 1)
-        return pooled - empty * self.phi(rows.new_zeros(1, width))        # (B, D)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -451,8 +387,6 @@ class SAC(nn.Module):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, **fused)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, **fused)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
-        # whether batches may drop trailing empty object slots (trim_objects); Flat reads them all
-        self.drop_empty_slots = cfg.extractor != "flat"
 
     def optimizers(self):
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
@@ -532,17 +466,6 @@ class OUNoise:
 # -------------------------------------------------------------------------------------------------
 # Replay buffer: every observation stored once
 # -------------------------------------------------------------------------------------------------
-
-def trim_objects(obs):
-    """obs with its object table cut after the last slot that any observation of the batch uses.
-
-    Deep Sets gives the same result either way. Highway puts present rows first, so nearly all its
-    empty rows go; the cone envs' array order keeps the empty slots before the cut. Made on the
-    host: no device sync.
-    """
-    used = np.flatnonzero(obs["objects"][..., 0].any(0))
-    return dict(obs, objects=obs["objects"][:, :used[-1] + 1 if used.size else 0])
-
 
 def to_torch(x, device):
     if isinstance(x, dict):
@@ -635,13 +558,10 @@ class ReplayBuffer:
         next_obs = {k: self.obs[k][next_slots] for k in self.keys}
         return obs, self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
 
-    def sample(self, n, device, drop_empty_slots=False):
-        """A batch as tensors on `device`; `drop_empty_slots` cuts the object tables (see
-        trim_objects). (obs, action (n, A), reward (n,), next_obs, terminated (n,))."""
+    def sample(self, n, device):
+        """A batch as tensors on `device`:
+        (obs, action (n, A), reward (n,), next_obs, terminated (n,))."""
         obs, action, reward, next_obs, terminated = self.get(self.sample_indices(n))
-        if drop_empty_slots:
-            obs = trim_objects(obs)
-            next_obs = trim_objects(next_obs)
         return (to_torch(obs, device), to_torch(action, device), to_torch(reward, device),
                 to_torch(next_obs, device), to_torch(terminated, device))
 
@@ -698,7 +618,7 @@ def train_sac(run):
         run.step += 1
         # 4. sample a batch, one gradient step (SAC.update)
         if run.step > run.warmup_end:
-            batch = run.buffer.sample(cfg.batch_size, run.device, run.agent.drop_empty_slots)
+            batch = run.buffer.sample(cfg.batch_size, run.device)
             run.losses = run.agent.update(batch)
         # 5. the next state: a new episode after a terminal or truncated step
         if terminated or truncated:
@@ -1976,11 +1896,11 @@ def bench(cfg, seconds=10.0):
     cuda = device.type == "cuda"
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     for _ in range(3):  # warm-up
-        agent.update(buffer.sample(cfg.batch_size, device, agent.drop_empty_slots))
+        agent.update(buffer.sample(cfg.batch_size, device))
     sync()
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2:
-        agent.update(buffer.sample(cfg.batch_size, device, agent.drop_empty_slots))
+        agent.update(buffer.sample(cfg.batch_size, device))
         n += 1
     sync()
     update_rate = n / (time.perf_counter() - t0)

@@ -9,6 +9,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import contextlib
 import csv
+import functools
 import hashlib
 import importlib.util
 import inspect
@@ -182,7 +183,7 @@ def test_deepsets_from_plain_sizes_is_make_extractors_lffds():
     plain = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
     torch.manual_seed(0)
     made = lffds.make_extractor("lffds", obs_space(), "parking")
-    assert plain.features_dim == made.features_dim == 128 + 2 and plain.fused
+    assert plain.features_dim == made.features_dim == 128 + 2
     assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), made.state_dict().values()))
     assert list(plain.state_dict()) == list(made.state_dict())
 
@@ -200,15 +201,15 @@ class OneLayerPhi(torch.nn.Module):  # an item encoder of one's own: no nn.Seque
                                  torch.nn.Sequential(lffds.LFF(4, 16, 30.0))])
 def test_deepsets_takes_any_module_as_phi(phi):
     extractor = lffds.DeepSets(4, (16,), (8,), 2, phi=phi)
-    assert not extractor.fused and extractor.features_dim == 8 + 2
+    assert extractor.features_dim == 8 + 2
     obs = random_obs(3, n_present=5)
     expected = torch.cat([extractor.rho(phi(obs["objects"][:, :5, 1:]).sum(1)), obs["state"]], -1)
     torch.testing.assert_close(extractor(obs), expected, rtol=1e-5, atol=1e-5)
 
 
 def test_deepsets_lifts_out_with_torch_alone():
-    """mlp, LFF, SumOfReLU and DeepSets pasted into a namespace of math and torch only: the same extractor."""
-    source = "\n\n".join(inspect.getsource(getattr(lffds, name)) for name in ("mlp", "LFF", "SumOfReLU", "DeepSets"))
+    """mlp, LFF and DeepSets pasted into a namespace of math and torch only: the same extractor."""
+    source = "\n\n".join(inspect.getsource(getattr(lffds, name)) for name in ("mlp", "LFF", "DeepSets"))
     namespace = {}
     exec("import math\nimport torch\nimport torch.nn as nn\nimport torch.nn.functional as F\n\n" + source, namespace)
     torch.manual_seed(0)
@@ -313,43 +314,91 @@ def test_one_sac_update_runs_with_each_extractor(extractor):
     assert any(not torch.equal(a, b) for a, b in zip(before, sac.actor.extractor.parameters()))
 
 
-@pytest.mark.parametrize("slots", [3, 0])
-def test_sum_of_relu_is_the_sum_of_relu_with_its_gradient_across_chunks(slots, monkeypatch):
-    """SumOfReLU against autograd's relu(x W^T + c) summed over slots: values and gradients (gradcheck in float64),
-    with chunks of two samples, so five samples make two whole chunks and a short one."""
-    monkeypatch.setattr(lffds.SumOfReLU, "CHUNK_ROWS", 2 * max(slots, 1))
+@functools.lru_cache(maxsize=None)
+def _real_transitions(env_name, n=49, seed=0):
+    """n + 1 observations of env_name's own env under uniform random actions (episodes restart on their end), as
+    arrays; the object tables of samples 0 and 5 emptied, so that the batch holds samples with no object at all."""
+    env, rng = lffds.make_env(env_name), np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = [obs]
+    while len(rows) <= n:
+        obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        rows.append(env.reset()[0] if terminated or truncated else obs)
+    arrays = {k: np.stack([o[k] for o in rows]) for k in rows[0]}
+    arrays["objects"][[0, 5]] = 0.0
+    assert arrays["objects"][..., 0].any(1).sum() == n + 1 - 2  # every other sample holds an object
+    return arrays, env.observation_space, env.action_space.shape[0]
+
+
+def real_obs(env_name):
+    arrays, _, _ = _real_transitions(env_name)
+    return {k: torch.as_tensor(v) for k, v in arrays.items()}
+
+
+def masked_sum_over_all_slots(deep_sets, obs):
+    """eq. (3) as the masked sum over every slot: phi on all N rows, each times its presence flag (0 or 1)."""
+    objects = obs["objects"]
+    pooled = (deep_sets.phi(objects[..., 1:]) * objects[..., :1]).sum(1)
+    return torch.cat([deep_sets.rho(pooled), deep_sets.state_net(obs["state"])], dim=-1)
+
+
+@pytest.mark.parametrize("env_name", lffds.ENVS)
+@pytest.mark.parametrize("name", ["lffds", "ds", "positional", "siren"])
+def test_deepsets_sum_over_present_rows_is_the_masked_sum_over_all_slots(name, env_name):
+    """DeepSets' gather-and-add form of eq. (3) against the masked sum over all slots, on real observations of the
+    task (two samples with no object at all): the features and the gradient of every parameter."""
+    obs = real_obs(env_name)
+    torch.manual_seed(0)
+    net = lffds.make_extractor(name, _real_transitions(env_name)[1], env_name)
+    weights = torch.randn(net.features_dim, generator=torch.Generator().manual_seed(1))
+    outputs, grads = [], []
+    for forward in (net, lambda o: masked_sum_over_all_slots(net, o)):
+        net.zero_grad()
+        out = forward(obs)
+        (out @ weights).square().mean().backward()
+        outputs.append(out.detach())
+        grads.append([p.grad.clone() for p in net.parameters()])
+    torch.testing.assert_close(outputs[0], outputs[1], rtol=1e-5, atol=1e-5)
+    assert torch.equal(outputs[0][[0, 5]], outputs[1][[0, 5]])  # an empty set: rho(0) in both
+    for (param_name, _), mine, masked in zip(net.named_parameters(), *grads):
+        # a sum's rounding error scales with its largest terms: within 1e-5 of the gradient's largest entry
+        # (SIREN's gradients reach 6e4 where others are near 0)
+        scale = masked.abs().max().item()
+        torch.testing.assert_close(mine, masked, rtol=1e-5, atol=1e-5 * scale, msg=lambda m: f"{param_name}: {m}")
+    assert any(g.abs().sum() > 0 for g in grads[0])
+
+
+@pytest.mark.parametrize("env_name", lffds.ENVS)
+@pytest.mark.parametrize("extractor", ["lffds", "ds"])
+def test_one_update_with_the_sum_over_present_rows_is_the_masked_sums(extractor, env_name, monkeypatch):
+    """From the same weights, on the same batch of real transitions, with the same torch seed: one SAC update with
+    DeepSets' sum over present rows gives the losses and new parameters of the masked sum over all slots (the form
+    before this one), to float32 rounding."""
+    arrays, space, action_dim = _real_transitions(env_name)
     g = torch.Generator().manual_seed(0)
-    x, w, b = (torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
-               for shape in ((5 * slots, 4), (6, 4), (6,)))
-    expected = torch.relu(x @ w.T + b).view(5, slots, 6).sum(1)
-    torch.testing.assert_close(lffds.SumOfReLU.apply(x, w, b, 5), expected, rtol=1e-12, atol=1e-12)
-    assert torch.autograd.gradcheck(lambda x, w, b: lffds.SumOfReLU.apply(x, w, b, 5), (x, w, b))
-
-
-@pytest.mark.parametrize("extractor", ["lffds", "ds", "positional", "siren"])
-def test_fast_update_matches_the_plain_formulation(extractor):
-    """One update on a fixed batch: the fused, trimmed Deep Sets path gives the losses and new
-    parameters of the plain masked sum over every slot, to float rounding."""
-    batch = random_batch(64)
-    trimmed = list(batch)
-    for i in (0, 3):  # the replay buffer's host-side cut after the last used slot
-        trimmed[i] = {k: torch.as_tensor(v) for k, v in
-                      lffds.trim_objects({k: v.numpy() for k, v in batch[i].items()}).items()}
-    assert trimmed[0]["objects"].shape[1] < batch[0]["objects"].shape[1]
-    fast, _ = small_sac(extractor=extractor)
-    torch.manual_seed(1)
-    fast_losses = fast.update(trimmed)
-    plain, _ = small_sac(extractor=extractor)
-    deep_sets = [m for m in plain.modules() if isinstance(m, lffds.DeepSets)]
-    assert len(deep_sets) == 3 and all(m.fused for m in deep_sets) == (extractor != "siren")
-    for m in deep_sets:
-        m.fused = False  # eq. (3) as written: phi on every slot, the sum masked by presence
-    torch.manual_seed(1)
-    plain_losses = plain.update(batch)
-    for k in ("critic_loss", "actor_loss"):
-        torch.testing.assert_close(fast_losses[k], plain_losses[k], rtol=1e-5, atol=0)
-    for (name, a), b in zip(fast.state_dict().items(), plain.state_dict().values()):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6, msg=name)
+    n = len(arrays["state"]) - 1
+    batch = ({k: torch.as_tensor(v[:-1]) for k, v in arrays.items()}, torch.rand(n, action_dim, generator=g) * 2 - 1,
+             torch.randn(n, generator=g), {k: torch.as_tensor(v[1:]) for k, v in arrays.items()},
+             (torch.rand(n, generator=g) < 0.3).float())
+    cfg = lffds.Config(env=env_name, extractor=extractor).resolved()
+    results = []
+    for masked in (False, True):
+        if masked:
+            monkeypatch.setattr(lffds.DeepSets, "forward", masked_sum_over_all_slots)
+        torch.manual_seed(0)
+        sac = lffds.make_sac(cfg, space, action_dim)
+        initial = {k: v.clone() for k, v in sac.state_dict().items()}
+        torch.manual_seed(1)
+        results.append((sac.update(batch), sac.state_dict()))
+    (mine, mine_state), (theirs, theirs_state) = results
+    for k in ("critic_loss", "actor_loss", "alpha"):
+        torch.testing.assert_close(mine[k], theirs[k], rtol=1e-5, atol=0, msg=lambda m: f"{k}: {m}")
+    # Adam's first step moves each parameter by about lr whatever its gradient's size; the two agree to a thirtieth
+    # of that (measured: at most 7.2e-6 apart), so no parameter took another step
+    for name, a in mine_state.items():
+        torch.testing.assert_close(a, theirs_state[name], rtol=1e-5, atol=cfg.lr / 30, msg=lambda m: f"{name}: {m}")
+    moved = sum(int(((a - b).abs() > cfg.lr / 2).sum()) for a, b in zip(mine_state.values(), initial.values()))
+    assert moved > 100_000  # the step moved far more parameters than that bound could hide
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
@@ -449,7 +498,7 @@ def test_one_update_is_sb3s_update(sb3_reference):
     maker, data, sac = sb3_reference
     initial = maker.trained_parameters(sac)
     torch.manual_seed(int(data["update_seeds"][0]))
-    losses = sac.update(maker.batch(data, 0, sac.drop_empty_slots))
+    losses = sac.update(maker.batch(data, 0))
     ours = [losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()]
     np.testing.assert_allclose(ours, data["losses"][0], rtol=1e-5)
     mine, theirs = maker.trained_parameters(sac), sb3_parameters(data, "first")
@@ -466,7 +515,7 @@ def test_twenty_updates_stay_with_sb3(sb3_reference):
     maker, data, sac = sb3_reference
     for k, seed in enumerate(data["update_seeds"]):
         torch.manual_seed(int(seed))
-        losses = sac.update(maker.batch(data, k, sac.drop_empty_slots))
+        losses = sac.update(maker.batch(data, k))
     np.testing.assert_allclose([losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()],
                                data["losses"][-1], rtol=1e-3)
     apart = maker.distance(maker.trained_parameters(sac), sb3_parameters(data, "last"))

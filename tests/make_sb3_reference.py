@@ -79,13 +79,11 @@ def transitions(n, seed=SEED):
     return {k: np.asarray(v, np.float32) for k, v in arrays.items()}
 
 
-def batch(data, k, drop_empty_slots):
+def batch(data, k):
     """Update k's batch as ReplayBuffer.sample makes it: (obs, action, reward, next_obs, terminated) tensors."""
     idx = data["batches"][k]
     obs = {k: data["obs." + k][idx] for k in ("objects", "state")}
     next_obs = {k: data["next." + k][idx] for k in ("objects", "state")}
-    if drop_empty_slots:
-        obs, next_obs = lffds.trim_objects(obs), lffds.trim_objects(next_obs)
     return tuple(lffds.to_torch(x, "cpu") for x in (obs, data["action"][idx], data["reward"][idx], next_obs,
                                                      data["terminated"][idx]))
 
@@ -123,13 +121,13 @@ def sb3_model(sac, env, extractor):
     return model
 
 
-def sb3_updates(model, data, seeds, drop_empty_slots):
+def sb3_updates(model, data, seeds):
     """SB3's SAC.train(gradient_steps=1) on each batch; the losses of each update."""
     from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 
     losses = []
     for k, seed in enumerate(seeds):
-        obs, action, reward, next_obs, terminated = batch(data, k, drop_empty_slots)
+        obs, action, reward, next_obs, terminated = batch(data, k)
         samples = DictReplayBufferSamples(observations=obs, actions=action, next_observations=next_obs,
                                           dones=terminated[:, None], rewards=reward[:, None])
         model.replay_buffer.sample = lambda *args, **kwargs: samples
@@ -155,12 +153,12 @@ def main():
     for extractor in CASES:
         sac, env = initial_sac(extractor)
         model = sb3_model(sac, env, extractor)
-        first = sb3_updates(model, pool, UPDATE_SEEDS[:1], sac.drop_empty_slots)
+        first = sb3_updates(model, pool, UPDATE_SEEDS[:1])
         after_first = parameters_of(model)
-        rest = sb3_updates(model, {**pool, "batches": pool["batches"][1:]}, UPDATE_SEEDS[1:], sac.drop_empty_slots)
+        rest = sb3_updates(model, {**pool, "batches": pool["batches"][1:]}, UPDATE_SEEDS[1:])
         after_last = parameters_of(model)
         other = sb3_model(initial_sac(extractor)[0], env, extractor)
-        sb3_updates(other, pool, OTHER_NOISE_SEEDS, sac.drop_empty_slots)
+        sb3_updates(other, pool, OTHER_NOISE_SEEDS)
         spread = distance(after_last, parameters_of(other))
         out = {**pool, "update_seeds": UPDATE_SEEDS, "initial_sha256": np.array(weights_sha256(sac)),
                "losses": np.concatenate([first, rest]), "sb3_vs_sb3_other_noise": np.array(spread),
