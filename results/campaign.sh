@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The 100k-step results campaign (results/parking-100k, results/countryroad-100k): LFF-DS and DS, seeds 0-3, on
-# Parking, then on Country Road, each run 100k steps, evaluated and checkpointed (with its replay buffer) every 10k.
+# Parking, then on Country Road; then Flat and Positional+DS on both; each run 100k steps, evaluated and checkpointed
+# (with its replay buffer) every 10k.
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one thread each
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
 #   bash results/campaign.sh collect   # copy the runs' small files into results/*-100k/ (then commit them)
 #
-# Each task runs from one commit (COMMIT below, recorded in each run's config.json), checked out as a git worktree
+# Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as a git worktree
 # outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change the running code; the run
 # folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its log.txt. A run found with a checkpoint is
 # resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done, and so is one
@@ -17,12 +18,18 @@ REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
 SMALL=(config.json evals.csv train.csv)  # what results/ keeps of a run, with agent.pt once it is done
-# Parking started at 8033e5c. Country Road runs from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of
-# 100 rows, so that each evaluation episode depends on its seed alone); training is the same at both.
-declare -A COMMIT=([parking]=8033e5c [countryroad]=36c2038)
-RUNS=()  # task-extractor-seed, in the order they start: LFF-DS and DS alternate, so partial results pair up
+# The groups of runs and their commits. Parking's LFF-DS and DS started at 8033e5c;
+# Country Road's run from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of 100 rows, so that each evaluation
+# episode depends on its seed alone; training is the same at both). Flat and Positional+DS (Tables II and V) run from
+# 93df418, whose Deep Sets sum runs phi on the present rows alone; they alternate tasks seed by seed.
+RUNS=()  # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
+declare -A COMMIT=()  # each run's commit
 for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
-  RUNS+=("$env-$ex-s$seed"); done; done; done
+  RUNS+=("$env-$ex-s$seed"); COMMIT[$env-$ex-s$seed]=$([ $env = parking ] && echo 8033e5c || echo 36c2038)
+done; done; done
+for seed in 0 1 2 3; do for env in parking countryroad; do for ex in flat positional; do
+  RUNS+=("$env-$ex-s$seed"); COMMIT[$env-$ex-s$seed]=93df418
+done; done; done
 
 state() {  # done | at step N | not started
   local dir=$CAMPAIGN/$1
@@ -45,10 +52,10 @@ start)
     if [ -f "$kept/agent.pt" ] && [ ! -f "$CAMPAIGN/$run/agent.pt" ]; then
       mkdir -p "$CAMPAIGN/$run"; (cd "$kept" && cp "${SMALL[@]}" agent.pt "$CAMPAIGN/$run/"); fi
   done
-  for commit in "${COMMIT[@]}"; do
+  for commit in $(printf '%s\n' "${COMMIT[@]}" | sort -u); do
     [ -d "$CAMPAIGN/code-$commit" ] || git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
-  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[${run%%-*}]}"; done |
+  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[$run]}"; done |
   xargs -P 2 -L 1 sh -c '
     run=$0; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
     set -- $(echo "$run" | tr - " ")
@@ -59,7 +66,7 @@ start)
       --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" >> "$dir/log.txt" 2>&1'
   ;;
 status)
-  for run in "${RUNS[@]}"; do printf '%-24s %s\n' "$run" "$(state "$run")"; done ;;
+  for run in "${RUNS[@]}"; do printf '%-26s %s\n' "$run" "$(state "$run")"; done ;;
 collect)  # the small files (no checkpoint, no buffer), and each task's README.md: state, commit, hardware, rate
   for task in parking countryroad; do
     compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue  # no run of this task has started
