@@ -1949,6 +1949,9 @@ REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "
 REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS", "siren": "SIREN+DS",
                  "lffds": "LFF-DS"}  # the tables' rows, in order
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
+# (X, Y) of P(X > Y): the pairs the paper compares in Tables II and V
+IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"), ("ds", "cnn"),
+                     ("positional", "ds"), ("lffds", "positional"), ("siren", "ds"), ("lffds", "siren"))
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2), ("dyaw", "Δyaw [deg] ↓", 2),
                   ("r_pose", "r_pose ↑", 3), ("failure_rate", "failure rate ↓ (not in the paper's table)", 2))
 
@@ -1971,6 +1974,25 @@ def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
     boot = iqm(x[np.random.default_rng(seed).integers(0, x.size, size=(n_boot, x.size))])
     low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
     return float(iqm(x)), float(low), float(high)
+
+
+def probability_of_improvement(x, y):
+    """P(X > Y) of Agarwal et al. (2021) on one task: the chance that a run of X scores above a run of Y, a tie
+    counting one half (the Mann-Whitney U statistic over n_x n_y, as rliable's probability_of_improvement), over the
+    last two axes (..., n_x) and (..., n_y)."""
+    x, y = np.asarray(x, dtype=float)[..., :, None], np.asarray(y, dtype=float)[..., None, :]
+    return ((x > y) + 0.5 * (x == y)).mean(axis=(-2, -1))
+
+
+def improvement_ci(x, y, n_boot=50_000, ci=0.95, seed=0):
+    """(point, low, high): P(X > Y) and the central `ci` of its bootstrap distribution, X's runs and Y's resampled
+    independently (rliable's StratifiedIndependentBootstrap on one task, percentile interval)."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    rng = np.random.default_rng(seed)
+    boot = probability_of_improvement(x[rng.integers(0, x.size, size=(n_boot, x.size))],
+                                      y[rng.integers(0, y.size, size=(n_boot, y.size))])
+    low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
+    return float(probability_of_improvement(x, y)), float(low), float(high)
 
 
 RUN_IDENTITY = tuple(k for k in SETTINGS if k not in ("out", "device", "threads", "checkpoint_every", "save_buffer"))
@@ -2110,6 +2132,30 @@ def _agent_table(groups, extractors, title):
     return ["", f"## {title}", "", _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows)] if rows else []
 
 
+def _improvement_table(groups, n_boot, seed):
+    """P(X > Y) of the final returns [95 % CI] for each pair of IMPROVEMENT_PAIRS an env has runs of; [] if none."""
+    finals = {(g["env"], g["extractor"]): [(r["evals"]["step"][-1], r["evals"]["return_mean"][-1]) for r in g["runs"]
+                                           if math.isfinite(r["evals"]["return_mean"][-1])]
+              for g in groups if not g["split"]}  # each run's last evaluation
+    rows = []
+    for env in REPORT_ENVS:
+        for x, y in IMPROVEMENT_PAIRS:
+            if finals.get((env, x)) and finals.get((env, y)):
+                (x_steps, x_returns), (y_steps, y_returns) = zip(*finals[env, x]), zip(*finals[env, y])
+                point, low, high = improvement_ci(x_returns, y_returns, n_boot, seed=seed)
+                steps = x_steps + y_steps
+                where = f"n={len(x_returns)} vs {len(y_returns)}, {_steps_label(min(steps), max(steps))}"
+                rows.append([REPORT_ENVS[env], f"{REPORT_AGENTS[x]} > {REPORT_AGENTS[y]}",
+                             f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})", "yes" if low > 0.5 else "no"])
+    if not rows:
+        return []
+    return ["", "## Probability of improvement, final evaluation return", "",
+            "P(X > Y): the chance that a run of X ends above a run of Y, ties counting half (Agarwal et al. 2021), "
+            f"[95 % percentile interval, X's and Y's runs resampled independently, {n_boot} resamples, seed {seed}]. "
+            "X is significantly better than Y where the interval lies above 0.5.", "",
+            _markdown_table(["Env", "X > Y", "P(X > Y) [95 % CI]", "interval above 0.5"], rows)]
+
+
 def _curve_table(groups, metric, decimals):
     """Rows: evaluation steps; columns: agents; cells: IQM [CI] (n) of `metric` at that step."""
     steps = sorted({s for g in groups for s, _ in g["curve"][metric]})
@@ -2152,6 +2198,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
         text += ["", "## Table IV: final pose on Parking", "",
                  _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
     text += _agent_table(groups, TABLE5_ROWS, "Table V: Fourier variants, final evaluation return")
+    text += _improvement_table(groups, n_boot, seed)
 
     panels = []
     for env in [e for e in REPORT_ENVS if any(g["env"] == e for g in groups)]:

@@ -1675,6 +1675,35 @@ def test_report_tables_match_independent_iqm(tmp_path):
     assert parse(speed["300k"]["LFF-DS"])[0] == pytest.approx(trimmed([12.0, 13.0, 14.0]))
 
 
+def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
+    """The report's P(X > Y) of each pair the paper compares, against a count over every pair of final returns."""
+    root, park = make_runs(tmp_path)
+    write_run(root / "parking", "flat_0", "parking", "flat", 0, {300_000: 6.0})  # one run: above some, below some
+    rows = table(report(root, tmp_path / "out", n_boot=2000), "Probability of improvement", key=1)
+    assert list(rows) == ["LFF-DS > DS", "LFF-DS > Flat", "DS > Flat"]  # Parking only: Country Road has LFF-DS alone
+    for pair, (x, y) in {"LFF-DS > DS": (park["lffds"], park["ds"]), "LFF-DS > Flat": (park["lffds"], [6.0]),
+                         "DS > Flat": (park["ds"], [6.0])}.items():
+        point, low, high, where = parse(rows[pair]["P(X > Y) [95 % CI]"])
+        count = sum(1.0 if a > b else 0.5 if a == b else 0.0 for a in x for b in y) / (len(x) * len(y))
+        assert point == pytest.approx(count, abs=0.006) and low <= point <= high
+        assert where.startswith(f"n={len(x)} vs {len(y)}")
+        assert rows[pair]["interval above 0.5"] == ("yes" if low > 0.5 else "no")
+    assert rows["LFF-DS > DS"]["interval above 0.5"] == "yes"  # every LFF-DS run ends above every DS run
+    assert 6.0 in park["ds"]  # DS > Flat holds a tie, which counts one half
+
+
+def test_probability_of_improvement_is_rliables():
+    """P(X > Y) and its 95 % interval against rliable's own on made-up scores (tests/make_rliable_reference.py):
+    the point to rounding, the interval's ends equal (they are atoms of the statistic's lattice, multiples of
+    1 / (2 n_x n_y), where both 50,000-resample bootstraps land alike)."""
+    data = json.loads((HERE / "tests" / "data" / "rliable_poi.json").read_text())
+    assert len(data["cases"]) >= 6
+    for name, case in data["cases"].items():
+        point, low, high = lffds.improvement_ci(case["x"], case["y"], n_boot=data["reps"], ci=data["confidence"])
+        assert point == pytest.approx(case["point"], abs=1e-12), name
+        assert (low, high) == pytest.approx(tuple(case["interval"]), abs=1e-9), name
+
+
 def test_report_bcut_sweep(tmp_path):
     root = tmp_path / "sweep"
     for b_cut in (1.0, 10.0, 30.0):
