@@ -30,6 +30,7 @@ import copy
 import csv
 import ctypes
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -1646,6 +1647,131 @@ def highway_config(sim_defaults, overrides):
     return config
 
 
+@functools.cache
+def highway_sim_class():
+    """highway-env's `highway-v0` env (highway-env 1.12.1, `envs.highway_env.HighwayEnv`) on a FastRoad and a
+    FastNetwork: the same simulation, decision for decision, at a third of the cost. Built on first use, as
+    highway-env is imported only when a Highway env is made."""
+    from highway_env import utils
+    from highway_env.envs.highway_env import HighwayEnv as HighwaySim
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.objects import Landmark
+
+    def along_x(lane):
+        """Whether `lane.local_coordinates(p)` is exactly p - lane.start, numpy over many p at once: on a StraightLane
+        along world x (highway-v0's), its dot products with direction (1, 0) and direction_lateral (-0, 1) add an
+        exact zero, whatever order or fused multiply-add BLAS uses."""
+        return (type(lane) is StraightLane and tuple(lane.direction) == (1.0, 0.0)
+                and tuple(lane.direction_lateral) == (0.0, 1.0))
+
+    class FastNetwork(RoadNetwork):
+        """highway-env's `road.road.RoadNetwork`, with get_closest_lane_index, which every vehicle calls once a
+        simulation step, over all lanes at once. highway-v0 builds its lanes once, before the first call."""
+
+        lanes = None  # (lane indexes, starts (L, 2) m, lengths (L,) m, headings (L,) rad), or () off highway-v0's lanes
+
+        def get_closest_lane_index(self, position, heading=None):
+            """`RoadNetwork.get_closest_lane_index`: the first lane, in the graph's order, of the least
+            `distance_with_heading`, |lateral| + the distance beyond either end (+ |heading - the lane's|, heading
+            weight 1, when a heading is given), summed in its order."""
+            if self.lanes is None:
+                lanes = self.lanes_dict()
+                self.lanes = () if not all(map(along_x, lanes.values())) else (
+                    list(lanes), np.array([lane.start for lane in lanes.values()], dtype=np.float64).reshape(-1, 2),
+                    np.array([lane.length for lane in lanes.values()]),
+                    np.array([lane.heading for lane in lanes.values()]))
+            if not self.lanes:
+                return super().get_closest_lane_index(position, heading)
+            indexes, start, length, lane_heading = self.lanes
+            s, lateral = (position - start).T  # (L,) m each: local_coordinates
+            distance = np.abs(lateral) + np.maximum(s - length, 0) + np.maximum(0 - s, 0)  # (L,) m
+            if heading is not None:
+                distance = distance + np.abs(utils.wrap_to_pi(heading - lane_heading))  # local_angle
+            return indexes[int(np.argmin(distance))]
+
+    class FastRoad(Road):
+        """highway-env's `road.road.Road`, with its two loops over all vehicles, neighbour_vehicles and step's
+        collision checks (3/4 of a step), over numpy arrays of all the road's vehicles and objects at once."""
+
+        table = None  # while the road acts: entities, their index by id, their positions (n, 2) m, a cache by lane
+
+        @contextlib.contextmanager
+        def tabled(self):
+            """The positions of the vehicles and non-Landmark objects, tabled once for every neighbour_vehicles call
+            within: the vehicles decide in act and move only in step."""
+            entities = [v for v in self.vehicles + self.objects if not isinstance(v, Landmark)]
+            position = np.array([v.position for v in entities], dtype=np.float64).reshape(-1, 2)  # (n, 2) m
+            self.table = entities, {id(v): i for i, v in enumerate(entities)}, position, {}
+            try:
+                yield
+            finally:
+                self.table = None
+
+        def act(self):
+            with self.tabled():
+                super().act()
+
+        def neighbour_vehicles(self, vehicle, lane_index=None):
+            """`Road.neighbour_vehicles`: of the entities but the vehicle itself on the lane (within 1 m of its
+            width, from 5 m before its start to 5 m after its end), the nearest ahead (s_v >= s; of equal ones the
+            last, as the loop replaces on s_v <= s_front) and behind (s_v < s; the first of equal ones, s_v >
+            s_rear). highway-env's own loop outside `tabled`, on connected lanes, off highway-v0's lanes."""
+            lane_index = lane_index or vehicle.lane_index
+            if not lane_index or self.table is None or self.neighbour_vehicles_connected_lanes:
+                return super().neighbour_vehicles(vehicle, lane_index)
+            entities, index, position, lanes = self.table
+            lane = self.network.get_lane(lane_index)
+            if lane_index not in lanes:
+                lanes[lane_index] = None
+                if along_x(lane):
+                    s_v, lateral = (position - lane.start).T  # (n,) m each: local_coordinates
+                    on_lane = ((np.abs(lateral) <= lane.width / 2 + 1)  # on_lane(margin=1)
+                               & (-lane.VEHICLE_LENGTH <= s_v) & (s_v < lane.length + lane.VEHICLE_LENGTH))
+                    lanes[lane_index] = np.where(on_lane, s_v, np.nan)  # NaN: off the lane, in no comparison
+            s_v = lanes[lane_index]
+            if s_v is None:
+                return super().neighbour_vehicles(vehicle, lane_index)
+            s = lane.local_coordinates(vehicle.position)[0]  # m
+            ahead, behind = np.where(s <= s_v, s_v, np.inf), np.where(s_v < s, s_v, -np.inf)  # (n,) m
+            if id(vehicle) in index:
+                ahead[index[id(vehicle)]] = np.inf  # `v is vehicle`; it is not behind itself, s_v = s
+            front = len(s_v) - 1 - int(np.argmin(ahead[::-1]))  # argmin keeps the first: the last of equal ones
+            rear = int(np.argmax(behind))  # the first of equal ones
+            return (entities[front] if ahead[front] < np.inf else None), (entities[rear] if behind[rear] > -np.inf
+                                                                          else None)
+
+        def step(self, dt):
+            """`Road.step`: every vehicle moves, then `handle_collisions` of (vehicles[i], vehicles[j > i]) and
+            (vehicles[i], objects[k]) in the loop's order, for only the pairs within 1 um of `_is_colliding`'s
+            pre-check (centre distance <= the mean of both diagonals + the first's speed x dt): nearly all are
+            beyond it, and handle_collisions repeats it exactly, so the same pairs reach the polygon test. What a
+            pair changes (crashed, impact, hit) moves no one before the next step."""
+            for vehicle in self.vehicles:
+                vehicle.step(dt)
+            n, entities = len(self.vehicles), self.vehicles + self.objects
+            if n == 0:
+                return
+            position = np.array([v.position for v in entities], dtype=np.float64)  # (n + m, 2) m
+            diagonal = np.array([v.diagonal for v in entities])  # (n + m,) m
+            speed = np.array([v.speed for v in self.vehicles])  # (n,) m/s
+            offset = position[None, :] - position[:n, None]  # (n, n + m, 2) m
+            distance = np.sqrt((offset * offset).sum(axis=2))  # (n, n + m) m
+            reach = (diagonal[:n, None] + diagonal[None, :]) / 2 + speed[:, None] * dt  # (n, n + m) m
+            near = distance <= reach + 1e-6
+            near[:, :n] &= np.triu(np.ones((n, n), dtype=bool), 1)  # vehicles[i + 1:]
+            for i, j in zip(*np.nonzero(near)):  # row-major: the loop's order
+                self.vehicles[i].handle_collisions(entities[j], dt)
+
+    class FastHighwaySim(HighwaySim):
+        def _create_road(self):
+            super()._create_road()
+            # highway-env's road and network as it built them, with the fast methods
+            self.road.__class__, self.road.network.__class__ = FastRoad, FastNetwork
+
+    return FastHighwaySim
+
+
 class HighwayEnv(gymnasium.Env):
     """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
 
@@ -1726,7 +1852,8 @@ class HighwayEnv(gymnasium.Env):
             raise ValueError(f"see_behind={see_behind!r}: expected True or False")
         self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
         self.config = highway_config(HighwaySim.default_config(), config)
-        self.sim = HighwaySim(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION), render_mode=render_mode)
+        self.sim = highway_sim_class()(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION),
+                                       render_mode=render_mode)
         self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
         r = HIGHWAY_CONFIG["observation"]["features_range"]
         self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import types
 import warnings
 from pathlib import Path
 
@@ -2256,6 +2257,170 @@ def test_highway_render_rgb_array():
     env.close()
     with pytest.warns(UserWarning, match="without a render_mode"):
         assert make_highway_env(vehicles_count=2).render() is None
+
+
+def highway_own_sim(env):
+    """highway-env's own `highway-v0`, made with the configuration the adapter makes its simulator with."""
+    from highway_env.envs.highway_env import HighwayEnv as HighwaySim
+
+    return HighwaySim(config=dict(env.config, observation=lffds.HIGHWAY_NULL_OBSERVATION))
+
+
+def highway_side_by_side(env, own, seed, policy, steps, polygon_tests, scene=lambda road: None):
+    """Resets the adapter and highway-env's own sim with the seed (its ego at 15 m/s, as HighwayEnv sets it), lets
+    `scene(road)` add the same objects to both roads, then steps both with the policy's actions, mapped for highway-env
+    as HighwayEnv maps them, until the episode ends or `steps`. After every step: every road vehicle's position, heading
+    and speed equal to 1e-9, its lane, target lane (MOBIL's decision), crash and hit flags exactly, the objects' flags
+    too, and the same polygon tests (`_is_colliding` past its pre-check) in the same order. Yields the step."""
+    env.reset(seed=seed)
+    own.reset(seed=seed)
+    own.vehicle.speed = HighwayEnv.INITIAL_SPEED
+    scene(env.sim.road)
+    scene(own.road)
+    rng = np.random.default_rng(seed)
+    for step in range(steps):
+        action = policy(rng)
+        accel, steer = np.clip(action, -1.0, 1.0).tolist()
+        polygon_tests.clear()
+        _, _, terminated, truncated, _ = env.step(action)
+        ours = list(polygon_tests)
+        polygon_tests.clear()
+        _, _, own_terminated, own_truncated, _ = own.step(
+            np.array([accel * HighwayEnv.POSITIVE_ACCEL_SCALE if accel > 0 else accel, steer]))
+        assert (terminated, truncated) == (own_terminated, own_truncated)
+        a, b = env.sim.road, own.road
+        np.testing.assert_allclose([(*v.position, v.heading, v.speed) for v in a.vehicles],
+                                   [(*v.position, v.heading, v.speed) for v in b.vehicles], rtol=0, atol=1e-9)
+        assert ([(v.lane_index, getattr(v, "target_lane_index", None), v.crashed, v.hit) for v in a.vehicles + a.objects]
+                == [(v.lane_index, getattr(v, "target_lane_index", None), v.crashed, v.hit)
+                    for v in b.vehicles + b.objects])
+        assert len(ours) == len(polygon_tests)
+        if ours:
+            np.testing.assert_allclose(ours, polygon_tests, rtol=0, atol=1e-9)
+        yield step
+        if terminated or truncated:
+            break
+
+
+@pytest.fixture
+def polygon_tests(monkeypatch):
+    """The polygon pairs `RoadObject._is_colliding` tests past its centre-distance pre-check, as (10, 2) m arrays."""
+    from highway_env import utils
+    from highway_env.vehicle import objects
+
+    tests = []
+
+    def recorded(a, b, displacement_a, displacement_b):
+        tests.append(np.concatenate([a, b]))
+        return utils.are_polygons_intersecting(a, b, displacement_a, displacement_b)
+
+    monkeypatch.setattr(objects, "utils", types.SimpleNamespace(are_polygons_intersecting=recorded))
+    return tests
+
+
+def test_highway_simulation_is_highway_envs_own_step_for_step(polygon_tests):
+    """The oracle of the fast simulator: 8 seeded episodes of the adapter and highway-env's own highway-v0 side by
+    side, equal after every step (highway_side_by_side): 4 at full throttle into the traffic ahead, up to the crash,
+    and 4 of 25 steps of random actions. Lane changes, IDM braking beyond its comfortable -5 m/s^2 and crashes, of
+    the ego and among the traffic, all occur."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = make_highway_env()
+    own = highway_own_sim(env)
+    assert type(env.sim.road).__name__ == "FastRoad" and type(own.road).__name__ == "Road"
+    steps = lane_changes = hard_brakes = polygons = ego_crashes = traffic_crashes = 0
+    for seed in range(8):
+        throttle = seed < 4
+        policy = (lambda rng: np.array([1.0, 0.0])) if throttle else (lambda rng: rng.uniform(-1, 1, 2))
+        lanes = None
+        for _ in highway_side_by_side(env, own, seed, policy, 50 if throttle else 25, polygon_tests):
+            traffic = own.road.vehicles[1:]
+            if lanes is not None:
+                lane_changes += sum(v.lane_index != lane for v, lane in zip(traffic, lanes))
+            lanes = [v.lane_index for v in traffic]
+            hard_brakes += sum(not v.crashed and v.action["acceleration"] < IDMVehicle.COMFORT_ACC_MIN for v in traffic)
+            polygons += len(polygon_tests)
+            steps += 1
+        ego_crashes += own.vehicle.crashed
+        traffic_crashes += sum(v.crashed for v in own.road.vehicles[1:])
+    assert steps > 200 and lane_changes > 10 and hard_brakes > 100 and polygons > 100, (steps, lane_changes,
+                                                                                        hard_brakes, polygons)
+    assert ego_crashes >= 4 and traffic_crashes > ego_crashes
+
+
+def test_highway_simulation_with_road_objects_is_highway_envs_own(polygon_tests):
+    """An Obstacle in the ego's lane ahead and a Landmark (not solid: hit, not crashed; never a neighbour) beside it,
+    in both roads: still highway-env's own, step for step, up to the ego's crash into the obstacle."""
+    from highway_env.vehicle.objects import Landmark, Obstacle
+
+    def scene(road):
+        ego = road.vehicles[0]
+        road.objects += [Landmark(road, ego.position + [30.0, 0.0]), Obstacle(road, ego.position + [30.0, 0.0]),
+                         Landmark(road, ego.position + [12.0, 0.0])]
+
+    env = make_highway_env()
+    own = highway_own_sim(env)
+    list(highway_side_by_side(env, own, 3, lambda rng: np.array([1.0, 0.0]), 40, polygon_tests, scene))
+    assert own.vehicle.crashed and own.road.objects[1].crashed and own.road.objects[2].hit
+
+
+def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
+    """FastRoad.neighbour_vehicles within `tabled`, against highway-env's own Road.neighbour_vehicles, for every
+    vehicle and the Obstacle, on every lane and its own: vehicles at equal lane coordinates (the loop keeps the last
+    ahead, the first behind), at the querying vehicle's own (ahead of it), on the edges of the 1 m margin, an
+    Obstacle and a Landmark (never a neighbour)."""
+    from highway_env.road.road import Road
+    from highway_env.vehicle.objects import Landmark, Obstacle
+
+    env = make_highway_env()
+    env.reset(seed=1)
+    highway_alone(env)
+    road, ego = env.sim.road, env.vehicle
+    x, y = ego.position
+    a, b, c = (highway_place(env, x + 15.0, y + dy) for dy in (0.5, -0.5, 0.0))
+    d, _ = (highway_place(env, x - 15.0, y + dy) for dy in (0.0, 0.7))
+    f, _ = (highway_place(env, x, y + dy) for dy in (3.0, -3.5))  # the margin: on within |lateral| <= 3 m
+    j = highway_place(env, x + 10.0, y)
+    highway_place(env, x + 4.0, y + 3.0 + 1e-9)  # off the ego's lane, on the next
+    highway_place(env, x - 4.0, y + 4.0)
+    obstacle = Obstacle(road, [x + 25.0, y])
+    road.objects += [obstacle, Landmark(road, [x + 20.0, y])]
+    lanes = [None] + road.network.all_side_lanes(ego.lane_index)
+    queries = [(v, lane) for v in road.vehicles + [obstacle] for lane in lanes]
+    with road.tabled():
+        fast = [road.neighbour_vehicles(v, lane) for v, lane in queries]
+    assert fast == [Road.neighbour_vehicles(road, v, lane) for v, lane in queries]
+    with road.tabled():
+        assert road.neighbour_vehicles(ego) == (f, d) and road.neighbour_vehicles(j) == (c, ego)
+        assert road.neighbour_vehicles(c) == (b, j) and road.neighbour_vehicles(obstacle) == (None, a)
+
+
+def test_highway_fast_paths_step_aside_off_highway_v0s_lanes():
+    """On lanes not along world x, and with connected lanes on, the fast road and network give highway-env's own
+    neighbours and closest lanes (their loops, not the fast paths, which assume lanes along x)."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = make_highway_env()
+    env.reset(seed=0)
+    fast_road, fast_network = type(env.sim.road), type(env.sim.road.network)
+    network = RoadNetwork.straight_road_network(4, angle=0.3)
+    network.__class__ = fast_network
+    road = fast_road(network=network, np_random=np.random.default_rng(0))
+    for _ in range(30):
+        road.vehicles.append(IDMVehicle.create_random(road, spacing=0.3))
+    ego = road.vehicles[5]
+    assert [network.get_closest_lane_index(v.position, v.heading) for v in road.vehicles] == \
+        [RoadNetwork.get_closest_lane_index(network, v.position, v.heading) for v in road.vehicles]
+    queries = [(v, lane) for v in road.vehicles for lane in network.all_side_lanes(ego.lane_index)]
+    expected = [Road.neighbour_vehicles(road, v, lane) for v, lane in queries]
+    assert sum(front is not None and rear is not None for front, rear in expected) > 20
+    with road.tabled():
+        assert [road.neighbour_vehicles(v, lane) for v, lane in queries] == expected
+    env.sim.road.neighbour_vehicles_connected_lanes = True
+    with env.sim.road.tabled():
+        fast = [env.sim.road.neighbour_vehicles(v) for v in env.sim.road.vehicles]
+    assert fast == [Road.neighbour_vehicles(env.sim.road, v) for v in env.sim.road.vehicles]
 
 
 # =============================================================================================
