@@ -1586,9 +1586,9 @@ def main(argv=None):
 
 # ---------------------------------------------------------------------------------------------------------------------
 # Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
-# and the ego; the adapter sets the original's configuration, maps the action, builds the original's observation in
-# numpy (highway-env's Kinematics goes through pandas) and gives the original's reward, closeness penalty included, or
-# eq. (6).
+# and the ego (its loops over all vehicles in numpy, the same decisions: highway_sim_class); the adapter sets the
+# original's configuration, maps the action, builds the original's observation in numpy (highway-env's Kinematics goes
+# through pandas) and gives the original's reward, closeness penalty included, or eq. (6).
 # ---------------------------------------------------------------------------------------------------------------------
 
 HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
@@ -1650,7 +1650,7 @@ def highway_config(sim_defaults, overrides):
 @functools.cache
 def highway_sim_class():
     """highway-env's `highway-v0` env (highway-env 1.12.1, `envs.highway_env.HighwayEnv`) on a FastRoad and a
-    FastNetwork: the same simulation, decision for decision, at a third of the cost. Built on first use, as
+    FastNetwork: the same simulation, decision for decision, in well under half the time. Built on first use, as
     highway-env is imported only when a Highway env is made."""
     from highway_env import utils
     from highway_env.envs.highway_env import HighwayEnv as HighwaySim
@@ -1778,7 +1778,8 @@ class HighwayEnv(gymnasium.Env):
     ## Description
     A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, 4 m apart, y growing with the lane index) with
     50 IDM vehicles; drive the ego through traffic as fast as it can without crashing or leaving the road.
-    `self.sim` is highway-env's env, `self.vehicle` the ego (`position` m, `heading` rad, `speed` m/s).
+    `self.sim` is highway-env's env (its own `highway-v0`, faster: highway_sim_class), `self.vehicle` the ego
+    (`position` m, `heading` rad, `speed` m/s).
 
     ## Action Space
     `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong shape or a non-finite
@@ -1819,7 +1820,8 @@ class HighwayEnv(gymnasium.Env):
 
     ## Starting State
     highway-env's random traffic; the ego in a random lane at 15 m/s, and the first observation shows it at 15 m/s
-    (the original's showed highway-env's 25 m/s start). Same seed, same episode, bit for bit.
+    (the original's showed highway-env's 25 m/s start). Same seed, same episode, bit for bit: the one highway-env's
+    own `highway-v0` drives with the same seed, ego speed and mapped actions (a test drives the two side by side).
 
     ## Episode End
     Terminated on a collision or off the road (more than half a lane outside the outer lanes; with

@@ -2288,12 +2288,12 @@ def highway_side_by_side(env, own, seed, policy, steps, polygon_tests, scene=lam
         _, _, own_terminated, own_truncated, _ = own.step(
             np.array([accel * HighwayEnv.POSITIVE_ACCEL_SCALE if accel > 0 else accel, steer]))
         assert (terminated, truncated) == (own_terminated, own_truncated)
-        a, b = env.sim.road, own.road
-        np.testing.assert_allclose([(*v.position, v.heading, v.speed) for v in a.vehicles],
-                                   [(*v.position, v.heading, v.speed) for v in b.vehicles], rtol=0, atol=1e-9)
-        assert ([(v.lane_index, getattr(v, "target_lane_index", None), v.crashed, v.hit) for v in a.vehicles + a.objects]
-                == [(v.lane_index, getattr(v, "target_lane_index", None), v.crashed, v.hit)
-                    for v in b.vehicles + b.objects])
+        roads = env.sim.road, own.road
+        np.testing.assert_allclose(*[[(*v.position, v.heading, v.speed) for v in road.vehicles] for road in roads],
+                                   rtol=0, atol=1e-9)
+        ours_flags, own_flags = ([(v.lane_index, getattr(v, "target_lane_index", None), v.crashed, v.hit)
+                                  for v in road.vehicles + road.objects] for road in roads)
+        assert ours_flags == own_flags
         assert len(ours) == len(polygon_tests)
         if ours:
             np.testing.assert_allclose(ours, polygon_tests, rtol=0, atol=1e-9)
@@ -2343,25 +2343,27 @@ def test_highway_simulation_is_highway_envs_own_step_for_step(polygon_tests):
             steps += 1
         ego_crashes += own.vehicle.crashed
         traffic_crashes += sum(v.crashed for v in own.road.vehicles[1:])
-    assert steps > 200 and lane_changes > 10 and hard_brakes > 100 and polygons > 100, (steps, lane_changes,
-                                                                                        hard_brakes, polygons)
+    assert steps > 200 and lane_changes > 20 and hard_brakes > 1000 and polygons > 1000
     assert ego_crashes >= 4 and traffic_crashes > ego_crashes
 
 
 def test_highway_simulation_with_road_objects_is_highway_envs_own(polygon_tests):
-    """An Obstacle in the ego's lane ahead and a Landmark (not solid: hit, not crashed; never a neighbour) beside it,
-    in both roads: still highway-env's own, step for step, up to the ego's crash into the obstacle."""
+    """In both roads an Obstacle 60 m ahead of the ego, amid the traffic, a Landmark on it and one 12 m ahead (not
+    solid: hit, never crashed; never a neighbour): still highway-env's own, step for step, until the ego crashes; a
+    vehicle runs into the obstacle, vehicles run over both Landmarks."""
     from highway_env.vehicle.objects import Landmark, Obstacle
 
     def scene(road):
         ego = road.vehicles[0]
-        road.objects += [Landmark(road, ego.position + [30.0, 0.0]), Obstacle(road, ego.position + [30.0, 0.0]),
+        road.objects += [Landmark(road, ego.position + [60.0, 0.0]), Obstacle(road, ego.position + [60.0, 0.0]),
                          Landmark(road, ego.position + [12.0, 0.0])]
 
     env = make_highway_env()
     own = highway_own_sim(env)
     list(highway_side_by_side(env, own, 3, lambda rng: np.array([1.0, 0.0]), 40, polygon_tests, scene))
-    assert own.vehicle.crashed and own.road.objects[1].crashed and own.road.objects[2].hit
+    landmark, obstacle, landmark_12_m = own.road.objects
+    assert own.vehicle.crashed and obstacle.crashed and landmark.hit and landmark_12_m.hit
+    assert not (landmark.crashed or landmark_12_m.crashed)
 
 
 def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
@@ -2383,6 +2385,8 @@ def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
     j = highway_place(env, x + 10.0, y)
     highway_place(env, x + 4.0, y + 3.0 + 1e-9)  # off the ego's lane, on the next
     highway_place(env, x - 4.0, y + 4.0)
+    # on the lane from 5 m before its start to 5 m after its end
+    far = [highway_place(env, end_x, y) for end_x in (9995.0, 10003.0, 10004.0, 10005.0, 0.0, -5.0)]
     obstacle = Obstacle(road, [x + 25.0, y])
     road.objects += [obstacle, Landmark(road, [x + 20.0, y])]
     lanes = [None] + road.network.all_side_lanes(ego.lane_index)
@@ -2392,14 +2396,34 @@ def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
     assert fast == [Road.neighbour_vehicles(road, v, lane) for v, lane in queries]
     with road.tabled():
         assert road.neighbour_vehicles(ego) == (f, d) and road.neighbour_vehicles(j) == (c, ego)
-        assert road.neighbour_vehicles(c) == (b, j) and road.neighbour_vehicles(obstacle) == (None, a)
+        assert road.neighbour_vehicles(c) == (b, j) and road.neighbour_vehicles(obstacle) == (far[0], a)
+
+
+def test_highway_closest_lane_is_highway_envs_on_ties_ends_and_headings():
+    """FastNetwork.get_closest_lane_index against highway-env's own RoadNetwork.get_closest_lane_index on highway-v0's
+    lanes: on and a rounding away from the midlines between lanes (a tie: the first lane), beyond either end, with
+    and without headings; just above a midline, a heading of 3 rad rounds the two distances into a tie."""
+    from highway_env.road.road import RoadNetwork
+
+    env = make_highway_env()
+    env.reset(seed=0)
+    network = env.sim.road.network
+    ys = [y for mid in (2.0, 6.0, 10.0) for y in (np.nextafter(mid, 0.0), mid, np.nextafter(mid, 20.0))]
+    points = [(np.array([x, y]), heading) for x in (-7.0, 0.0, 500.0, 10003.0) for y in ys + [-2.5, 14.5]
+              for heading in (None, 0.0, 0.3, -1.0, 3.0, 7.0)]
+    fast = [network.get_closest_lane_index(position, heading) for position, heading in points]
+    assert fast == [RoadNetwork.get_closest_lane_index(network, position, heading) for position, heading in points]
+    above = np.array([500.0, np.nextafter(2.0, 20.0)])
+    assert network.get_closest_lane_index(above) == ("0", "1", 1) and network.get_closest_lane_index(above, 3.0) == \
+        ("0", "1", 0)
 
 
 def test_highway_fast_paths_step_aside_off_highway_v0s_lanes():
-    """On lanes not along world x, and with connected lanes on, the fast road and network give highway-env's own
-    neighbours and closest lanes (their loops, not the fast paths, which assume lanes along x)."""
+    """On lanes not along world x, the fast road and network give highway-env's own neighbours and closest lanes,
+    and with connected lanes on, its neighbours across the end of a road segment: their loops, not the fast paths."""
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
 
     env = make_highway_env()
     env.reset(seed=0)
@@ -2409,19 +2433,23 @@ def test_highway_fast_paths_step_aside_off_highway_v0s_lanes():
     road = fast_road(network=network, np_random=np.random.default_rng(0))
     for _ in range(30):
         road.vehicles.append(IDMVehicle.create_random(road, spacing=0.3))
-    ego = road.vehicles[5]
     assert [network.get_closest_lane_index(v.position, v.heading) for v in road.vehicles] == \
         [RoadNetwork.get_closest_lane_index(network, v.position, v.heading) for v in road.vehicles]
-    queries = [(v, lane) for v in road.vehicles for lane in network.all_side_lanes(ego.lane_index)]
+    queries = [(v, lane) for v in road.vehicles for lane in network.all_side_lanes(road.vehicles[0].lane_index)]
     expected = [Road.neighbour_vehicles(road, v, lane) for v, lane in queries]
     assert sum(front is not None and rear is not None for front, rear in expected) > 20
     with road.tabled():
         assert [road.neighbour_vehicles(v, lane) for v, lane in queries] == expected
-    env.sim.road.neighbour_vehicles_connected_lanes = True
-    with env.sim.road.tabled():
-        fast = [env.sim.road.neighbour_vehicles(v) for v in env.sim.road.vehicles]
-    assert fast == [Road.neighbour_vehicles(env.sim.road, v) for v in env.sim.road.vehicles]
 
+    network = RoadNetwork.straight_road_network(2, length=100.0, nodes_str=("0", "1"))  # then a second segment
+    RoadNetwork.straight_road_network(2, start=100.0, length=100.0, nodes_str=("1", "2"), net=network)
+    network.__class__ = fast_network
+    road = fast_road(network=network, neighbour_vehicles_connected_lanes=True)
+    road.vehicles += [Vehicle(road, [95.0, 0.0]), Vehicle(road, [110.0, 0.0]), Vehicle(road, [102.0, 4.0])]
+    expected = [Road.neighbour_vehicles(road, v) for v in road.vehicles]
+    assert expected[0] == (road.vehicles[1], None)  # 10 m into the next segment, beyond the first's 5 m
+    with road.tabled():
+        assert [road.neighbour_vehicles(v) for v in road.vehicles] == expected
 
 # =============================================================================================
 # parking.py
