@@ -6,11 +6,11 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
 The method reads top to bottom in one stretch, each name defined before it is used:
-    lines 68-216    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 219-283   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 286-463   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 466-583   the replay buffer: ReplayBuffer
-    lines 586-631   the training loop, train_sac: act, step, store, sample, update, evaluate
+    lines 69-217    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 220-284   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 287-464   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 467-584   the replay buffer: ReplayBuffer
+    lines 587-632   the training loop, train_sac: act, step, store, sample, update, evaluate
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
 make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
 around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
