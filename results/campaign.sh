@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The 100k-step results campaign (results/parking-100k, results/countryroad-100k): LFF-DS and DS, seeds 0-3, on
-# Parking, then on Country Road; then Flat and Positional+DS on both; each run 100k steps, evaluated and checkpointed
-# (with its replay buffer) every 10k.
+# The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then on Country Road;
+# then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway; each run 100k steps, checkpointed
+# (with its replay buffer) every 10k and evaluated every 10k (Highway: 20k).
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one thread each
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
@@ -18,18 +18,27 @@ REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
 SMALL=(config.json evals.csv train.csv)  # what results/ keeps of a run, with agent.pt once it is done
-# The groups of runs and their commits. Parking's LFF-DS and DS started at 8033e5c;
-# Country Road's run from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of 100 rows, so that each evaluation
-# episode depends on its seed alone; training is the same at both). Flat and Positional+DS (Tables II and V) run from
-# 93df418, whose Deep Sets sum runs phi on the present rows alone; they alternate tasks seed by seed.
+# The groups of runs, their commits and evaluation intervals. Parking's LFF-DS and DS started at 8033e5c; Country
+# Road's run from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of 100 rows, so that each evaluation episode
+# depends on its seed alone; training is the same at both). Flat and Positional+DS (Tables II and V) run from 93df418,
+# whose Deep Sets sum runs phi on the present rows alone, alternating tasks seed by seed; Highway's LFF-DS and DS from
+# 3128db9, whose simulator is highway-env's at 2.5x its speed, evaluated every 20k steps (200 episodes; 500 at 100k).
+# The Tables' runs and Highway's alternate: one of each queue, then the next.
 RUNS=()  # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
-declare -A COMMIT=()  # each run's commit
+declare -A COMMIT=() EVERY=()  # each run's commit and evaluation interval
+add() { RUNS+=("$1"); COMMIT[$1]=$2; EVERY[$1]=$3; }
 for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
-  RUNS+=("$env-$ex-s$seed"); COMMIT[$env-$ex-s$seed]=$([ $env = parking ] && echo 8033e5c || echo 36c2038)
+  add "$env-$ex-s$seed" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000
 done; done; done
-for seed in 0 1 2 3; do for env in parking countryroad; do for ex in flat positional; do
-  RUNS+=("$env-$ex-s$seed"); COMMIT[$env-$ex-s$seed]=93df418
-done; done; done
+tables=() highway=()
+for seed in 0 1 2 3; do
+  for env in parking countryroad; do for ex in flat positional; do tables+=("$env-$ex-s$seed"); done; done
+  for ex in lffds ds; do highway+=("highway-$ex-s$seed"); done
+done
+for k in "${!tables[@]}"; do
+  add "${tables[k]}" 93df418 10000
+  if [ "$k" -lt ${#highway[@]} ]; then add "${highway[k]}" 3128db9 20000; fi
+done
 
 state() {  # done | at step N | not started
   local dir=$CAMPAIGN/$1
@@ -55,20 +64,20 @@ start)
   for commit in $(printf '%s\n' "${COMMIT[@]}" | sort -u); do
     [ -d "$CAMPAIGN/code-$commit" ] || git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
-  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[$run]}"; done |
+  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[$run]} ${EVERY[$run]}"; done |
   xargs -P 2 -L 1 sh -c '
-    run=$0; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
+    run=$0; every=$2; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
     set -- $(echo "$run" | tr - " ")
     if [ -f "$dir/checkpoint.pt" ]; then
       exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
     fi
-    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps '"$STEPS"' --eval-every 10000 \
+    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps '"$STEPS"' --eval-every "$every" \
       --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" >> "$dir/log.txt" 2>&1'
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-26s %s\n' "$run" "$(state "$run")"; done ;;
 collect)  # the small files (no checkpoint, no buffer), and each task's README.md: state, commit, hardware, rate
-  for task in parking countryroad; do
+  for task in parking countryroad highway; do
     compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue  # no run of this task has started
     table=$REPO/results/$task-100k/README.md
     mkdir -p "$(dirname "$table")"
