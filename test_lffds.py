@@ -1243,6 +1243,52 @@ def test_help_lists_every_config_option_with_its_default():
     assert "(default: 0.95)" in text and "(default: 256)" in text
 
 
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_every_finished_campaign_run_has_its_agent_committed():
+    """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step must have its
+    agent.pt tracked by git: .gitignore has *.pt, and `campaign.sh start` trains a run without one again."""
+    try:
+        tracked = subprocess.run(["git", "-C", str(HERE), "ls-files", "-z", "--", "results"], capture_output=True,
+                                 check=True, timeout=60).stdout.decode().split("\0")
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("not a git checkout")
+    finished = []
+    for config in sorted(HERE.glob("results/*-100k/*/config.json")):
+        rows = read_csv(config.parent / "evals.csv") if (config.parent / "evals.csv").is_file() else []
+        if rows and float(rows[-1]["step"]) >= json.loads(config.read_text())["steps"]:
+            finished.append(config.parent.relative_to(HERE).as_posix())
+    missing = [run for run in finished if f"{run}/agent.pt" not in tracked]
+    assert finished and not missing, f"finished campaign runs whose agent.pt is not committed: {missing}"
+    ignored = subprocess.run(["git", "-C", str(HERE), "check-ignore", "--no-index", "results/a-100k/run/agent.pt",
+                              "results/a-100k/a-lffds-actor.pt", "runs/a/agent.pt", "results/a-100k/run/checkpoint.pt"],
+                             capture_output=True, text=True).stdout.split()
+    assert ignored == ["runs/a/agent.pt", "results/a-100k/run/checkpoint.pt"]
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_train_csv(tmp_path):
+    """`campaign.sh status` with an empty CAMPAIGN called the committed runs "not started", and a run with evals.csv
+    but no train.csv printed a tail: error."""
+    script = HERE / "results" / "campaign.sh"
+    status = lambda: subprocess.run(["bash", str(script), "status"], env={**os.environ, "CAMPAIGN": str(tmp_path)},
+                                    capture_output=True, text=True, timeout=60)
+    done = lambda run: (HERE / "results" / f"{run.split('-')[0]}-100k" / run / "agent.pt").is_file()
+    proc = status()
+    states = dict(line.split(None, 1) for line in proc.stdout.splitlines())
+    assert proc.returncode == 0 and not proc.stderr and any(map(done, states)), proc.stderr
+    assert all((state == "done") == done(run) and state in ("done", "not started") for run, state in states.items())
+    partial = next((run for run in states if not done(run)), None)
+    if partial:  # one the campaign has not finished yet
+        (tmp_path / partial).mkdir()
+        (tmp_path / partial / "evals.csv").write_text(HEADER + "\n10000,1,2.5,0,0,,,,,,2.5\n")
+        proc = status()
+        assert not proc.stderr and f"{partial} " in proc.stdout, proc.stderr
+        assert dict(line.split(None, 1) for line in proc.stdout.splitlines())[partial] == (
+            "at step 0 (last episode end); last evaluation (step,return): 10000,2.5")
+
+
 # =============================================================================================
 # the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS
 # =============================================================================================

@@ -31,12 +31,12 @@ for seed in 0 1 2 3; do for env in parking countryroad; do for ex in flat positi
   RUNS+=("$env-$ex-s$seed"); COMMIT[$env-$ex-s$seed]=93df418
 done; done; done
 
-state() {  # done | at step N | not started
+state() {  # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not started
   local dir=$CAMPAIGN/$1
-  if [ -f "$dir/agent.pt" ]; then echo done
+  if [ -f "$dir/agent.pt" ] || [ -f "$REPO/results/${1%%-*}-100k/$1/agent.pt" ]; then echo done
   elif [ -f "$dir/evals.csv" ]; then
-    local step ev
-    step=$(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1)
+    local step= ev
+    if [ -f "$dir/train.csv" ]; then step=$(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1); fi
     ev=$(tail -n +2 "$dir/evals.csv" | tail -1 | cut -d, -f1,3)
     echo "at step ${step:-0} (last episode end); last evaluation (step,return): ${ev:-none}"
   else echo "not started"; fi
