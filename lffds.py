@@ -1608,6 +1608,8 @@ HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
 HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
+HIGHWAY_VEHICLE_TYPES = tuple(f"highway_env.vehicle.behavior.{name}Vehicle"  # IDMVehicle and its subclasses
+                              for name in ("IDM", "Linear", "Aggressive", "Defensive"))
 HIGHWAY_VALUES = {  # key: (type, lowest, highest): highway-env fails below; above, a step or a reset would crawl
     "lanes_count": (int, 1, 100), "vehicles_count": (int, 0, 10_000), "controlled_vehicles": (int, 1, 1),  # one ego
     "simulation_frequency": (int, 1, 1000), "policy_frequency": (int, 1, 1000),  # Hz
@@ -1625,7 +1627,10 @@ def highway_config(sim_defaults, overrides):
         if key not in sim_defaults:
             raise ValueError(f"{key}={value!r}: expected a highway-env config key, one of "
                              f"{', '.join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))}")
+        if key == "other_vehicles_type":  # highway-env imports it by name: only its own classes, never a module
+            _check_choice(key, value, HIGHWAY_VEHICLE_TYPES)
         if key == "action":
+            _check(key, value, isinstance(value, dict), "a JSON object of ContinuousAction settings")
             value = dict(config["action"], **value)
             if value.get("type") != "ContinuousAction" or not (value.get("longitudinal") and value.get("lateral")):
                 raise ValueError(f"action={value!r}: expected a ContinuousAction with longitudinal and lateral control")
@@ -1704,7 +1709,8 @@ class HighwayEnv(gymnasium.Env):
     ## Arguments
     `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
     "human"; other keywords override highway-env's config (e.g. `vehicles_count`, `duration`); an unknown key raises
-    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError.
+    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError;
+    `other_vehicles_type`, which highway-env imports by name, must be one of HIGHWAY_VEHICLE_TYPES (its own).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}

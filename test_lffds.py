@@ -2278,6 +2278,30 @@ def test_highway_refuses_values_it_cannot_run_by_name(tmp_path):
     HighwayEnv(policy_frequency=5, simulation_frequency=5, duration=20, initial_lane_id=3)
 
 
+def test_highway_vehicle_types_come_from_highway_envs_own_and_a_file_imports_no_module(tmp_path, monkeypatch):
+    """highway-env imports other_vehicles_type by name: an actor file (or --env-kw) naming any module ran its code;
+    now only highway-env's own IDM vehicle classes are accepted, anything else refused before the simulator is made."""
+    marker = tmp_path / "imported"
+    (tmp_path / "lffds_probe_module.py").write_text(f"open({str(marker)!r}, 'w').close()\nclass X: pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))  # importable, not imported
+    assert importlib.util.find_spec("lffds_probe_module") is not None
+    cfg = lffds.Config(env="highway", env_kw=("other_vehicles_type=lffds_probe_module.X",))
+    actor = tmp_path / "actor.pt"
+    lffds.save_atomic({"config": lffds.config_dict(cfg), "step": 0, "action_dim": 2, "actor": {}}, str(actor),
+                      "lffds-actor")
+    refused(["--eval", actor], "other_vehicles_type='lffds_probe_module.X' is not accepted: expected one of "
+            "highway_env.vehicle.behavior.IDMVehicle, highway_env.vehicle.behavior.LinearVehicle")
+    for value in ("lffds_probe_module.X", "nomod.X", "5", "this.X"):
+        refused(["--env", "highway", "--env-kw", f"other_vehicles_type={value}", "--out", tmp_path / "run"],
+                "other_vehicles_type=", "is not accepted: expected one of highway_env.vehicle.behavior.")
+    assert "lffds_probe_module" not in sys.modules and not marker.exists() and not (tmp_path / "run").exists()
+    refused(["--env", "highway", "--env-kw", "action=abc", "--out", tmp_path / "run"],
+            "action='abc' is not accepted: expected a JSON object of ContinuousAction settings")
+    env = HighwayEnv(other_vehicles_type="highway_env.vehicle.behavior.AggressiveVehicle", vehicles_count=5)
+    env.reset(seed=0)
+    assert {type(v).__name__ for v in env.sim.road.vehicles if v is not env.vehicle} == {"AggressiveVehicle"}
+
+
 def test_highway_step_before_reset_raises_as_the_cone_envs_do():
     for env in (make_highway_env(), parking.ParkingEnv(), countryroad.CountryRoadEnv()):
         with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
