@@ -6,11 +6,11 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
 The method reads top to bottom in one stretch, each name defined before it is used:
-    lines 68-216    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 219-283   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 286-463   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 466-583   the replay buffer: ReplayBuffer
-    lines 586-631   the training loop, train_sac: act, step, store, sample, update, evaluate
+    lines 69-261    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 264-328   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 331-508   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 511-628   the replay buffer: ReplayBuffer
+    lines 631-676   the training loop, train_sac: act, step, store, sample, update, evaluate
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
 make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
 around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
@@ -34,6 +34,7 @@ import hashlib
 import io
 import json
 import math
+import numbers
 import os
 import platform
 import signal
@@ -126,6 +127,37 @@ def _check_choice(name, value, choices):
     _check(name, value, value in choices, "one of " + ", ".join(choices))
 
 
+TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "True or False",
+              type(None): "None", tuple[int, ...]: "a list of integers",
+              tuple[str, ...]: "a list of strings"}
+
+
+def _check_type(name, value, kind):
+    """Refuse a value not of Config's type `kind` (X, X | None or tuple[X, ...]); an integer is
+    a number, a bool is neither."""
+    def of(value, kind):
+        if typing.get_origin(kind) is tuple:
+            item = typing.get_args(kind)[0]
+            return isinstance(value, (tuple, list)) and all(of(v, item) for v in value)
+        if kind in (int, float):
+            number = numbers.Integral if kind is int else numbers.Real
+            return isinstance(value, number) and not isinstance(value, bool)
+        return isinstance(value, kind)
+    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
+    _check(name, value, any(of(value, k) for k in kinds), " or ".join(map(TYPE_WORDS.get, kinds)))
+
+
+def _check_fits(name, value, nbytes, what):
+    """Refuse a value for which `what` alone would take nbytes, more than this machine's memory:
+    refused at start, not a failed allocation (or the OOM killer) later."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # the OS does not tell
+        return
+    _check(name, value, nbytes <= total, f"a value for which {what} fits in this machine's memory "
+           f"({nbytes / 2**30:,.3g} GiB of {total / 2**30:,.1f} GiB)")
+
+
 @dataclass
 class Config:
     env: str = _opt("parking", "environment: " + ", ".join(ENVS))
@@ -160,7 +192,10 @@ class Config:
     def resolved(self):
         """The config with b_cut, ou, eval_episodes, final_eval_episodes left None taken from
         ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and
-        values that cannot run or would fail hours in (a crash, non-finite actions)."""
+        values that cannot run or would fail hours in (a crash, non-finite actions, a size that
+        cannot be allocated)."""
+        for f in dataclasses.fields(self):
+            _check_type(f.name, getattr(self, f.name), f.type)
         for name, choices in CHOICES.items():
             _check_choice(name, getattr(self, name), choices)
         facts = ENV_FACTS[self.env]
@@ -181,6 +216,9 @@ class Config:
         float32_normal = ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha")
         for names, ok, accepted in (
                 (positive, lambda v: v > 0, "a positive integer"),
+                (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
+                 "at most 1,000,000 episodes"),
+                (("threads",), lambda v: v <= 1024, "at most 1,024 threads"),
                 (float32_normal, lambda v: FLOAT32_TINY <= v < FLOAT32_MAX,
                  f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
                 (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
@@ -191,6 +229,11 @@ class Config:
                 value = getattr(cfg, name)
                 _check(name, value, value is None or ok(value), accepted)
         _check("hidden", cfg.hidden, cfg.hidden and min(cfg.hidden) > 0, "positive sizes")
+        # at least: float32 weights of 3 heads (actor, twin critics) with gradients and Adam's 2
+        # moments, and of 2 target heads
+        h = cfg.hidden
+        _check_fits("hidden", h, 4 * 14 * (sum(map(math.prod, zip(h, h[1:]))) + h[0] + h[-1]),
+                    "the networks")
         env_overrides(cfg)
         return cfg
 
@@ -201,6 +244,8 @@ def env_overrides(cfg):
     for item in cfg.env_kw:
         key, sep, text = item.partition("=")
         _check("env_kw", item, sep == "=" and key.isidentifier(), "KEY=VALUE")
+        _check("env_kw", item, key != "render_mode", "an env setting (--video or --render choose "
+               "render_mode)")
         try:
             overrides[key] = json.loads(text)
         except json.JSONDecodeError:
@@ -1130,6 +1175,16 @@ def _remove_stale_lock(path, text):
     os.unlink(aside)
 
 
+def check_sizes(space, action_dim, batch_size, buffer_size=None):
+    """Refuse, naming the setting, a batch or a replay buffer (of observations of `space`) that alone would not fit
+    this machine's memory."""
+    obs_bytes = sum(4 * math.prod(s.shape) for s in space.spaces.values())  # float32
+    _check_fits("batch_size", batch_size, 2 * batch_size * obs_bytes, "a batch's observations")
+    if buffer_size is not None:  # ReplayBuffer's slots: an observation, action, reward, terminated and valid each
+        slots = buffer_size + buffer_size // 100 + 2
+        _check_fits("buffer_size", buffer_size, slots * (obs_bytes + 4 * action_dim + 9), "the replay buffer")
+
+
 class Trainer:
     """The run folder around train_sac: the loop's state (env, agent, buffer, counters) and its hooks
     (evaluations, episode rows, checkpoints, finite checks, progress), signals, resume."""
@@ -1145,9 +1200,10 @@ class Trainer:
                                  "choose another --out")
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
+        space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
+        check_sizes(space, self.action_dim, cfg.batch_size, cfg.buffer_size)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
         self.eval_envs = [make_env(cfg.env, **overrides) for _ in range(n_eval)]
-        space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
         torch.manual_seed(cfg.seed)
         self.agent = make_sac(cfg, space, self.action_dim).to(self.device)
         self.buffer = ReplayBuffer(cfg.buffer_size, space, self.action_dim, seed=cfg.seed)
@@ -1872,12 +1928,14 @@ def bench(cfg, seconds=10.0):
     """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
     observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
-    _check("bench_seconds", seconds, seconds > 0 and math.isfinite(seconds), "a positive number of seconds")
+    _check("bench_seconds", seconds, 0 < seconds <= 86_400, "a positive number of seconds, at most a day")
     device = pick_device(cfg)
     env = make_env(cfg.env, **env_overrides(cfg))
     action_dim = env.action_space.shape[0]
+    check_sizes(env.observation_space, action_dim, cfg.batch_size)
+    capacity = max(20_000, 2 * cfg.batch_size)  # it fills to two batches
     rng = np.random.default_rng(cfg.seed)
-    buffer = ReplayBuffer(20_000, env.observation_space, action_dim, seed=cfg.seed)
+    buffer = ReplayBuffer(capacity, env.observation_space, action_dim, seed=cfg.seed)
     obs, _ = env.reset(seed=cfg.seed)
     n, env_time, t0 = 0, 0.0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2 or len(buffer) < 2 * cfg.batch_size:
@@ -2128,7 +2186,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
     figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
     Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
-    _check("n_boot", n_boot, isinstance(n_boot, int) and n_boot > 0, "a positive integer")
+    _check("n_boot", n_boot, isinstance(n_boot, int) and 0 < n_boot <= 10**7, "a positive integer, at most 10^7")
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:

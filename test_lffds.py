@@ -1245,6 +1245,30 @@ def test_help_lists_every_config_option_with_its_default():
 
 
 
+def test_sizes_that_cannot_be_allocated_or_would_run_for_ever_are_refused_at_start_by_name(tmp_path, finished_run):
+    huge = str(10**23)
+    for args, name in ((["--hidden", "99999999999999999999999"], "hidden=(99999999999999999999999,)"),
+                       (["--hidden", "99999999999"], "hidden=(99999999999,)"), (["--hidden", "64", huge], "hidden="),
+                       (["--batch-size", huge], "batch_size="), (["--buffer-size", huge], "buffer_size="),
+                       (["--eval-episodes", huge], "eval_episodes="), (["--final-eval-episodes", huge],
+                                                                        "final_eval_episodes="),
+                       (["--threads", huge], "threads="), (["--threads", "2147483647"], "threads=")):
+        refused([*MINI, "--steps", "5", *args, "--out", tmp_path / "run"], f"{name}", "is not accepted: expected")
+    assert not (tmp_path / "run").exists()
+    refused(["--env", "parking", "--bench", "--bench-seconds", "1e23"], "bench_seconds=1e+23 is not accepted")
+    refused(["--env", "parking", "--bench", "--batch-size", huge], f"batch_size={huge} is not accepted")
+    refused(["--eval", finished_run / "agent.pt", "--eval-episodes", huge], f"eval_episodes={huge} is not accepted")
+    refused(["--eval", finished_run / "agent.pt", "--threads", huge], f"threads={huge} is not accepted")
+    root, _ = make_runs(tmp_path)
+    refused(["--report", root, "--out", tmp_path / "report", "--n-boot", huge], f"n_boot={huge} is not accepted")
+
+
+def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
+    refused([*MINI, "--steps", "5", "--env-kw", "render_mode=human", "--out", tmp_path / "run"],
+            "env_kw='render_mode=human' is not accepted: expected an env setting (--video or --render choose")
+    refused(["--eval", finished_run / "agent.pt", "--env-kw", "render_mode=rgb_array"], "env_kw='render_mode=")
+
+
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 def test_every_finished_campaign_run_has_its_agent_committed():
     """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step must have its
