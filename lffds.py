@@ -867,6 +867,7 @@ FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "ev
              "lffds-agent": ("config", "step", "action_dim", "model"),
              "lffds-actor": ("config", "step", "action_dim", "actor")}  # what each kind of file holds
 FILE_KINDS = tuple(FILE_KEYS)
+FILE_COUNTS = {"step": 0, "action_dim": 1, "episodes": 0, "eval_step": 0, "warmup_end": 0}  # the lowest of each
 
 
 def pick_device(cfg):
@@ -1001,12 +1002,19 @@ def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-def config_from_dict(values, source="the command line"):
-    """The Config of config_dict's values (lists back to tuples)."""
+def config_from_dict(values, source=None):
+    """The Config of config_dict's values (lists back to tuples). Those of a file (`source`: its path) are checked at
+    once (Config.resolved), and a one-line ValueError names the file."""
     try:
-        return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
     except TypeError as e:  # a file of another lffds version
-        raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
+        raise ValueError(f"{source or 'the command line'}: not the settings of this lffds version ({e})") from None
+    if source:
+        try:
+            cfg.resolved()
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+    return cfg
 
 
 def write_atomic(path, *chunks):
@@ -1053,6 +1061,12 @@ def load_file(path, kinds=FILE_KINDS):
     missing = [k for k in FILE_KEYS[kind] if not isinstance(state, dict) or k not in state]
     if missing or not isinstance(state["config"], dict):
         raise ValueError(f"{path}: not a whole {kind} file: {', '.join(missing) or 'config'} missing or not a dict")
+    for key, lowest in FILE_COUNTS.items():
+        if key in state and not (type(state[key]) is int and state[key] >= lowest):
+            raise ValueError(f"{path}: {key}={state[key]!r} is not accepted: expected an integer >= {lowest}")
+    last_eval = state.get("last_eval")
+    if not (last_eval is None or type(last_eval) is float and math.isfinite(last_eval)):
+        raise ValueError(f"{path}: last_eval={last_eval!r} is not accepted: expected None or a finite number")
     return state
 
 
@@ -1071,11 +1085,14 @@ def read_config(path):
 
 
 def load_weights(module, weights, path):
-    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them."""
+    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them: weights that do not
+    fit, or that are not finite (lffds never saves a diverged state)."""
     try:
         module.load_state_dict(weights)
     except (RuntimeError, TypeError, AttributeError) as e:  # a weight missing, unexpected or of another shape
         raise ValueError(f"{path}: its weights do not fit its settings ({' '.join(str(e).split())})") from None
+    if not all(torch.isfinite(w).all() for w in module.state_dict().values() if w.is_floating_point()):
+        raise ValueError(f"{path}: its weights are not all finite (NaN or inf): not a state that lffds saves")
 
 
 @contextlib.contextmanager
@@ -1392,23 +1409,27 @@ class Progress:
               flush=True)
 
 
-def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
-    """The agent of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other fields
-    replaced by `changes`) and its env. An actor file holds the policy alone: its critics keep their initial weights."""
-    return agent_of_state(load_file(path), path, device, render_mode, env_kw, **changes)
+def load_agent(path, render_mode=None, env_kw=(), **changes):
+    """The agent (on the CPU) of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other
+    fields replaced by `changes`, e.g. device) and its env. An actor file holds the policy alone: its critics keep
+    their initial weights."""
+    return agent_of_state(load_file(path), path, render_mode, env_kw, **changes)
 
 
-def agent_of_state(state, path, device="cpu", render_mode=None, env_kw=(), **changes):
+def agent_of_state(state, path, render_mode=None, env_kw=(), **changes):
     """load_agent's work on a state already loaded from `path`."""
     saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
+    if state["action_dim"] != env.action_space.shape[0]:
+        raise ValueError(f"{path}: action_dim={state['action_dim']} does not fit {cfg.env}, whose actions have "
+                         f"{env.action_space.shape[0]} dimensions")
     agent = make_sac(cfg, env.observation_space, state["action_dim"])
     if "actor" in state:
         load_weights(agent.actor, state["actor"], path)
     else:
         load_weights(agent, state["model"], path)
-    return agent.to(device), cfg, env
+    return agent, cfg, env
 
 
 def export_actor(path, out):
@@ -1506,6 +1527,7 @@ def resume_config(settings, folder):
     run = Run(folder)
     state = load_file(run.checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
+    config_from_dict(saved, run.checkpoint)  # its settings, checked
     if os.path.exists(run.config):  # absent only when the run was killed before it wrote its first rows
         written = read_config(run.config)
         foreign = [f"{k} (checkpoint: {saved.get(k)!r}, config.json: {written.get(k)!r})" for k in SETTINGS
@@ -1518,7 +1540,7 @@ def resume_config(settings, folder):
         raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
                          f"{', '.join(map(flag, RESUMABLE))} may change")
     resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
-    cfg = config_from_dict({**saved, **resumable, "out": folder}, Run(folder).checkpoint).resolved()
+    cfg = config_from_dict({**saved, **resumable, "out": folder}).resolved()
     if state["step"] > cfg.steps:
         raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
     return cfg, state
@@ -1544,7 +1566,7 @@ def eval_command(args, given_options):
                f"a file in a folder that exists and can be written ({folder})")
     render_mode = "human" if args.render else "rgb_array" if args.video else None
     changes = {k: given_options[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given_options}
-    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given_options.get("env_kw", ()), **changes)
+    agent, cfg, env = load_agent(args.eval, render_mode, given_options.get("env_kw", ()), **changes)
     if given_options.get("env", cfg.env) != cfg.env:
         raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given_options['env']} does not match")
     device = pick_device(cfg)

@@ -955,7 +955,7 @@ class RunsCode:
 def test_a_file_of_another_lffds_version_is_refused_by_name(tmp_path):
     """A whole file whose settings this version does not know: one line naming it, for --eval and --resume."""
     state = {key: 0 for key in lffds.FILE_KEYS["lffds-checkpoint"]}
-    state["config"] = {"env": "parking", "a_setting_of_another_version": 1}
+    state.update(action_dim=2, last_eval=None, config={"env": "parking", "a_setting_of_another_version": 1})
     lffds.save_atomic(state, str(tmp_path / "agent.pt"), "lffds-agent")
     refused(["--eval", tmp_path / "agent.pt"], "agent.pt: not the settings of this lffds version")
     lffds.save_atomic(state, str(tmp_path / "checkpoint.pt"), "lffds-checkpoint")
@@ -1261,6 +1261,42 @@ def test_sizes_that_cannot_be_allocated_or_would_run_for_ever_are_refused_at_sta
     refused(["--eval", finished_run / "agent.pt", "--threads", huge], f"threads={huge} is not accepted")
     root, _ = make_runs(tmp_path)
     refused(["--report", root, "--out", tmp_path / "report", "--n-boot", huge], f"n_boot={huge} is not accepted")
+
+
+def test_eval_takes_the_device_option(finished_run):
+    """--device on --eval failed with `load_agent() got multiple values for argument 'device'`."""
+    agent = finished_run / "agent.pt"
+    rows = [run_cli("--eval", agent, "--eval-episodes", "1", "--device", device)[1] for device in ("cpu", "auto")]
+    assert rows[0] == rows[1] and "1 episodes from seed 0" in rows[0]
+    if not torch.cuda.is_available():
+        refused(["--eval", agent, "--device", "cuda"], "device='cuda' is not accepted: torch sees no CUDA device")
+
+
+def test_files_of_wrong_types_or_non_finite_weights_are_refused_naming_them_and_write_nothing(tmp_path, finished_run):
+    """--export-actor of a step "abc" wrote the actor and then failed; of NaN weights it succeeded; a wrong-typed
+    action_dim or gamma named no file."""
+    agent, out = lffds.load_file(finished_run / "agent.pt"), tmp_path / "actor.pt"
+    nan_weights = {k: torch.full_like(v, math.nan) if v.is_floating_point() else v for k, v in agent["model"].items()}
+    for name, state, words in (("step.pt", {**agent, "step": "abc"}, "step='abc' is not accepted: expected an integer"),
+                               ("nan.pt", {**agent, "model": nan_weights}, "its weights are not all finite"),
+                               ("dim.pt", {**agent, "action_dim": "2"}, "action_dim='2' is not accepted"),
+                               ("dim3.pt", {**agent, "action_dim": 3}, "action_dim=3 does not fit parking"),
+                               ("gamma.pt", {**agent, "config": {**agent["config"], "gamma": "abc"}},
+                                "gamma='abc' is not accepted: expected a number"),
+                               ("hidden.pt", {**agent, "config": {**agent["config"], "hidden": [16, "x"]}},
+                                "hidden=(16, 'x') is not accepted: expected a list of integers")):
+        lffds.save_atomic(state, str(tmp_path / name), "lffds-agent")
+        for command in (["--export-actor", tmp_path / name, "--out", out], ["--eval", tmp_path / name]):
+            refused(command, f"{tmp_path / name}: {words}")
+        assert not out.exists()
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    checkpoint = lffds.load_file(run / "checkpoint.pt")
+    lffds.save_atomic({**checkpoint, "config": {**checkpoint["config"], "gamma": "abc"}}, str(run / "checkpoint.pt"),
+                      "lffds-checkpoint")
+    files = hashes(run)
+    refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'}: gamma='abc' is not accepted")
+    assert hashes(run) == files
 
 
 def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
