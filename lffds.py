@@ -954,12 +954,16 @@ class Run:
 
     def start(self, cfg, step, eval_step, origin):
         """config.json with the current settings and the `origin` of the run (see provenance), and the CSVs cut to the
-        rows the checkpoint has seen (a killed run writes the later ones again)."""
-        write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
+        rows the checkpoint has seen (a killed run writes the later ones again). The CSVs are read before any file is
+        written: one that is not ours is refused, naming it, and changes nothing."""
+        kept = {}
         for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
+            kept[path] = [header, *(r for r in rows if len(r) == len(header) and csv_step(path, r) <= last_step)]
+        write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
+        for path, rows in kept.items():
             text = io.StringIO()
-            csv.writer(text).writerows([header, *(r for r in rows if len(r) == len(header) and int(r[0]) <= last_step)])
+            csv.writer(text).writerows(rows)
             write_atomic(path, text.getvalue().encode())
 
     def append(self, path, row):
@@ -969,9 +973,22 @@ class Run:
 
 def csv_rows(path):
     """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed)."""
-    with open(path, newline="") as f:
-        text = f.read()
-    return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            text = f.read()
+        return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+    except (UnicodeDecodeError, csv.Error) as e:  # binary, or a NUL byte
+        raise ValueError(f"{path}: not a CSV file of lffds ({e})") from None
+
+
+def csv_step(path, row):
+    """The step of an evals.csv or train.csv row, a whole number (earlier evals.csv files wrote 1,000,000 as 1e+06), or
+    a one-line ValueError naming the file."""
+    with contextlib.suppress(ValueError):
+        step = float(row[0])
+        if step >= 0 and step.is_integer():  # not nan, inf, 300.7 or -1
+            return int(step)
+    raise ValueError(f"{path}: step={row[0]!r} in a row: expected a whole number of steps, as lffds writes")
 
 
 CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's commit names
@@ -1290,17 +1307,19 @@ class Trainer:
         if self.step:
             set_rng_state(self.env.unwrapped.np_random, env_rng)
             self.obs, _ = self.env.reset()
-        if self.step and "data" not in state["buffer"]:
+        refill = self.step and "data" not in state["buffer"]
+        if refill:
             self.warmup_end = self.step + self.cfg.learning_starts
-            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
-                  "actions refill it before the updates go on", file=sys.stderr)
         now = provenance(self.device)
         started = read_config(self.files.config) if os.path.exists(self.files.config) else now
         origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
+        self.files.start(self.cfg, self.step, self.eval_step, origin)  # refuses CSVs that are not ours
+        if refill:
+            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
+                  "actions refill it before the updates go on", file=sys.stderr)
         if origin["commit"] != now["commit"]:
             print(f"{self.files.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
                   "config.json keeps the first", file=sys.stderr)
-        self.files.start(self.cfg, self.step, self.eval_step, origin)
 
     # -- around the loop ---------------------------------------------------------------------------------------------
     def train(self):
@@ -1350,8 +1369,8 @@ class Trainer:
         with contextlib.suppress(KeyboardInterrupt):
             row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
             self.evaluating = False
-            self.files.append(self.files.evals,
-                              [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
+            self.files.append(self.files.evals, [f"{v}" if isinstance(v, (str, int)) else f"{v:.6g}"
+                                                 for v in map(row.get, EVAL_HEADER)])  # steps exact
             self.last_eval = float(row["return_mean"])
             self.eval_step = self.step
 
@@ -2034,6 +2053,7 @@ def highway_env_rate(seed, seconds):
 REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}  # Table II's columns
 REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS", "siren": "SIREN+DS",
                  "lffds": "LFF-DS"}  # the tables' rows, in order
+OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")  # of evals.csv: empty on envs without them
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2), ("dyaw", "Δyaw [deg] ↓", 2),
                   ("r_pose", "r_pose ↑", 3), ("failure_rate", "failure rate ↓ (not in the paper's table)", 2))
@@ -2110,15 +2130,26 @@ def _load_run(folder):
     header, *rows = csv_rows(path) or [EVAL_HEADER]
     if not set(EVAL_HEADER) <= set(header):
         raise ValueError(f"{path}: columns {', '.join(header)}: expected {', '.join(EVAL_HEADER)}")
-    evals = {c: [] for c in header if c != "returns"}
+    evals = {c: [] for c in EVAL_HEADER if c != "returns"}
     for row in (row for row in rows if len(row) == len(header)):
+        step = csv_step(path, row)
+        if step > steps:
+            raise ValueError(f"{path}: step={row[0]!r}: expected at most the run's steps={steps}")
         for column, text in zip(header, row):
+            if column == "step" or column not in EVAL_HEADER:
+                continue
+            if not text and column in OPTIONAL_COLUMNS:  # the env has no such measure (speed, final pose)
+                values = [math.nan]
+            else:  # a bad or non-finite number: the run is left out of every table alike
+                values = []
+                with contextlib.suppress(ValueError):
+                    values = [float(t) for t in text.split()]
+                if not (values and (len(values) == 1 or column == "returns") and all(map(math.isfinite, values))):
+                    raise ValueError(f"{path}: {column}={text!r} in the row of step {step}: expected "
+                                     f"{'finite numbers' if column == 'returns' else 'a finite number'}")
             if column in evals:
-                try:
-                    evals[column].append(float(text) if text else math.nan)
-                except ValueError:
-                    raise ValueError(f"{path}: {column}={text!r} in the row of step {row[0]}: expected a "
-                                     "number") from None
+                evals[column].append(values[0])
+        evals["step"].append(step)
     evals = {c: np.array(values, dtype=np.int64 if c == "step" else float) for c, values in evals.items()}
     return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed, "steps": steps,
             "b_cut": None if b_cut is None else float(b_cut), "evals": evals}

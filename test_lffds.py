@@ -1299,6 +1299,32 @@ def test_files_of_wrong_types_or_non_finite_weights_are_refused_naming_them_and_
     assert hashes(run) == files
 
 
+def test_resume_refuses_a_csv_that_is_not_ours_naming_it_before_it_writes(tmp_path, finished_run):
+    """--resume with a garbage evals.csv or train.csv named no file and rewrote config.json first."""
+    for name, text in (("evals.csv", ",".join(lffds.EVAL_HEADER) + "\nabc,1,2,3,4,,,,,,5\n"),
+                       ("train.csv", "step,episode,return,length,failure\n151,1,0.5,151,0\n300.7,2,0.1,149,1\n"),
+                       ("train.csv", b"\xff\xfe\x00\x01 not text\n")):
+        run = tmp_path / f"run-{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(finished_run, run)
+        (run / name).write_bytes(text if isinstance(text, bytes) else text.encode())
+        files = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / name}: ")
+        assert hashes(run) == files  # config.json too
+
+
+def test_an_evaluation_row_holds_its_step_exactly_and_1e06_still_reads(tmp_path):
+    """Steps were written as %.6g: 1,234,567 as 1.23457e+06, and a resume after 1,000,000 steps failed on 1e+06."""
+    trainer = lffds.Trainer(lffds.Config(env="parking", extractor="ds", hidden=(16,), buffer_size=500, steps=2_000_000,
+                                         eval_episodes=1, device="cpu", out=str(tmp_path / "run")))
+    trainer.step = 1_234_567
+    trainer.evaluate()
+    assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1234567"]
+    with open(tmp_path / "run" / "evals.csv", "a") as f:
+        f.write("1e+06," + ",".join(["1"] * 10) + "\n")
+    trainer.files.start(trainer.cfg, 0, 1_000_000, {})  # as --resume at an evaluation of step 1,000,000
+    assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1e+06"]
+
+
 def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
     refused([*MINI, "--steps", "5", "--env-kw", "render_mode=human", "--out", tmp_path / "run"],
             "env_kw='render_mode=human' is not accepted: expected an env setting (--video or --render choose")
@@ -1830,11 +1856,33 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")  # good and longer
     err = capsys.readouterr().err
-    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a number",
+    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a finite number",
                   f"{cut / 'config.json'}: not a run's settings", f"{foreign / 'config.json'}: env=None",
                   f"{incomplete / 'evals.csv'}: missing"):
         assert f"warning: {words}" in err and err.count(words) == 1, (words, err)
     assert len(err.strip().splitlines()) == 4 and str(good) not in err and str(longer) not in err
+
+
+def test_report_leaves_a_run_with_a_bad_step_or_a_non_finite_number_out_of_every_table(tmp_path, capsys):
+    """A step of inf or 1e30 raised OverflowError, 300.7 was read as 300; nan in one run's last return_mean gave
+    Table II n=1 beside Table IV's n=2, 1e999 dropped Table II: now a warning names the file and the run is left out of
+    every table alike."""
+    root = tmp_path / "runs"
+    runs = [write_run(root, f"s{seed}", "parking", "ds", seed, {100_000: 5.0 + seed, 200_000: 6.0 + seed},
+                      pose=lambda i: (0.1, 0.05, 2.0, 0.95)) for seed in range(3)]
+    evals = runs[2] / "evals.csv"
+    good = evals.read_text()
+    for old, new, words in (("200000,2,8.0,", "200000,2,nan,", "return_mean='nan' in the row of step 200000"),
+                            ("200000,2,8.0,", "200000,2,1e999,", "return_mean='1e999'"),
+                            ("7.0 9.0", "7.0 inf", "returns='7.0 inf'"),
+                            ("200000,2,8.0,", "inf,2,8.0,", "step='inf' in a row: expected a whole number"),
+                            ("200000,2,8.0,", "300.7,2,8.0,", "step='300.7'"),
+                            ("200000,2,8.0,", "1e30,2,8.0,", "step='1e30': expected at most the run's steps=300000")):
+        evals.write_text(good.replace(old, new))
+        text = report(root, tmp_path / "out", n_boot=100)
+        assert f"warning: {evals}: {words}" in capsys.readouterr().err
+        assert "(n=2, 200k)" in table(text, "Table II")["DS"]["Parking"]
+        assert all("(n=2, 200k)" in row["DS"] for row in table(text, "Table IV").values())
 
 
 def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
