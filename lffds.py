@@ -1126,50 +1126,80 @@ def run_lock(folder, new):
         os.makedirs(folder, exist_ok=True)
     elif not os.path.isdir(folder):
         raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read ({folder} is no folder)")
-    path = os.path.join(folder, "lock")
-    lock_taken = False
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # outside training SIGTERM unwinds as Ctrl-C does
+    path, pid = os.path.join(folder, "lock"), os.getpid()
+    mine = f"{pid} {socket.gethostname()} {_process_identity(pid)}".strip() + "\n"
     try:
-        _take_lock(path)
-        lock_taken = True
+        _take_lock(path, mine)
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        if lock_taken:
-            os.unlink(path)
-        for made_folder in made:
-            with contextlib.suppress(OSError):  # not empty: a run's files are in it
-                os.rmdir(made_folder)
+        with _signals_ignored(), contextlib.suppress(ValueError):  # ValueError: a folder named lock, refused
+            if _read_lock(path) == mine:  # ours, if _take_lock got that far
+                os.unlink(path)
+            for made_folder in made:
+                with contextlib.suppress(OSError):  # not empty: a run's files are in it
+                    os.rmdir(made_folder)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _interrupt(signum, frame):
+    """SIGINT or SIGTERM while a command runs, outside training (main's handler): unwind as Ctrl-C does, the finally
+    blocks on the way removing the lock; from then on both signals are ignored, so that no second one cuts that short
+    or, in the interpreter's shutdown, changes the exit code."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
-def _take_lock(path):
-    """Create the lock file `path` with this process's PID and host, or refuse in one line naming its holder."""
+@contextlib.contextmanager
+def _signals_ignored():
+    """SIGINT and SIGTERM ignored while the block runs (one that comes then is lost): none cuts it in two."""
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _read_lock(path):
+    """The text of the lock file `path`; None if there is none (its holder has just removed it)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.read(1024)
+    except FileNotFoundError:
+        return None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: a folder, not a lock file: remove it if no process uses the run folder") from None
+
+
+def _take_lock(path, mine):
+    """Create the lock file `path` holding `mine`, or refuse in one line naming its holder, or saying what the file is
+    and how to clear it. A lock of a PID that has ended on this host is taken over with a note."""
     host = socket.gethostname()
-    mine = f"{os.getpid()} {host} {_process_identity(os.getpid())}".strip() + "\n"
     for attempt in range(2):
-        try:
+        with _signals_ignored(), contextlib.suppress(FileExistsError):  # whole, or not at all
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            with contextlib.suppress(FileNotFoundError):  # its holder may have just removed it
-                with open(path) as f:
-                    text = f.read()
-                pid, holder_host, identity = (text.split() + ["", "", ""])[:3]
-                if not (pid.isdigit() and holder_host):  # its holder is writing it, or it is not ours
-                    raise ValueError(f"{path}: the folder is in use by another process ({text.strip()!r} in its lock; "
-                                     "remove the lock if no process uses the folder)") from None
-                if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid), identity)):
-                    raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run "
-                                     "folder (remove the lock if that process is not an lffds run)") from None
-                print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
-                _remove_stale_lock(path, text)
+            with os.fdopen(fd, "w") as f:
+                f.write(mine)
+            return
+        text = _read_lock(path)
+        if text is None:  # its holder has just removed it
             continue
-        with os.fdopen(fd, "w") as f:
-            f.write(mine)
-        return
+        pid, holder_host, identity = (text.split() + ["", "", ""])[:3]
+        if not text.strip():
+            raise ValueError(f"{path}: an empty lock: a process is taking the folder now, or was killed as it did; "
+                             "remove the lock if no process uses the folder")
+        if not (pid.isascii() and pid.isdigit() and 0 < int(pid) < 2**31 and holder_host):
+            raise ValueError(f"{path}: not a lock of lffds ({text.strip()[:60]!r}: expected a process ID and a host); "
+                             "remove it if no process uses the folder")
+        if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid), identity)):
+            raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run folder "
+                             "(remove the lock if that process is not an lffds run)")
+        print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
+        with contextlib.suppress(FileNotFoundError):  # another process took it over first
+            _remove_stale_lock(path, text)
     raise ValueError(f"{path}: another process took the folder's lock at the same moment")
 
 
@@ -1203,9 +1233,8 @@ def _remove_stale_lock(path, text):
     must not remove the lock the first has just created."""
     aside = f"{path}.{os.getpid()}.stale"
     os.rename(path, aside)  # atomic: one process moves the stale lock
-    with open(aside) as f:
-        if f.read() != text:  # the lock of a process faster than this one: put it back
-            os.link(aside, path)
+    if _read_lock(aside) != text:  # the lock of a process faster than this one: put it back
+        os.link(aside, path)
     os.unlink(aside)
 
 
@@ -1324,12 +1353,13 @@ class Trainer:
     # -- around the loop ---------------------------------------------------------------------------------------------
     def train(self):
         """train_sac up to cfg.steps, then the last checkpoint and agent.pt. SIGINT or SIGTERM stops it after the
-        current step with a checkpoint (an evaluation at once; it is redone on resume). Returns the last evaluation's
-        mean return, or None when stopped before."""
+        current step with a checkpoint (an evaluation at once; it is redone on resume); once stopped, both signals are
+        left ignored, so that none cuts the stop short (main restores its caller's handlers). Returns the last
+        evaluation's mean return, or None when stopped before."""
         cfg = self.cfg
         self.progress = Progress(cfg.steps, self.step)
         self.progress.show(self.step, self.last_eval, self.episodes)
-        handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        handlers = {s: signal.signal(s, self.on_signal) for s in STOP_SIGNALS}
         try:
             train_sac(self)
             self.save()
@@ -1339,7 +1369,7 @@ class Trainer:
                              "model": self.agent.state_dict()}, self.files.agent, "lffds-agent")
         finally:
             for s, handler in handlers.items():
-                signal.signal(s, handler)
+                signal.signal(s, signal.SIG_IGN if self.stop_signal else handler)
         if finished:
             return self.last_eval
         redo = ", its evaluation is redone on resume" if self.eval_due() else ""
@@ -1662,16 +1692,25 @@ def keep_freed_pages():
 
 
 def main(argv=None):
-    keep_freed_pages()
-    parser = build_parser()
-    args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+    """The command line: the command's result, or SystemExit with the README's exit code: 2 refused (one line), 1 a
+    diverged run, 130 SIGINT or SIGTERM. While it runs, those signals are its own (_interrupt, Trainer.on_signal);
+    then its caller's handlers are back."""
+    handlers = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
     try:
-        return run_command(args, given_options)
-    except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    except FloatingPointError as e:  # a diverged run
-        parser.exit(1, f"{parser.prog}: {e}\n")
-    except KeyboardInterrupt:  # outside training: nothing to save
+        try:
+            keep_freed_pages()
+            parser = build_parser()
+            args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+            try:
+                return run_command(args, given_options)
+            except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
+                parser.exit(2, f"{parser.prog}: error: {e}\n")
+            except FloatingPointError as e:  # a diverged run
+                parser.exit(1, f"{parser.prog}: {e}\n")
+        finally:
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
+    except KeyboardInterrupt:  # outside training: nothing to save (a signal that cut an error's line short too)
         sys.exit(130)
 
 
@@ -2421,5 +2460,8 @@ def activations_command(paths, out):
 
 
 if __name__ == "__main__":
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C raises KeyboardInterrupt again
+    # Loaded: main takes SIGINT and SIGTERM over while it runs. Outside it they are ignored, so that none in the
+    # interpreter's shutdown (atexit callbacks, then the default handlers) changes main's exit code.
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
     main()

@@ -1243,6 +1243,27 @@ def test_help_lists_every_config_option_with_its_default():
     assert "(default: 0.95)" in text and "(default: 256)" in text
 
 
+def test_a_lock_that_is_not_a_runs_says_what_it_is_and_how_to_clear_it(tmp_path, finished_run):
+    """A PID beyond the C int (an OverflowError), empty, garbage, PID 0 or a folder: one line each, naming the lock
+    and saying to remove it; nothing changes. A PID in range that runs nothing is taken over."""
+    run, host = tmp_path / "run", socket.gethostname()
+    shutil.copytree(finished_run, run)
+    files = hashes(run)
+    for text, words in ((f"99999999999999999999 {host}\n", "not a lock of lffds ('99999999999999999999 "),
+                        ("", "an empty lock"), ("\x00garbage\xff", "not a lock of lffds"),
+                        (f"0 {host}\n", f"not a lock of lffds ('0 {host}': expected a process ID"),
+                        (f"-3 {host}\n", "not a lock of lffds")):
+        (run / "lock").write_text(text)
+        refused(["--resume", "--out", run], f"{run / 'lock'}: {words}", "remove")
+        assert (run / "lock").read_text() == text
+    (run / "lock").unlink()
+    (run / "lock").mkdir()
+    refused(["--resume", "--out", run], f"{run / 'lock'}: a folder, not a lock file: remove it")
+    (run / "lock").rmdir()
+    assert hashes(run) == files
+    (run / "lock").write_text(f"{2**31 - 1} {host}\n")  # no such process
+    _, _, err = run_cli("--resume", "--out", run)
+    assert f"taking over the lock of PID {2**31 - 1}, which has ended" in err and hashes(run) == files
 
 
 def test_sizes_that_cannot_be_allocated_or_would_run_for_ever_are_refused_at_start_by_name(tmp_path, finished_run):
@@ -1270,6 +1291,36 @@ def test_eval_takes_the_device_option(finished_run):
     assert rows[0] == rows[1] and "1 episodes from seed 0" in rows[0]
     if not torch.cuda.is_available():
         refused(["--eval", agent, "--device", "cuda"], "device='cuda' is not accepted: torch sees no CUDA device")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", ["folder", "training"])
+def test_sigint_every_few_ms_exits_130_with_no_traceback_and_no_lock_left(tmp_path, start):
+    """SIGINT every 2-5 ms from the moment the run folder appears (its setup, then the unwinding), or from the first
+    train.csv row (the stop, the checkpoint, the shutdown): exit 130, no traceback, no atexit noise, no lock left."""
+    rng = np.random.default_rng(0)
+    for attempt in range(3):
+        out = tmp_path / f"run{attempt}"
+        proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000", "--eval-every", "100000",
+                                 "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 120
+        while proc.poll() is None and time.time() < deadline and not (
+                out.is_dir() if start == "folder" else len(csv_lines(out / "train.csv")) > 1):
+            time.sleep(0.001)
+        while proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            time.sleep(rng.uniform(0.002, 0.005))
+        err = proc.stderr.read()
+        assert proc.returncode == 130 and "Traceback" not in err and "Exception ignored" not in err, err
+        assert not (out / "lock").exists() and not list(tmp_path.glob("*/*.tmp")), err
+        if start == "training":
+            assert "SIGINT: stopped at step" in err and lffds.load_file(out / "checkpoint.pt")["step"] > 0, err
+
+
+def csv_lines(path):
+    with contextlib.suppress(OSError):
+        return path.read_text().splitlines()
+    return []
 
 
 def test_files_of_wrong_types_or_non_finite_weights_are_refused_naming_them_and_write_nothing(tmp_path, finished_run):
