@@ -1604,15 +1604,26 @@ def list_extractors():
         env.close()
 
 
+def check_output_file(name, path, suffixes):
+    """Refuse, before any work, an output file `path` that does not end in one of `suffixes`, is a folder, or cannot be
+    written: a file named as write_atomic's temporary ones is made beside it and removed."""
+    _check(name, path, path.lower().endswith(suffixes), "a path ending in " + ", ".join(suffixes))
+    _check(name, path, not os.path.isdir(path), "a file, not a folder")
+    probe = f"{path}.{os.getpid()}.tmp"
+    try:
+        open(probe, "wb").close()
+        os.unlink(probe)
+    except OSError:
+        folder = os.path.dirname(os.path.abspath(path))
+        _check(name, path, False, f"a file in a folder that exists and can be written ({folder})")
+
+
 def eval_command(args, given_options):
     """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
     if args.render and args.video:
         raise ValueError("--render and --video cannot be combined: a window or a gif")
     if args.video:  # checked before the evaluation, not after it
-        folder = os.path.dirname(os.path.abspath(args.video))
-        _check("video", args.video, args.video.lower().endswith(".gif"), "a path ending in .gif")
-        _check("video", args.video, os.path.isdir(folder) and os.access(folder, os.W_OK),
-               f"a file in a folder that exists and can be written ({folder})")
+        check_output_file("video", args.video, (".gif",))
     render_mode = "human" if args.render else "rgb_array" if args.video else None
     changes = {k: given_options[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given_options}
     agent, cfg, env = load_agent(args.eval, render_mode, given_options.get("env_kw", ()), **changes)
@@ -2433,7 +2444,11 @@ def plot_activations(grids, extent, out_png):
 
 
 def activations_command(paths, out):
-    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour)."""
+    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour), written to `out` in
+    the format its suffix names."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    check_output_file("out", out, tuple("." + s for s in FigureCanvasBase.get_supported_filetypes()))
     grids, extent = {}, None
     for path in paths:
         agent, cfg, env = load_agent(path)

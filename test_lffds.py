@@ -1126,12 +1126,33 @@ def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path
     refused(["--eval", agent, "--video", tmp_path / "x.mp4"], "x.mp4' is not accepted: expected a path ending in .gif")
     refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], f"a folder that exists and can be written "
                                                                      f"({tmp_path / 'no'})")
+    (tmp_path / "dir.gif").mkdir()
+    refused(["--eval", agent, "--video", tmp_path / "dir.gif"], "expected a file, not a folder")
+    if os.path.isdir("/proc"):  # a folder that exists and passes os.access, but takes no new file
+        refused(["--eval", agent, "--video", "/proc/v.gif"], "video='/proc/v.gif' is not accepted: expected a file "
+                "in a folder that exists and can be written (/proc)")
 
 
 def test_activations_draws_every_agent_given(finished_run, tmp_path):
     agent = finished_run / "agent.pt"
     _, stdout, _ = run_cli("--activations", agent, agent, "--out", tmp_path / "fig7.png")
     assert "activations of DS (seed 0), DS (seed 0) #2" in stdout
+
+
+def test_activations_write_where_they_say_or_refuse_before_the_work(finished_run, tmp_path, monkeypatch):
+    """--out DIR (a folder) said it wrote DIR and wrote DIR.png."""
+    agent = finished_run / "agent.pt"
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder.png").mkdir()
+    real_load_agent = lffds.load_agent
+    monkeypatch.setattr(lffds, "load_agent", lambda *args, **kwargs: pytest.fail("loaded"))
+    for out, words in (("folder", "a path ending in .eps, .gif"), ("folder.png", "expected a file, not a folder"),
+                       ("no/fig.png", f"a file in a folder that exists and can be written ({tmp_path / 'no'})")):
+        refused(["--activations", agent, "--out", tmp_path / out], f"out='{tmp_path / out}' is not accepted", words)
+    monkeypatch.setattr(lffds, "load_agent", real_load_agent)
+    _, stdout, _ = run_cli("--activations", agent, "--out", tmp_path / "fig7.pdf")
+    assert stdout.startswith(f"{tmp_path / 'fig7.pdf'}: ") and (tmp_path / "fig7.pdf").read_bytes()[:4] == b"%PDF"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig7.pdf", "folder", "folder.png"]
 
 
 def test_torn_and_blank_csv_rows_break_neither_resume_nor_report(tmp_path, stopped_run):
