@@ -356,7 +356,7 @@ class CountryRoadEnv(gymnasium.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        if options:
+        if not (options is None or options == {}):
             raise ValueError(f"options={options!r}: CountryRoadEnv.reset accepts no options")
         track = self.track = make_track(self.np_random)
         self.car.reset(*track.centre[0], track.start_yaw)

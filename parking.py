@@ -186,7 +186,7 @@ class ParkingEnv(gymnasium.Env):
     |-------------------------|-----------------|--------------------------------------------------|
     | render_mode             | None            | "rgb_array" (H x W x 3 uint8 top view), "human"  |
     | x_max, y_max            | 20.0 m, 5.0 m   | scales of eq. (9); the paper's text: x_max 40.0  |
-    | c                       | 0.05            | weight of r_pose in eq. (8)                      |
+    | c                       | 0.05            | weight of r_pose in eq. (8); c x steps < 3.4e38  |
     | max_time, dt            | 15.0 s, 0.1 s   | truncation time (14.95: the text's 150 steps);   |
     |                         |                 | control and physics step                         |
     | steer_rate, steer_max   | 60 deg/s, pi/6  | steering rate (rad/s) and angle (rad) limits     |
@@ -220,6 +220,10 @@ class ParkingEnv(gymnasium.Env):
             raise ValueError(f"steer_max={steer_max!r}: expected below pi/2 rad")
         if max_time / dt > MAX_STEPS or episode_steps(max_time, dt) > MAX_STEPS:
             raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in max_time={max_time!r} s")
+        steps, float32_max = episode_steps(max_time, dt), float(np.finfo(np.float32).max)
+        if c * steps > float32_max:  # a return stays a float32 number, as agents store them
+            raise ValueError(f"c={c!r}: expected at most {float32_max / steps:.3g}, so that a return of up to c x "
+                             f"{steps} steps stays below float32's 3.4e38")
 
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / dt}

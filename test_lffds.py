@@ -3004,6 +3004,18 @@ def test_registration_keywords_and_their_validation():
             assert name in doc, f"keyword {name} is not documented"
 
 
+def test_a_reward_weight_whose_return_overflows_float32_is_refused_at_start(tmp_path, finished_run):
+    """c=1e308 wrote inf returns and nan std into evals.csv and trained on: refused before the env is made."""
+    with pytest.raises(ValueError, match=r"^c=1e\+308: expected at most 2.25e\+36, so that a return of up to c x 151 "):
+        parking.ParkingEnv(c=1e308)
+    with pytest.raises(ValueError, match="c x 1001 steps"):
+        parking.ParkingEnv(c=1e36, max_time=100.0, dt=0.1)
+    assert parking.ParkingEnv(c=2e36).c == 2e36
+    refused([*MINI, "--steps", "5", "--env-kw", "c=1e308", "--out", tmp_path / "run"], "c=1e+308: expected at most")
+    refused(["--eval", finished_run / "agent.pt", "--env-kw", "c=1e308"], "c=1e+308: expected at most")
+    assert not (tmp_path / "run").exists()
+
+
 def test_bad_actions_raise_and_out_of_range_is_clipped():
     env = parking.ParkingEnv()
     env.reset(seed=0)
@@ -3558,8 +3570,9 @@ def test_road_keywords_and_reset_options_are_validated():
         CountryRoadEnv(dt=1e-4)  # 600,000 steps
     CountryRoadEnv(dt=0.2, time_limit=20000.0)  # exactly 100,000 steps is accepted
     env = CountryRoadEnv()
-    with pytest.raises(ValueError, match="accepts no options"):
-        env.reset(options={"track": None})
+    for options in ({"track": None}, [], 0, ""):  # anything but None or {}, as Parking
+        with pytest.raises(ValueError, match="accepts no options"):
+            env.reset(options=options)
     env.reset(options={})
     env.reset(options=None)
 
