@@ -1418,7 +1418,8 @@ def test_every_finished_campaign_run_has_its_agent_committed():
         if rows and float(rows[-1]["step"]) >= json.loads(config.read_text())["steps"]:
             finished.append(config.parent.relative_to(HERE).as_posix())
     missing = [run for run in finished if f"{run}/agent.pt" not in tracked]
-    assert finished and not missing, f"finished campaign runs whose agent.pt is not committed: {missing}"
+    assert finished  # the campaign's runs are found
+    assert not missing, f"finished campaign runs whose agent.pt is not committed: {missing}"
     ignored = subprocess.run(["git", "-C", str(HERE), "check-ignore", "--no-index", "results/a-100k/run/agent.pt",
                               "results/a-100k/a-lffds-actor.pt", "runs/a/agent.pt", "results/a-100k/run/checkpoint.pt"],
                              capture_output=True, text=True).stdout.split()
