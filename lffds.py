@@ -6,11 +6,11 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
 The method reads top to bottom in one stretch, each name defined before it is used:
-    lines 69-217    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 220-284   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 287-464   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 467-584   the replay buffer: ReplayBuffer
-    lines 587-632   the training loop, train_sac: act, step, store, sample, update, evaluate
+    lines 70-262    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 265-329   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 332-509   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 512-629   the replay buffer: ReplayBuffer
+    lines 632-677   the training loop, train_sac: act, step, store, sample, update, evaluate
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
 make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
 around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
@@ -35,6 +35,7 @@ import hashlib
 import io
 import json
 import math
+import numbers
 import os
 import platform
 import signal
@@ -127,6 +128,37 @@ def _check_choice(name, value, choices):
     _check(name, value, value in choices, "one of " + ", ".join(choices))
 
 
+TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "True or False",
+              type(None): "None", tuple[int, ...]: "a list of integers",
+              tuple[str, ...]: "a list of strings"}
+
+
+def _check_type(name, value, kind):
+    """Refuse a value not of Config's type `kind` (X, X | None or tuple[X, ...]); an integer is
+    a number, a bool is neither."""
+    def of(value, kind):
+        if typing.get_origin(kind) is tuple:
+            item = typing.get_args(kind)[0]
+            return isinstance(value, (tuple, list)) and all(of(v, item) for v in value)
+        if kind in (int, float):
+            number = numbers.Integral if kind is int else numbers.Real
+            return isinstance(value, number) and not isinstance(value, bool)
+        return isinstance(value, kind)
+    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
+    _check(name, value, any(of(value, k) for k in kinds), " or ".join(map(TYPE_WORDS.get, kinds)))
+
+
+def _check_fits(name, value, nbytes, what):
+    """Refuse a value for which `what` alone would take nbytes, more than this machine's memory:
+    refused at start, not a failed allocation (or the OOM killer) later."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # the OS does not tell
+        return
+    _check(name, value, nbytes <= total, f"a value for which {what} fits in this machine's memory "
+           f"({nbytes / 2**30:,.3g} GiB of {total / 2**30:,.1f} GiB)")
+
+
 @dataclass
 class Config:
     env: str = _opt("parking", "environment: " + ", ".join(ENVS))
@@ -161,7 +193,10 @@ class Config:
     def resolved(self):
         """The config with b_cut, ou, eval_episodes, final_eval_episodes left None taken from
         ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and
-        values that cannot run or would fail hours in (a crash, non-finite actions)."""
+        values that cannot run or would fail hours in (a crash, non-finite actions, a size that
+        cannot be allocated)."""
+        for f in dataclasses.fields(self):
+            _check_type(f.name, getattr(self, f.name), f.type)
         for name, choices in CHOICES.items():
             _check_choice(name, getattr(self, name), choices)
         facts = ENV_FACTS[self.env]
@@ -182,6 +217,9 @@ class Config:
         float32_normal = ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha")
         for names, ok, accepted in (
                 (positive, lambda v: v > 0, "a positive integer"),
+                (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
+                 "at most 1,000,000 episodes"),
+                (("threads",), lambda v: v <= 1024, "at most 1,024 threads"),
                 (float32_normal, lambda v: FLOAT32_TINY <= v < FLOAT32_MAX,
                  f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
                 (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
@@ -192,6 +230,11 @@ class Config:
                 value = getattr(cfg, name)
                 _check(name, value, value is None or ok(value), accepted)
         _check("hidden", cfg.hidden, cfg.hidden and min(cfg.hidden) > 0, "positive sizes")
+        # at least: float32 weights of 3 heads (actor, twin critics) with gradients and Adam's 2
+        # moments, and of 2 target heads
+        h = cfg.hidden
+        _check_fits("hidden", h, 4 * 14 * (sum(map(math.prod, zip(h, h[1:]))) + h[0] + h[-1]),
+                    "the networks")
         env_overrides(cfg)
         return cfg
 
@@ -202,6 +245,8 @@ def env_overrides(cfg):
     for item in cfg.env_kw:
         key, sep, text = item.partition("=")
         _check("env_kw", item, sep == "=" and key.isidentifier(), "KEY=VALUE")
+        _check("env_kw", item, key != "render_mode", "an env setting (--video or --render choose "
+               "render_mode)")
         try:
             overrides[key] = json.loads(text)
         except json.JSONDecodeError:
@@ -823,6 +868,7 @@ FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "ev
              "lffds-agent": ("config", "step", "action_dim", "model"),
              "lffds-actor": ("config", "step", "action_dim", "actor")}  # what each kind of file holds
 FILE_KINDS = tuple(FILE_KEYS)
+FILE_COUNTS = {"step": 0, "action_dim": 1, "episodes": 0, "eval_step": 0, "warmup_end": 0}  # the lowest of each
 
 
 def pick_device(cfg):
@@ -909,12 +955,16 @@ class Run:
 
     def start(self, cfg, step, eval_step, origin):
         """config.json with the current settings and the `origin` of the run (see provenance), and the CSVs cut to the
-        rows the checkpoint has seen (a killed run writes the later ones again)."""
-        write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
+        rows the checkpoint has seen (a killed run writes the later ones again). The CSVs are read before any file is
+        written: one that is not ours is refused, naming it, and changes nothing."""
+        kept = {}
         for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
+            kept[path] = [header, *(r for r in rows if len(r) == len(header) and csv_step(path, r) <= last_step)]
+        write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
+        for path, rows in kept.items():
             text = io.StringIO()
-            csv.writer(text).writerows([header, *(r for r in rows if len(r) == len(header) and int(r[0]) <= last_step)])
+            csv.writer(text).writerows(rows)
             write_atomic(path, text.getvalue().encode())
 
     def append(self, path, row):
@@ -924,9 +974,22 @@ class Run:
 
 def csv_rows(path):
     """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed)."""
-    with open(path, newline="") as f:
-        text = f.read()
-    return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            text = f.read()
+        return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+    except (UnicodeDecodeError, csv.Error) as e:  # binary, or a NUL byte
+        raise ValueError(f"{path}: not a CSV file of lffds ({e})") from None
+
+
+def csv_step(path, row):
+    """The step of an evals.csv or train.csv row, a whole number (earlier evals.csv files wrote 1,000,000 as 1e+06), or
+    a one-line ValueError naming the file."""
+    with contextlib.suppress(ValueError):
+        step = float(row[0])
+        if step >= 0 and step.is_integer():  # not nan, inf, 300.7 or -1
+            return int(step)
+    raise ValueError(f"{path}: step={row[0]!r} in a row: expected a whole number of steps, as lffds writes")
 
 
 CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's commit names
@@ -957,12 +1020,19 @@ def config_dict(cfg):
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
-def config_from_dict(values, source="the command line"):
-    """The Config of config_dict's values (lists back to tuples)."""
+def config_from_dict(values, source=None):
+    """The Config of config_dict's values (lists back to tuples). Those of a file (`source`: its path) are checked at
+    once (Config.resolved), and a one-line ValueError names the file."""
     try:
-        return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+        cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
     except TypeError as e:  # a file of another lffds version
-        raise ValueError(f"{source}: not the settings of this lffds version ({e})") from None
+        raise ValueError(f"{source or 'the command line'}: not the settings of this lffds version ({e})") from None
+    if source:
+        try:
+            cfg.resolved()
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+    return cfg
 
 
 def write_atomic(path, *chunks):
@@ -1009,6 +1079,12 @@ def load_file(path, kinds=FILE_KINDS):
     missing = [k for k in FILE_KEYS[kind] if not isinstance(state, dict) or k not in state]
     if missing or not isinstance(state["config"], dict):
         raise ValueError(f"{path}: not a whole {kind} file: {', '.join(missing) or 'config'} missing or not a dict")
+    for key, lowest in FILE_COUNTS.items():
+        if key in state and not (type(state[key]) is int and state[key] >= lowest):
+            raise ValueError(f"{path}: {key}={state[key]!r} is not accepted: expected an integer >= {lowest}")
+    last_eval = state.get("last_eval")
+    if not (last_eval is None or type(last_eval) is float and math.isfinite(last_eval)):
+        raise ValueError(f"{path}: last_eval={last_eval!r} is not accepted: expected None or a finite number")
     return state
 
 
@@ -1027,11 +1103,14 @@ def read_config(path):
 
 
 def load_weights(module, weights, path):
-    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them."""
+    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them: weights that do not
+    fit, or that are not finite (lffds never saves a diverged state)."""
     try:
         module.load_state_dict(weights)
     except (RuntimeError, TypeError, AttributeError) as e:  # a weight missing, unexpected or of another shape
         raise ValueError(f"{path}: its weights do not fit its settings ({' '.join(str(e).split())})") from None
+    if not all(torch.isfinite(w).all() for w in module.state_dict().values() if w.is_floating_point()):
+        raise ValueError(f"{path}: its weights are not all finite (NaN or inf): not a state that lffds saves")
 
 
 @contextlib.contextmanager
@@ -1048,50 +1127,80 @@ def run_lock(folder, new):
         os.makedirs(folder, exist_ok=True)
     elif not os.path.isdir(folder):
         raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read ({folder} is no folder)")
-    path = os.path.join(folder, "lock")
-    lock_taken = False
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # outside training SIGTERM unwinds as Ctrl-C does
+    path, pid = os.path.join(folder, "lock"), os.getpid()
+    mine = f"{pid} {socket.gethostname()} {_process_identity(pid)}".strip() + "\n"
     try:
-        _take_lock(path)
-        lock_taken = True
+        _take_lock(path, mine)
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        if lock_taken:
-            os.unlink(path)
-        for made_folder in made:
-            with contextlib.suppress(OSError):  # not empty: a run's files are in it
-                os.rmdir(made_folder)
+        with _signals_ignored(), contextlib.suppress(ValueError):  # ValueError: a folder named lock, refused
+            if _read_lock(path) == mine:  # ours, if _take_lock got that far
+                os.unlink(path)
+            for made_folder in made:
+                with contextlib.suppress(OSError):  # not empty: a run's files are in it
+                    os.rmdir(made_folder)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _interrupt(signum, frame):
+    """SIGINT or SIGTERM while a command runs, outside training (main's handler): unwind as Ctrl-C does, the finally
+    blocks on the way removing the lock; from then on both signals are ignored, so that no second one cuts that short
+    or, in the interpreter's shutdown, changes the exit code."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
-def _take_lock(path):
-    """Create the lock file `path` with this process's PID and host, or refuse in one line naming its holder."""
+@contextlib.contextmanager
+def _signals_ignored():
+    """SIGINT and SIGTERM ignored while the block runs (one that comes then is lost): none cuts it in two."""
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _read_lock(path):
+    """The text of the lock file `path`; None if there is none (its holder has just removed it)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.read(1024)
+    except FileNotFoundError:
+        return None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: a folder, not a lock file: remove it if no process uses the run folder") from None
+
+
+def _take_lock(path, mine):
+    """Create the lock file `path` holding `mine`, or refuse in one line naming its holder, or saying what the file is
+    and how to clear it. A lock of a PID that has ended on this host is taken over with a note."""
     host = socket.gethostname()
-    mine = f"{os.getpid()} {host} {_process_identity(os.getpid())}".strip() + "\n"
     for attempt in range(2):
-        try:
+        with _signals_ignored(), contextlib.suppress(FileExistsError):  # whole, or not at all
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            with contextlib.suppress(FileNotFoundError):  # its holder may have just removed it
-                with open(path) as f:
-                    text = f.read()
-                pid, holder_host, identity = (text.split() + ["", "", ""])[:3]
-                if not (pid.isdigit() and holder_host):  # its holder is writing it, or it is not ours
-                    raise ValueError(f"{path}: the folder is in use by another process ({text.strip()!r} in its lock; "
-                                     "remove the lock if no process uses the folder)") from None
-                if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid), identity)):
-                    raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run "
-                                     "folder (remove the lock if that process is not an lffds run)") from None
-                print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
-                _remove_stale_lock(path, text)
+            with os.fdopen(fd, "w") as f:
+                f.write(mine)
+            return
+        text = _read_lock(path)
+        if text is None:  # its holder has just removed it
             continue
-        with os.fdopen(fd, "w") as f:
-            f.write(mine)
-        return
+        pid, holder_host, identity = (text.split() + ["", "", ""])[:3]
+        if not text.strip():
+            raise ValueError(f"{path}: an empty lock: a process is taking the folder now, or was killed as it did; "
+                             "remove the lock if no process uses the folder")
+        if not (pid.isascii() and pid.isdigit() and 0 < int(pid) < 2**31 and holder_host):
+            raise ValueError(f"{path}: not a lock of lffds ({text.strip()[:60]!r}: expected a process ID and a host); "
+                             "remove it if no process uses the folder")
+        if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid), identity)):
+            raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run folder "
+                             "(remove the lock if that process is not an lffds run)")
+        print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
+        with contextlib.suppress(FileNotFoundError):  # another process took it over first
+            _remove_stale_lock(path, text)
     raise ValueError(f"{path}: another process took the folder's lock at the same moment")
 
 
@@ -1125,10 +1234,19 @@ def _remove_stale_lock(path, text):
     must not remove the lock the first has just created."""
     aside = f"{path}.{os.getpid()}.stale"
     os.rename(path, aside)  # atomic: one process moves the stale lock
-    with open(aside) as f:
-        if f.read() != text:  # the lock of a process faster than this one: put it back
-            os.link(aside, path)
+    if _read_lock(aside) != text:  # the lock of a process faster than this one: put it back
+        os.link(aside, path)
     os.unlink(aside)
+
+
+def check_sizes(space, action_dim, batch_size, buffer_size=None):
+    """Refuse, naming the setting, a batch or a replay buffer (of observations of `space`) that alone would not fit
+    this machine's memory."""
+    obs_bytes = sum(4 * math.prod(s.shape) for s in space.spaces.values())  # float32
+    _check_fits("batch_size", batch_size, 2 * batch_size * obs_bytes, "a batch's observations")
+    if buffer_size is not None:  # ReplayBuffer's slots: an observation, action, reward, terminated and valid each
+        slots = buffer_size + buffer_size // 100 + 2
+        _check_fits("buffer_size", buffer_size, slots * (obs_bytes + 4 * action_dim + 9), "the replay buffer")
 
 
 class Trainer:
@@ -1146,9 +1264,10 @@ class Trainer:
                                  "choose another --out")
         overrides = env_overrides(cfg)
         self.env = make_env(cfg.env, **overrides)
+        space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
+        check_sizes(space, self.action_dim, cfg.batch_size, cfg.buffer_size)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
         self.eval_envs = [make_env(cfg.env, **overrides) for _ in range(n_eval)]
-        space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
         torch.manual_seed(cfg.seed)
         self.agent = make_sac(cfg, space, self.action_dim).to(self.device)
         self.buffer = ReplayBuffer(cfg.buffer_size, space, self.action_dim, seed=cfg.seed)
@@ -1218,27 +1337,30 @@ class Trainer:
         if self.step:
             set_rng_state(self.env.unwrapped.np_random, env_rng)
             self.obs, _ = self.env.reset()
-        if self.step and "data" not in state["buffer"]:
+        refill = self.step and "data" not in state["buffer"]
+        if refill:
             self.warmup_end = self.step + self.cfg.learning_starts
-            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
-                  "actions refill it before the updates go on", file=sys.stderr)
         now = provenance(self.device)
         started = read_config(self.files.config) if os.path.exists(self.files.config) else now
         origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
+        self.files.start(self.cfg, self.step, self.eval_step, origin)  # refuses CSVs that are not ours
+        if refill:
+            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
+                  "actions refill it before the updates go on", file=sys.stderr)
         if origin["commit"] != now["commit"]:
             print(f"{self.files.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
                   "config.json keeps the first", file=sys.stderr)
-        self.files.start(self.cfg, self.step, self.eval_step, origin)
 
     # -- around the loop ---------------------------------------------------------------------------------------------
     def train(self):
         """train_sac up to cfg.steps, then the last checkpoint and agent.pt. SIGINT or SIGTERM stops it after the
-        current step with a checkpoint (an evaluation at once; it is redone on resume). Returns the last evaluation's
-        mean return, or None when stopped before."""
+        current step with a checkpoint (an evaluation at once; it is redone on resume); once stopped, both signals are
+        left ignored, so that none cuts the stop short (main restores its caller's handlers). Returns the last
+        evaluation's mean return, or None when stopped before."""
         cfg = self.cfg
         self.progress = Progress(cfg.steps, self.step)
         self.progress.show(self.step, self.last_eval, self.episodes)
-        handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        handlers = {s: signal.signal(s, self.on_signal) for s in STOP_SIGNALS}
         try:
             train_sac(self)
             self.save()
@@ -1248,7 +1370,7 @@ class Trainer:
                              "model": self.agent.state_dict()}, self.files.agent, "lffds-agent")
         finally:
             for s, handler in handlers.items():
-                signal.signal(s, handler)
+                signal.signal(s, signal.SIG_IGN if self.stop_signal else handler)
         if finished:
             return self.last_eval
         redo = ", its evaluation is redone on resume" if self.eval_due() else ""
@@ -1278,8 +1400,8 @@ class Trainer:
         with contextlib.suppress(KeyboardInterrupt):
             row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
             self.evaluating = False
-            self.files.append(self.files.evals,
-                              [row[k] if isinstance(row[k], str) else f"{row[k]:.6g}" for k in EVAL_HEADER])
+            self.files.append(self.files.evals, [f"{v}" if isinstance(v, (str, int)) else f"{v:.6g}"
+                                                 for v in map(row.get, EVAL_HEADER)])  # steps exact
             self.last_eval = float(row["return_mean"])
             self.eval_step = self.step
 
@@ -1337,23 +1459,27 @@ class Progress:
               flush=True)
 
 
-def load_agent(path, device="cpu", render_mode=None, env_kw=(), **changes):
-    """The agent of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other fields
-    replaced by `changes`) and its env. An actor file holds the policy alone: its critics keep their initial weights."""
-    return agent_of_state(load_file(path), path, device, render_mode, env_kw, **changes)
+def load_agent(path, render_mode=None, env_kw=(), **changes):
+    """The agent (on the CPU) of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other
+    fields replaced by `changes`, e.g. device) and its env. An actor file holds the policy alone: its critics keep
+    their initial weights."""
+    return agent_of_state(load_file(path), path, render_mode, env_kw, **changes)
 
 
-def agent_of_state(state, path, device="cpu", render_mode=None, env_kw=(), **changes):
+def agent_of_state(state, path, render_mode=None, env_kw=(), **changes):
     """load_agent's work on a state already loaded from `path`."""
     saved = config_from_dict(state["config"], path)
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
+    if state["action_dim"] != env.action_space.shape[0]:
+        raise ValueError(f"{path}: action_dim={state['action_dim']} does not fit {cfg.env}, whose actions have "
+                         f"{env.action_space.shape[0]} dimensions")
     agent = make_sac(cfg, env.observation_space, state["action_dim"])
     if "actor" in state:
         load_weights(agent.actor, state["actor"], path)
     else:
         load_weights(agent, state["model"], path)
-    return agent.to(device), cfg, env
+    return agent, cfg, env
 
 
 def export_actor(path, out):
@@ -1451,6 +1577,7 @@ def resume_config(settings, folder):
     run = Run(folder)
     state = load_file(run.checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
+    config_from_dict(saved, run.checkpoint)  # its settings, checked
     if os.path.exists(run.config):  # absent only when the run was killed before it wrote its first rows
         written = read_config(run.config)
         foreign = [f"{k} (checkpoint: {saved.get(k)!r}, config.json: {written.get(k)!r})" for k in SETTINGS
@@ -1463,7 +1590,7 @@ def resume_config(settings, folder):
         raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
                          f"{', '.join(map(flag, RESUMABLE))} may change")
     resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
-    cfg = config_from_dict({**saved, **resumable, "out": folder}, Run(folder).checkpoint).resolved()
+    cfg = config_from_dict({**saved, **resumable, "out": folder}).resolved()
     if state["step"] > cfg.steps:
         raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
     return cfg, state
@@ -1478,18 +1605,29 @@ def list_extractors():
         env.close()
 
 
+def check_output_file(name, path, suffixes):
+    """Refuse, before any work, an output file `path` that does not end in one of `suffixes`, is a folder, or cannot be
+    written: a file named as write_atomic's temporary ones is made beside it and removed."""
+    _check(name, path, path.lower().endswith(suffixes), "a path ending in " + ", ".join(suffixes))
+    _check(name, path, not os.path.isdir(path), "a file, not a folder")
+    probe = f"{path}.{os.getpid()}.tmp"
+    try:
+        open(probe, "wb").close()
+        os.unlink(probe)
+    except OSError:
+        folder = os.path.dirname(os.path.abspath(path))
+        _check(name, path, False, f"a file in a folder that exists and can be written ({folder})")
+
+
 def eval_command(args, given_options):
     """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
     if args.render and args.video:
         raise ValueError("--render and --video cannot be combined: a window or a gif")
     if args.video:  # checked before the evaluation, not after it
-        folder = os.path.dirname(os.path.abspath(args.video))
-        _check("video", args.video, args.video.lower().endswith(".gif"), "a path ending in .gif")
-        _check("video", args.video, os.path.isdir(folder) and os.access(folder, os.W_OK),
-               f"a file in a folder that exists and can be written ({folder})")
+        check_output_file("video", args.video, (".gif",))
     render_mode = "human" if args.render else "rgb_array" if args.video else None
     changes = {k: given_options[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given_options}
-    agent, cfg, env = load_agent(args.eval, "cpu", render_mode, given_options.get("env_kw", ()), **changes)
+    agent, cfg, env = load_agent(args.eval, render_mode, given_options.get("env_kw", ()), **changes)
     if given_options.get("env", cfg.env) != cfg.env:
         raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given_options['env']} does not match")
     device = pick_device(cfg)
@@ -1566,16 +1704,25 @@ def keep_freed_pages():
 
 
 def main(argv=None):
-    keep_freed_pages()
-    parser = build_parser()
-    args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+    """The command line: the command's result, or SystemExit with the README's exit code: 2 refused (one line), 1 a
+    diverged run, 130 SIGINT or SIGTERM. While it runs, those signals are its own (_interrupt, Trainer.on_signal);
+    then its caller's handlers are back."""
+    handlers = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
     try:
-        return run_command(args, given_options)
-    except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
-    except FloatingPointError as e:  # a diverged run
-        parser.exit(1, f"{parser.prog}: {e}\n")
-    except KeyboardInterrupt:  # outside training: nothing to save
+        try:
+            keep_freed_pages()
+            parser = build_parser()
+            args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+            try:
+                return run_command(args, given_options)
+            except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
+                parser.exit(2, f"{parser.prog}: error: {e}\n")
+            except FloatingPointError as e:  # a diverged run
+                parser.exit(1, f"{parser.prog}: {e}\n")
+        finally:
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
+    except KeyboardInterrupt:  # outside training: nothing to save (a signal that cut an error's line short too)
         sys.exit(130)
 
 
@@ -1609,6 +1756,8 @@ HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
 HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
+HIGHWAY_VEHICLE_TYPES = tuple(f"highway_env.vehicle.behavior.{name}Vehicle"  # IDMVehicle and its subclasses
+                              for name in ("IDM", "Linear", "Aggressive", "Defensive"))
 HIGHWAY_VALUES = {  # key: (type, lowest, highest): highway-env fails below; above, a step or a reset would crawl
     "lanes_count": (int, 1, 100), "vehicles_count": (int, 0, 10_000), "controlled_vehicles": (int, 1, 1),  # one ego
     "simulation_frequency": (int, 1, 1000), "policy_frequency": (int, 1, 1000),  # Hz
@@ -1626,7 +1775,10 @@ def highway_config(sim_defaults, overrides):
         if key not in sim_defaults:
             raise ValueError(f"{key}={value!r}: expected a highway-env config key, one of "
                              f"{', '.join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))}")
+        if key == "other_vehicles_type":  # highway-env imports it by name: only its own classes, never a module
+            _check_choice(key, value, HIGHWAY_VEHICLE_TYPES)
         if key == "action":
+            _check(key, value, isinstance(value, dict), "a JSON object of ContinuousAction settings")
             value = dict(config["action"], **value)
             if value.get("type") != "ContinuousAction" or not (value.get("longitudinal") and value.get("lateral")):
                 raise ValueError(f"action={value!r}: expected a ContinuousAction with longitudinal and lateral control")
@@ -1832,7 +1984,8 @@ class HighwayEnv(gymnasium.Env):
     ## Arguments
     `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
     "human"; other keywords override highway-env's config (e.g. `vehicles_count`, `duration`); an unknown key raises
-    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError.
+    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError;
+    `other_vehicles_type`, which highway-env imports by name, must be one of HIGHWAY_VEHICLE_TYPES (its own).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -1995,12 +2148,14 @@ def bench(cfg, seconds=10.0):
     """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
     observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
-    _check("bench_seconds", seconds, seconds > 0 and math.isfinite(seconds), "a positive number of seconds")
+    _check("bench_seconds", seconds, 0 < seconds <= 86_400, "a positive number of seconds, at most a day")
     device = pick_device(cfg)
     env = make_env(cfg.env, **env_overrides(cfg))
     action_dim = env.action_space.shape[0]
+    check_sizes(env.observation_space, action_dim, cfg.batch_size)
+    capacity = max(20_000, 2 * cfg.batch_size)  # it fills to two batches
     rng = np.random.default_rng(cfg.seed)
-    buffer = ReplayBuffer(20_000, env.observation_space, action_dim, seed=cfg.seed)
+    buffer = ReplayBuffer(capacity, env.observation_space, action_dim, seed=cfg.seed)
     obs, _ = env.reset(seed=cfg.seed)
     n, env_time, t0 = 0, 0.0, time.perf_counter()
     while time.perf_counter() - t0 < seconds / 2 or len(buffer) < 2 * cfg.batch_size:
@@ -2077,6 +2232,7 @@ def highway_env_rate(seed, seconds):
 REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}  # Table II's columns
 REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS", "siren": "SIREN+DS",
                  "lffds": "LFF-DS"}  # the tables' rows, in order
+OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")  # of evals.csv: empty on envs without them
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 # (X, Y) of P(X > Y): the pairs the paper compares in Tables II and V
 IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"), ("ds", "cnn"),
@@ -2175,15 +2331,26 @@ def _load_run(folder):
     header, *rows = csv_rows(path) or [EVAL_HEADER]
     if not set(EVAL_HEADER) <= set(header):
         raise ValueError(f"{path}: columns {', '.join(header)}: expected {', '.join(EVAL_HEADER)}")
-    evals = {c: [] for c in header if c != "returns"}
+    evals = {c: [] for c in EVAL_HEADER if c != "returns"}
     for row in (row for row in rows if len(row) == len(header)):
+        step = csv_step(path, row)
+        if step > steps:
+            raise ValueError(f"{path}: step={row[0]!r}: expected at most the run's steps={steps}")
         for column, text in zip(header, row):
+            if column == "step" or column not in EVAL_HEADER:
+                continue
+            if not text and column in OPTIONAL_COLUMNS:  # the env has no such measure (speed, final pose)
+                values = [math.nan]
+            else:  # a bad or non-finite number: the run is left out of every table alike
+                values = []
+                with contextlib.suppress(ValueError):
+                    values = [float(t) for t in text.split()]
+                if not (values and (len(values) == 1 or column == "returns") and all(map(math.isfinite, values))):
+                    raise ValueError(f"{path}: {column}={text!r} in the row of step {step}: expected "
+                                     f"{'finite numbers' if column == 'returns' else 'a finite number'}")
             if column in evals:
-                try:
-                    evals[column].append(float(text) if text else math.nan)
-                except ValueError:
-                    raise ValueError(f"{path}: {column}={text!r} in the row of step {row[0]}: expected a "
-                                     "number") from None
+                evals[column].append(values[0])
+        evals["step"].append(step)
     evals = {c: np.array(values, dtype=np.int64 if c == "step" else float) for c, values in evals.items()}
     return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed, "steps": steps,
             "b_cut": None if b_cut is None else float(b_cut), "evals": evals}
@@ -2297,7 +2464,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
     figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
     Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
-    _check("n_boot", n_boot, isinstance(n_boot, int) and n_boot > 0, "a positive integer")
+    _check("n_boot", n_boot, isinstance(n_boot, int) and 0 < n_boot <= 10**7, "a positive integer, at most 10^7")
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
@@ -2453,7 +2620,11 @@ def plot_activations(grids, extent, out_png):
 
 
 def activations_command(paths, out):
-    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour)."""
+    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour), written to `out` in
+    the format its suffix names."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    check_output_file("out", out, tuple("." + s for s in FigureCanvasBase.get_supported_filetypes()))
     grids, extent = {}, None
     for path in paths:
         agent, cfg, env = load_agent(path)
@@ -2480,5 +2651,8 @@ def activations_command(paths, out):
 
 
 if __name__ == "__main__":
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # loaded: Ctrl-C raises KeyboardInterrupt again
+    # Loaded: main takes SIGINT and SIGTERM over while it runs. Outside it they are ignored, so that none in the
+    # interpreter's shutdown (atexit callbacks, then the default handlers) changes main's exit code.
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
     main()

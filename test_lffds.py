@@ -956,7 +956,7 @@ class RunsCode:
 def test_a_file_of_another_lffds_version_is_refused_by_name(tmp_path):
     """A whole file whose settings this version does not know: one line naming it, for --eval and --resume."""
     state = {key: 0 for key in lffds.FILE_KEYS["lffds-checkpoint"]}
-    state["config"] = {"env": "parking", "a_setting_of_another_version": 1}
+    state.update(action_dim=2, last_eval=None, config={"env": "parking", "a_setting_of_another_version": 1})
     lffds.save_atomic(state, str(tmp_path / "agent.pt"), "lffds-agent")
     refused(["--eval", tmp_path / "agent.pt"], "agent.pt: not the settings of this lffds version")
     lffds.save_atomic(state, str(tmp_path / "checkpoint.pt"), "lffds-checkpoint")
@@ -1127,12 +1127,33 @@ def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path
     refused(["--eval", agent, "--video", tmp_path / "x.mp4"], "x.mp4' is not accepted: expected a path ending in .gif")
     refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], f"a folder that exists and can be written "
                                                                      f"({tmp_path / 'no'})")
+    (tmp_path / "dir.gif").mkdir()
+    refused(["--eval", agent, "--video", tmp_path / "dir.gif"], "expected a file, not a folder")
+    if os.path.isdir("/proc"):  # a folder that exists and passes os.access, but takes no new file
+        refused(["--eval", agent, "--video", "/proc/v.gif"], "video='/proc/v.gif' is not accepted: expected a file "
+                "in a folder that exists and can be written (/proc)")
 
 
 def test_activations_draws_every_agent_given(finished_run, tmp_path):
     agent = finished_run / "agent.pt"
     _, stdout, _ = run_cli("--activations", agent, agent, "--out", tmp_path / "fig7.png")
     assert "activations of DS (seed 0), DS (seed 0) #2" in stdout
+
+
+def test_activations_write_where_they_say_or_refuse_before_the_work(finished_run, tmp_path, monkeypatch):
+    """--out DIR (a folder) said it wrote DIR and wrote DIR.png."""
+    agent = finished_run / "agent.pt"
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder.png").mkdir()
+    real_load_agent = lffds.load_agent
+    monkeypatch.setattr(lffds, "load_agent", lambda *args, **kwargs: pytest.fail("loaded"))
+    for out, words in (("folder", "a path ending in .eps, .gif"), ("folder.png", "expected a file, not a folder"),
+                       ("no/fig.png", f"a file in a folder that exists and can be written ({tmp_path / 'no'})")):
+        refused(["--activations", agent, "--out", tmp_path / out], f"out='{tmp_path / out}' is not accepted", words)
+    monkeypatch.setattr(lffds, "load_agent", real_load_agent)
+    _, stdout, _ = run_cli("--activations", agent, "--out", tmp_path / "fig7.pdf")
+    assert stdout.startswith(f"{tmp_path / 'fig7.pdf'}: ") and (tmp_path / "fig7.pdf").read_bytes()[:4] == b"%PDF"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig7.pdf", "folder", "folder.png"]
 
 
 def test_torn_and_blank_csv_rows_break_neither_resume_nor_report(tmp_path, stopped_run):
@@ -1242,6 +1263,168 @@ def test_help_lists_every_config_option_with_its_default():
     for f in lffds.dataclasses.fields(lffds.Config):
         assert "--" + f.name.replace("_", "-") in text
     assert "(default: 0.95)" in text and "(default: 256)" in text
+
+
+def test_a_lock_that_is_not_a_runs_says_what_it_is_and_how_to_clear_it(tmp_path, finished_run):
+    """A PID beyond the C int (an OverflowError), empty, garbage, PID 0 or a folder: one line each, naming the lock
+    and saying to remove it; nothing changes. A PID in range that runs nothing is taken over."""
+    run, host = tmp_path / "run", socket.gethostname()
+    shutil.copytree(finished_run, run)
+    files = hashes(run)
+    for text, words in ((f"99999999999999999999 {host}\n", "not a lock of lffds ('99999999999999999999 "),
+                        ("", "an empty lock"), ("\x00garbage\xff", "not a lock of lffds"),
+                        (f"0 {host}\n", f"not a lock of lffds ('0 {host}': expected a process ID"),
+                        (f"-3 {host}\n", "not a lock of lffds")):
+        (run / "lock").write_text(text)
+        refused(["--resume", "--out", run], f"{run / 'lock'}: {words}", "remove")
+        assert (run / "lock").read_text() == text
+    (run / "lock").unlink()
+    (run / "lock").mkdir()
+    refused(["--resume", "--out", run], f"{run / 'lock'}: a folder, not a lock file: remove it")
+    (run / "lock").rmdir()
+    assert hashes(run) == files
+    (run / "lock").write_text(f"{2**31 - 1} {host}\n")  # no such process
+    _, _, err = run_cli("--resume", "--out", run)
+    assert f"taking over the lock of PID {2**31 - 1}, which has ended" in err and hashes(run) == files
+
+
+def test_sizes_that_cannot_be_allocated_or_would_run_for_ever_are_refused_at_start_by_name(tmp_path, finished_run):
+    huge = str(10**23)
+    for args, name in ((["--hidden", "99999999999999999999999"], "hidden=(99999999999999999999999,)"),
+                       (["--hidden", "99999999999"], "hidden=(99999999999,)"), (["--hidden", "64", huge], "hidden="),
+                       (["--batch-size", huge], "batch_size="), (["--buffer-size", huge], "buffer_size="),
+                       (["--eval-episodes", huge], "eval_episodes="), (["--final-eval-episodes", huge],
+                                                                        "final_eval_episodes="),
+                       (["--threads", huge], "threads="), (["--threads", "2147483647"], "threads=")):
+        refused([*MINI, "--steps", "5", *args, "--out", tmp_path / "run"], f"{name}", "is not accepted: expected")
+    assert not (tmp_path / "run").exists()
+    refused(["--env", "parking", "--bench", "--bench-seconds", "1e23"], "bench_seconds=1e+23 is not accepted")
+    refused(["--env", "parking", "--bench", "--batch-size", huge], f"batch_size={huge} is not accepted")
+    refused(["--eval", finished_run / "agent.pt", "--eval-episodes", huge], f"eval_episodes={huge} is not accepted")
+    refused(["--eval", finished_run / "agent.pt", "--threads", huge], f"threads={huge} is not accepted")
+    root, _ = make_runs(tmp_path)
+    refused(["--report", root, "--out", tmp_path / "report", "--n-boot", huge], f"n_boot={huge} is not accepted")
+
+
+def test_eval_takes_the_device_option(finished_run):
+    """--device on --eval failed with `load_agent() got multiple values for argument 'device'`."""
+    agent = finished_run / "agent.pt"
+    rows = [run_cli("--eval", agent, "--eval-episodes", "1", "--device", device)[1] for device in ("cpu", "auto")]
+    assert rows[0] == rows[1] and "1 episodes from seed 0" in rows[0]
+    if not torch.cuda.is_available():
+        refused(["--eval", agent, "--device", "cuda"], "device='cuda' is not accepted: torch sees no CUDA device")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", ["folder", "training"])
+def test_sigint_every_few_ms_exits_130_with_no_traceback_and_no_lock_left(tmp_path, start):
+    """SIGINT every 2-5 ms from the moment the run folder appears (its setup, then the unwinding), or from the first
+    train.csv row (the stop, the checkpoint, the shutdown): exit 130, no traceback, no atexit noise, no lock left."""
+    rng = np.random.default_rng(0)
+    for attempt in range(3):
+        out = tmp_path / f"run{attempt}"
+        proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000", "--eval-every", "100000",
+                                 "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 120
+        while proc.poll() is None and time.time() < deadline and not (
+                out.is_dir() if start == "folder" else len(csv_lines(out / "train.csv")) > 1):
+            time.sleep(0.001)
+        while proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            time.sleep(rng.uniform(0.002, 0.005))
+        err = proc.stderr.read()
+        assert proc.returncode == 130 and "Traceback" not in err and "Exception ignored" not in err, err
+        assert not (out / "lock").exists() and not list(tmp_path.glob("*/*.tmp")), err
+        if start == "training":
+            assert "SIGINT: stopped at step" in err and lffds.load_file(out / "checkpoint.pt")["step"] > 0, err
+
+
+def csv_lines(path):
+    with contextlib.suppress(OSError):
+        return path.read_text().splitlines()
+    return []
+
+
+def test_files_of_wrong_types_or_non_finite_weights_are_refused_naming_them_and_write_nothing(tmp_path, finished_run):
+    """--export-actor of a step "abc" wrote the actor and then failed; of NaN weights it succeeded; a wrong-typed
+    action_dim or gamma named no file."""
+    agent, out = lffds.load_file(finished_run / "agent.pt"), tmp_path / "actor.pt"
+    nan_weights = {k: torch.full_like(v, math.nan) if v.is_floating_point() else v for k, v in agent["model"].items()}
+    for name, state, words in (("step.pt", {**agent, "step": "abc"}, "step='abc' is not accepted: expected an integer"),
+                               ("nan.pt", {**agent, "model": nan_weights}, "its weights are not all finite"),
+                               ("dim.pt", {**agent, "action_dim": "2"}, "action_dim='2' is not accepted"),
+                               ("dim3.pt", {**agent, "action_dim": 3}, "action_dim=3 does not fit parking"),
+                               ("gamma.pt", {**agent, "config": {**agent["config"], "gamma": "abc"}},
+                                "gamma='abc' is not accepted: expected a number"),
+                               ("hidden.pt", {**agent, "config": {**agent["config"], "hidden": [16, "x"]}},
+                                "hidden=(16, 'x') is not accepted: expected a list of integers")):
+        lffds.save_atomic(state, str(tmp_path / name), "lffds-agent")
+        for command in (["--export-actor", tmp_path / name, "--out", out], ["--eval", tmp_path / name]):
+            refused(command, f"{tmp_path / name}: {words}")
+        assert not out.exists()
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    checkpoint = lffds.load_file(run / "checkpoint.pt")
+    lffds.save_atomic({**checkpoint, "config": {**checkpoint["config"], "gamma": "abc"}}, str(run / "checkpoint.pt"),
+                      "lffds-checkpoint")
+    files = hashes(run)
+    refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'}: gamma='abc' is not accepted")
+    assert hashes(run) == files
+
+
+def test_resume_refuses_a_csv_that_is_not_ours_naming_it_before_it_writes(tmp_path, finished_run):
+    """--resume with a garbage evals.csv or train.csv named no file and rewrote config.json first."""
+    for name, text in (("evals.csv", ",".join(lffds.EVAL_HEADER) + "\nabc,1,2,3,4,,,,,,5\n"),
+                       ("train.csv", "step,episode,return,length,failure\n151,1,0.5,151,0\n300.7,2,0.1,149,1\n"),
+                       ("train.csv", b"\xff\xfe\x00\x01 not text\n")):
+        run = tmp_path / f"run-{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(finished_run, run)
+        (run / name).write_bytes(text if isinstance(text, bytes) else text.encode())
+        files = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / name}: ")
+        assert hashes(run) == files  # config.json too
+
+
+def test_an_evaluation_row_holds_its_step_exactly_and_1e06_still_reads(tmp_path):
+    """Steps were written as %.6g: 1,234,567 as 1.23457e+06, and a resume after 1,000,000 steps failed on 1e+06."""
+    trainer = lffds.Trainer(lffds.Config(env="parking", extractor="ds", hidden=(16,), buffer_size=500, steps=2_000_000,
+                                         eval_episodes=1, device="cpu", out=str(tmp_path / "run")))
+    trainer.step = 1_234_567
+    trainer.evaluate()
+    assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1234567"]
+    with open(tmp_path / "run" / "evals.csv", "a") as f:
+        f.write("1e+06," + ",".join(["1"] * 10) + "\n")
+    trainer.files.start(trainer.cfg, 0, 1_000_000, {})  # as --resume at an evaluation of step 1,000,000
+    assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1e+06"]
+
+
+def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
+    refused([*MINI, "--steps", "5", "--env-kw", "render_mode=human", "--out", tmp_path / "run"],
+            "env_kw='render_mode=human' is not accepted: expected an env setting (--video or --render choose")
+    refused(["--eval", finished_run / "agent.pt", "--env-kw", "render_mode=rgb_array"], "env_kw='render_mode=")
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_train_csv(tmp_path):
+    """`campaign.sh status` with an empty CAMPAIGN called the committed runs "not started", and a run with evals.csv
+    but no train.csv printed a tail: error."""
+    script = HERE / "results" / "campaign.sh"
+    status = lambda: subprocess.run(["bash", str(script), "status"], env={**os.environ, "CAMPAIGN": str(tmp_path)},
+                                    capture_output=True, text=True, timeout=60)
+    done = lambda run: (HERE / "results" / f"{run.split('-')[0]}-100k" / run / "agent.pt").is_file()
+    proc = status()
+    states = dict(line.split(None, 1) for line in proc.stdout.splitlines())
+    assert proc.returncode == 0 and not proc.stderr and any(map(done, states)), proc.stderr
+    assert all((state == "done") == done(run) and state in ("done", "not started") for run, state in states.items())
+    partial = next((run for run in states if not done(run)), None)
+    if partial:  # one the campaign has not finished yet
+        (tmp_path / partial).mkdir()
+        (tmp_path / partial / "evals.csv").write_text(HEADER + "\n10000,1,2.5,0,0,,,,,,2.5\n")
+        proc = status()
+        assert not proc.stderr and f"{partial} " in proc.stdout, proc.stderr
+        assert dict(line.split(None, 1) for line in proc.stdout.splitlines())[partial] == (
+            "at step 0 (last episode end); last evaluation (step,return): 10000,2.5")
 
 
 # =============================================================================================
@@ -1754,11 +1937,33 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")  # good and longer
     err = capsys.readouterr().err
-    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a number",
+    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a finite number",
                   f"{cut / 'config.json'}: not a run's settings", f"{foreign / 'config.json'}: env=None",
                   f"{incomplete / 'evals.csv'}: missing"):
         assert f"warning: {words}" in err and err.count(words) == 1, (words, err)
     assert len(err.strip().splitlines()) == 4 and str(good) not in err and str(longer) not in err
+
+
+def test_report_leaves_a_run_with_a_bad_step_or_a_non_finite_number_out_of_every_table(tmp_path, capsys):
+    """A step of inf or 1e30 raised OverflowError, 300.7 was read as 300; nan in one run's last return_mean gave
+    Table II n=1 beside Table IV's n=2, 1e999 dropped Table II: now a warning names the file and the run is left out of
+    every table alike."""
+    root = tmp_path / "runs"
+    runs = [write_run(root, f"s{seed}", "parking", "ds", seed, {100_000: 5.0 + seed, 200_000: 6.0 + seed},
+                      pose=lambda i: (0.1, 0.05, 2.0, 0.95)) for seed in range(3)]
+    evals = runs[2] / "evals.csv"
+    good = evals.read_text()
+    for old, new, words in (("200000,2,8.0,", "200000,2,nan,", "return_mean='nan' in the row of step 200000"),
+                            ("200000,2,8.0,", "200000,2,1e999,", "return_mean='1e999'"),
+                            ("7.0 9.0", "7.0 inf", "returns='7.0 inf'"),
+                            ("200000,2,8.0,", "inf,2,8.0,", "step='inf' in a row: expected a whole number"),
+                            ("200000,2,8.0,", "300.7,2,8.0,", "step='300.7'"),
+                            ("200000,2,8.0,", "1e30,2,8.0,", "step='1e30': expected at most the run's steps=300000")):
+        evals.write_text(good.replace(old, new))
+        text = report(root, tmp_path / "out", n_boot=100)
+        assert f"warning: {evals}: {words}" in capsys.readouterr().err
+        assert "(n=2, 200k)" in table(text, "Table II")["DS"]["Parking"]
+        assert all("(n=2, 200k)" in row["DS"] for row in table(text, "Table IV").values())
 
 
 def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
@@ -2260,6 +2465,30 @@ def test_highway_refuses_values_it_cannot_run_by_name(tmp_path):
             "policy_frequency=0: expected an integer from 1 to 1000")
     assert not (tmp_path / "run").exists()  # refused before the run folder is written
     HighwayEnv(policy_frequency=5, simulation_frequency=5, duration=20, initial_lane_id=3)
+
+
+def test_highway_vehicle_types_come_from_highway_envs_own_and_a_file_imports_no_module(tmp_path, monkeypatch):
+    """highway-env imports other_vehicles_type by name: an actor file (or --env-kw) naming any module ran its code;
+    now only highway-env's own IDM vehicle classes are accepted, anything else refused before the simulator is made."""
+    marker = tmp_path / "imported"
+    (tmp_path / "lffds_probe_module.py").write_text(f"open({str(marker)!r}, 'w').close()\nclass X: pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))  # importable, not imported
+    assert importlib.util.find_spec("lffds_probe_module") is not None
+    cfg = lffds.Config(env="highway", env_kw=("other_vehicles_type=lffds_probe_module.X",))
+    actor = tmp_path / "actor.pt"
+    lffds.save_atomic({"config": lffds.config_dict(cfg), "step": 0, "action_dim": 2, "actor": {}}, str(actor),
+                      "lffds-actor")
+    refused(["--eval", actor], "other_vehicles_type='lffds_probe_module.X' is not accepted: expected one of "
+            "highway_env.vehicle.behavior.IDMVehicle, highway_env.vehicle.behavior.LinearVehicle")
+    for value in ("lffds_probe_module.X", "nomod.X", "5", "this.X"):
+        refused(["--env", "highway", "--env-kw", f"other_vehicles_type={value}", "--out", tmp_path / "run"],
+                "other_vehicles_type=", "is not accepted: expected one of highway_env.vehicle.behavior.")
+    assert "lffds_probe_module" not in sys.modules and not marker.exists() and not (tmp_path / "run").exists()
+    refused(["--env", "highway", "--env-kw", "action=abc", "--out", tmp_path / "run"],
+            "action='abc' is not accepted: expected a JSON object of ContinuousAction settings")
+    env = HighwayEnv(other_vehicles_type="highway_env.vehicle.behavior.AggressiveVehicle", vehicles_count=5)
+    env.reset(seed=0)
+    assert {type(v).__name__ for v in env.sim.road.vehicles if v is not env.vehicle} == {"AggressiveVehicle"}
 
 
 def test_highway_step_before_reset_raises_as_the_cone_envs_do():
@@ -2976,6 +3205,18 @@ def test_registration_keywords_and_their_validation():
             assert name in doc, f"keyword {name} is not documented"
 
 
+def test_a_reward_weight_whose_return_overflows_float32_is_refused_at_start(tmp_path, finished_run):
+    """c=1e308 wrote inf returns and nan std into evals.csv and trained on: refused before the env is made."""
+    with pytest.raises(ValueError, match=r"^c=1e\+308: expected at most 2.25e\+36, so that a return of up to c x 151 "):
+        parking.ParkingEnv(c=1e308)
+    with pytest.raises(ValueError, match="c x 1001 steps"):
+        parking.ParkingEnv(c=1e36, max_time=100.0, dt=0.1)
+    assert parking.ParkingEnv(c=2e36).c == 2e36
+    refused([*MINI, "--steps", "5", "--env-kw", "c=1e308", "--out", tmp_path / "run"], "c=1e+308: expected at most")
+    refused(["--eval", finished_run / "agent.pt", "--env-kw", "c=1e308"], "c=1e+308: expected at most")
+    assert not (tmp_path / "run").exists()
+
+
 def test_bad_actions_raise_and_out_of_range_is_clipped():
     env = parking.ParkingEnv()
     env.reset(seed=0)
@@ -3530,8 +3771,9 @@ def test_road_keywords_and_reset_options_are_validated():
         CountryRoadEnv(dt=1e-4)  # 600,000 steps
     CountryRoadEnv(dt=0.2, time_limit=20000.0)  # exactly 100,000 steps is accepted
     env = CountryRoadEnv()
-    with pytest.raises(ValueError, match="accepts no options"):
-        env.reset(options={"track": None})
+    for options in ({"track": None}, [], 0, ""):  # anything but None or {}, as Parking
+        with pytest.raises(ValueError, match="accepts no options"):
+            env.reset(options=options)
     env.reset(options={})
     env.reset(options=None)
 
