@@ -5,16 +5,19 @@ Extractors in Automotive Reinforcement Learning" (ITSC 2023). Parking and Countr
 parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
-The method reads top to bottom in one stretch, each name defined before it is used:
-    lines 70-262    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 265-329   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 332-509   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 512-629   the replay buffer: ReplayBuffer
-    lines 632-677   the training loop, train_sac: act, step, store, sample, update, evaluate
-Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN) and
-make_extractor; the run folder (Trainer: signals, checkpoints, CSV rows, finite checks, progress
-around train_sac); the command line; the appendix (the highway-env adapter, the benchmark, the
-experiments). DeepSets lifts out with torch alone: copy mlp, LFF and DeepSets.
+The method reads top to bottom in one stretch, each name defined before it is used but three:
+Config.resolved calls env_overrides (just below it), make_env makes HighwayEnv (the appendix),
+make_learner calls make_sac (after the method, beside the baseline extractors it chooses among).
+    lines 73-266    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 269-334   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 337-514   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 517-634   the replay buffer: ReplayBuffer
+    lines 637-755   the training loop: Learner, make_learner, Hooks, train_sac
+Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN),
+make_extractor and make_sac; the run folder (Trainer, train_sac's hooks: evaluations, CSV rows,
+checkpoints, signals, finite checks, progress); the command line; the appendix (the highway-env
+adapter, the benchmark, the experiments). DeepSets lifts out with torch alone: its imports and
+mlp, LFF and DeepSets (the README's "The extractor in other projects").
 
     python lffds.py --env parking                         # LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -49,7 +52,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-if __name__ == "__main__":  # Ctrl-C while the libraries below load: exit 130 as later, no traceback
+if __name__ == "__main__":  # Ctrl-C while the libraries below load: exit 130, no traceback
     signal.signal(signal.SIGINT, lambda signum, frame: sys.exit(130))
 
 import gymnasium
@@ -214,7 +217,8 @@ class Config:
                "only with --extractor cnn")
         positive = ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
                     "final_eval_episodes", "checkpoint_every", "threads")
-        float32_normal = ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt", "init_alpha")
+        float32_normal = ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt",
+                          "init_alpha")
         for names, ok, accepted in (
                 (positive, lambda v: v > 0, "a positive integer"),
                 (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
@@ -294,7 +298,8 @@ class LFF(nn.Module):
 
 
 class DeepSets(nn.Module):
-    """Deep Sets, eq. (3) and Fig. 2: z = concat(rho(sum over present objects of phi(x_i)), state').
+    """Deep Sets, eq. (3) and Fig. 2: z = concat(rho(sum over present objects of phi(x_i)),
+    state').
 
     Input {"objects": (B, N, 1 + F), "state": (B, S)}: each object row is a presence flag (1 for
     an object, 0 for an empty slot), then its F features. Output z: (B, features_dim). phi sees
@@ -630,51 +635,124 @@ class ReplayBuffer:
 
 
 # -------------------------------------------------------------------------------------------------
-# The training loop
+# The training loop: what it trains (Learner, make_learner), the run's hooks (Hooks), the loop
 # -------------------------------------------------------------------------------------------------
 
-def train_sac(run):
+class Episode:
+    """What one episode returned: its return, length, summed speed and last info (failure, final
+    pose)."""
+
+    def __init__(self):
+        self.ret, self.length, self.speed_sum, self.info = 0.0, 0, 0.0, {}
+
+    def add(self, reward, info):
+        self.ret += float(reward)
+        self.length += 1
+        self.speed_sum += float(info.get("speed", 0.0))
+        self.info = info
+
+
+@dataclass(eq=False)
+class Learner:
+    """What the loop trains and steps, all of it in a checkpoint (Trainer, below, saves it)."""
+
+    env: gymnasium.Env  # the training env
+    agent: SAC
+    buffer: ReplayBuffer
+    rng: np.random.Generator  # uniform random actions and OU noise
+    noise: OUNoise | None  # OU noise on the policy's actions (cfg.ou), or None
+    obs: dict  # the current observation
+    device: torch.device
+    warmup_end: int  # random actions before this step, one gradient step a step after it
+    step: int = 0  # environment steps taken
+    episode: Episode = field(default_factory=Episode)  # the current episode, for train.csv
+    losses: dict | None = None  # the last update's
+
+    @property
+    def action_dim(self):
+        return self.env.action_space.shape[0]
+
+
+def make_learner(cfg, env, device="cpu"):
+    """A new run's Learner: `env` (make_env(cfg.env, ...)) at its first observation (seed
+    cfg.seed), the agent (torch seeded with cfg.seed), an empty replay buffer, the rng
+    (cfg.seed + 1) and the noise."""
+    space, action_dim = env.observation_space, env.action_space.shape[0]
+    torch.manual_seed(cfg.seed)
+    agent = make_sac(cfg, space, action_dim).to(device)
+    buffer = ReplayBuffer(cfg.buffer_size, space, action_dim, seed=cfg.seed)
+    rng = np.random.default_rng(cfg.seed + 1)
+    noise = (OUNoise(action_dim, rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt) if cfg.ou
+             else None)
+    obs, _ = env.reset(seed=cfg.seed)
+    return Learner(env, agent, buffer, rng, noise, obs, torch.device(device), cfg.learning_starts)
+
+
+class Hooks:
+    """What a run does around the loop's steps, by name. These do nothing but stop a diverged
+    loop, so that train_sac(cfg, make_learner(cfg, env), Hooks()) trains in memory; Trainer
+    (below) writes the run folder: evals.csv, train.csv, checkpoints, the rate line, signals."""
+
+    stop = None  # a reason to end the loop after the current step (Trainer: a signal's name)
+
+    def evaluation_due(self, step):
+        return False
+
+    def evaluate(self):
+        pass
+
+    def end_episode(self, episode, info):  # the ended Episode and its last step's info
+        pass
+
+    def show_progress(self):
+        pass
+
+    def require_finite(self, what, *values):
+        if not all(np.isfinite(v).all() for v in values):
+            raise FloatingPointError(f"non-finite {what}")
+
+
+def train_sac(cfg, learner, hooks):
     """SAC's training loop (Haarnoja et al. 2018, Algorithm 1, one gradient step per env step),
-    from run.step to run.cfg.steps. `run` holds the env, the agent, the replay buffer, the counters
-    and the run folder's hooks (Trainer, below): evaluate writes an evals.csv row, end_episode a
-    train.csv row and the periodic checkpoint, require_finite stops a diverged run, and a SIGINT or
-    SIGTERM sets stop_signal, which ends the loop after the current step."""
-    cfg = run.cfg
+    from learner.step to cfg.steps, the run's hooks at their points."""
     while True:
         # evaluate every eval_every steps and after the last: deterministic episodes
-        if run.eval_due():
-            run.evaluate()
-        if run.stop_signal or run.step >= cfg.steps:
+        if hooks.evaluation_due(learner.step):
+            hooks.evaluate()
+        if hooks.stop or learner.step >= cfg.steps:
             return
         # 1. act: uniform random actions until warmup_end (learning_starts), then a ~ pi(. | s)
-        if run.step < run.warmup_end:
-            action = run.rng.uniform(-1.0, 1.0, run.action_dim).astype(np.float32)  # (A,)
+        if learner.step < learner.warmup_end:
+            action = learner.rng.uniform(-1.0, 1.0, learner.action_dim).astype(np.float32)  # (A,)
         else:
-            obs = {k: torch.as_tensor(v, device=run.device)[None] for k, v in run.obs.items()}
-            action = run.agent.act(obs)[0].cpu().numpy()                  # (A,)
-            if run.noise is not None:  # OU noise on the sampled action, clipped to the box
-                action = np.clip(action + run.noise(), -1.0, 1.0).astype(np.float32)
-        run.require_finite("action", action)
+            obs = {k: torch.as_tensor(v, device=learner.device)[None]
+                   for k, v in learner.obs.items()}
+            action = learner.agent.act(obs)[0].cpu().numpy()              # (A,)
+            if learner.noise is not None:  # OU noise on the sampled action, clipped to the box
+                action = np.clip(action + learner.noise(), -1.0, 1.0).astype(np.float32)
+        hooks.require_finite("action", action)
         # 2. step the env
-        next_obs, reward, terminated, truncated, info = run.env.step(action)
-        run.require_finite("observation or reward", reward, *next_obs.values())
+        next_obs, reward, terminated, truncated, info = learner.env.step(action)
+        hooks.require_finite("observation or reward", reward, *next_obs.values())
         # 3. store the transition (terminated, not truncated, ends the bootstrap)
-        run.buffer.add(run.obs, action, reward, terminated, next_obs, terminated or truncated)
-        run.episode.add(reward, info)
-        run.step += 1
+        learner.buffer.add(learner.obs, action, reward, terminated, next_obs,
+                           terminated or truncated)
+        learner.episode.add(reward, info)
+        learner.step += 1
         # 4. sample a batch, one gradient step (SAC.update)
-        if run.step > run.warmup_end:
-            batch = run.buffer.sample(cfg.batch_size, run.device)
-            run.losses = run.agent.update(batch)
+        if learner.step > learner.warmup_end:
+            batch = learner.buffer.sample(cfg.batch_size, learner.device)
+            learner.losses = learner.agent.update(batch)
         # 5. the next state: a new episode after a terminal or truncated step
         if terminated or truncated:
-            run.end_episode(info)
-            run.obs, _ = run.env.reset()
-            if run.noise is not None:
-                run.noise.reset()
+            hooks.end_episode(learner.episode, info)
+            learner.episode = Episode()
+            learner.obs, _ = learner.env.reset()
+            if learner.noise is not None:
+                learner.noise.reset()
         else:
-            run.obs = next_obs
-        run.show_progress()
+            learner.obs = next_obs
+        hooks.show_progress()
 
 
 # === End of the method ===========================================================================
@@ -883,19 +961,6 @@ def pick_device(cfg):
     return torch.device(name)
 
 
-class Episode:
-    """What one episode returned: its return, length, summed speed and last info (failure, final pose)."""
-
-    def __init__(self):
-        self.ret, self.length, self.speed_sum, self.info = 0.0, 0, 0.0, {}
-
-    def add(self, reward, info):
-        self.ret += float(reward)
-        self.length += 1
-        self.speed_sum += float(info.get("speed", 0.0))
-        self.info = info
-
-
 def summarise(step, episodes):
     """One evals.csv row: mean and per-episode returns, failure rate, mean speed, final pose."""
     returns, last = np.array([e.ret for e in episodes]), [e.info for e in episodes]
@@ -945,7 +1010,7 @@ def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
     return summarise(step, episodes)
 
 
-class Run:
+class RunFolder:
     """The run folder: config.json, evals.csv, train.csv, checkpoint.pt, agent.pt."""
 
     FILES = ("config.json", "evals.csv", "train.csv", "checkpoint.pt", "agent.pt")
@@ -1249,43 +1314,32 @@ def check_sizes(space, action_dim, batch_size, buffer_size=None):
         _check_fits("buffer_size", buffer_size, slots * (obs_bytes + 4 * action_dim + 9), "the replay buffer")
 
 
-class Trainer:
-    """The run folder around train_sac: the loop's state (env, agent, buffer, counters) and its hooks
-    (evaluations, episode rows, checkpoints, finite checks, progress), signals, resume."""
+class Trainer(Hooks):
+    """The run folder around train_sac: its Learner (self.learner), its hooks (evaluations, episode rows, checkpoints,
+    finite checks, progress), signals, resume."""
 
     def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
         self.cfg = cfg = cfg.resolved()
         self.device = pick_device(cfg)
-        self.files = Run(cfg.out)
+        self.files = RunFolder(cfg.out)
         if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
-            run_files = [name for name in Run.FILES if os.path.lexists(os.path.join(cfg.out, name))]
+            run_files = [name for name in RunFolder.FILES if os.path.lexists(os.path.join(cfg.out, name))]
             if run_files:
                 raise ValueError(f"{cfg.out} holds a run ({', '.join(run_files)}): continue it with --resume, or "
                                  "choose another --out")
         overrides = env_overrides(cfg)
-        self.env = make_env(cfg.env, **overrides)
-        space, self.action_dim = self.env.observation_space, self.env.action_space.shape[0]
-        check_sizes(space, self.action_dim, cfg.batch_size, cfg.buffer_size)
+        env = make_env(cfg.env, **overrides)
+        check_sizes(env.observation_space, env.action_space.shape[0], cfg.batch_size, cfg.buffer_size)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
         self.eval_envs = [make_env(cfg.env, **overrides) for _ in range(n_eval)]
-        torch.manual_seed(cfg.seed)
-        self.agent = make_sac(cfg, space, self.action_dim).to(self.device)
-        self.buffer = ReplayBuffer(cfg.buffer_size, space, self.action_dim, seed=cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed + 1)  # random actions and OU noise
-        self.noise = OUNoise(self.action_dim, self.rng, 0.0, cfg.ou_sigma, cfg.ou_theta, cfg.ou_dt) if cfg.ou else None
-        self.step = 0  # environment steps taken
+        self.learner = make_learner(cfg, env, self.device)
         self.episodes = 0  # episodes ended
-        self.episode = Episode()  # the current one's return and length, for train.csv
         self.last_eval = None  # the last evaluation's mean return
         self.eval_step = 0  # the step of the last evaluation written
         self.last_checkpoint = None  # the step of the checkpoint on disk
-        self.warmup_end = cfg.learning_starts  # random actions before it, updates after it
-        self.losses = None  # the last update's, checked before saves and evaluations
-        self.stop_signal = None  # the name of the signal that stops training
         self.evaluating = False
         self.progress = None  # the rate line, while training
         if checkpoint is None:
-            self.obs, _ = self.env.reset(seed=cfg.seed)
             os.makedirs(cfg.out, exist_ok=True)
             self.save()  # step 0: a run killed at any moment has a checkpoint to resume
             self.files.start(cfg, 0, 0, provenance(self.device))
@@ -1294,56 +1348,58 @@ class Trainer:
 
     # -- checkpoints -------------------------------------------------------------------------------------------------
     def state_dict(self):
-        rng = {"torch": torch.get_rng_state(), "numpy": rng_state(self.rng),
-               "env": rng_state(self.env.unwrapped.np_random)}
+        learner = self.learner
+        rng = {"torch": torch.get_rng_state(), "numpy": rng_state(learner.rng),
+               "env": rng_state(learner.env.unwrapped.np_random)}
         if torch.cuda.is_available():
             rng["cuda"] = torch.cuda.get_rng_state_all()
-        return {"config": config_dict(self.cfg), "step": self.step, "episodes": self.episodes,
-                "last_eval": self.last_eval, "eval_step": self.eval_step, "warmup_end": self.warmup_end,
-                "action_dim": self.action_dim, "model": self.agent.state_dict(),
-                "optimizers": {k: o.state_dict() for k, o in self.agent.optimizers().items()},
-                "buffer": self.buffer.state_dict(self.cfg.save_buffer), "rng": rng}
+        return {"config": config_dict(self.cfg), "step": learner.step, "episodes": self.episodes,
+                "last_eval": self.last_eval, "eval_step": self.eval_step, "warmup_end": learner.warmup_end,
+                "action_dim": learner.action_dim, "model": learner.agent.state_dict(),
+                "optimizers": {k: o.state_dict() for k, o in learner.agent.optimizers().items()},
+                "buffer": learner.buffer.state_dict(self.cfg.save_buffer), "rng": rng}
 
     def save(self):
         """checkpoint.pt, never of a diverged state: the one on disk is the last good one."""
         self.check_weights_finite()
         save_atomic(self.state_dict(), self.files.checkpoint, "lffds-checkpoint")
-        self.last_checkpoint = self.step
+        self.last_checkpoint = self.learner.step
 
     def resume(self, state):
         """Continue from a loaded checkpoint.pt; nothing is written before all of it has been taken in."""
-        load_weights(self.agent, state["model"], self.files.checkpoint)
+        learner = self.learner
+        load_weights(learner.agent, state["model"], self.files.checkpoint)
         try:
-            for name, opt in self.agent.optimizers().items():
+            for name, opt in learner.agent.optimizers().items():
                 opt.load_state_dict(state["optimizers"][name])
-            self.buffer.load_state_dict(state["buffer"])
+            learner.buffer.load_state_dict(state["buffer"])
             torch.set_rng_state(state["rng"]["torch"])
             if "cuda" in state["rng"] and torch.cuda.is_available():
                 torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-            set_rng_state(self.rng, state["rng"]["numpy"])
+            set_rng_state(learner.rng, state["rng"]["numpy"])
             env_rng = state["rng"]["env"]
         except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:  # a hand-made or foreign checkpoint
             raise ValueError(f"{self.files.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
                              f"({type(e).__name__}: {' '.join(str(e).split())})") from None
-        self.buffer.end_episode()  # saved mid-episode, that episode ends there
-        self.step = state["step"]
+        learner.buffer.end_episode()  # saved mid-episode, that episode ends there
+        learner.step = state["step"]
         self.episodes = state["episodes"]
         self.last_eval = state["last_eval"]
         self.eval_step = state["eval_step"]
-        self.warmup_end = state["warmup_end"]
-        self.last_checkpoint = self.step
-        # step 0 starts as a new run; later the env's RNG continues (exactly, if saved at an episode end)
-        self.obs, _ = self.env.reset(seed=self.cfg.seed)
-        if self.step:
-            set_rng_state(self.env.unwrapped.np_random, env_rng)
-            self.obs, _ = self.env.reset()
-        refill = self.step and "data" not in state["buffer"]
+        learner.warmup_end = state["warmup_end"]
+        self.last_checkpoint = learner.step
+        # step 0 starts as a new run (make_learner's first observation); later the env's RNG continues (exactly, if
+        # saved at an episode end)
+        if learner.step:
+            set_rng_state(learner.env.unwrapped.np_random, env_rng)
+            learner.obs, _ = learner.env.reset()
+        refill = learner.step and "data" not in state["buffer"]
         if refill:
-            self.warmup_end = self.step + self.cfg.learning_starts
+            learner.warmup_end = learner.step + self.cfg.learning_starts
         now = provenance(self.device)
         started = read_config(self.files.config) if os.path.exists(self.files.config) else now
         origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
-        self.files.start(self.cfg, self.step, self.eval_step, origin)  # refuses CSVs that are not ours
+        self.files.start(self.cfg, learner.step, self.eval_step, origin)  # refuses CSVs that are not ours
         if refill:
             print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
                   "actions refill it before the updates go on", file=sys.stderr)
@@ -1357,66 +1413,65 @@ class Trainer:
         current step with a checkpoint (an evaluation at once; it is redone on resume); once stopped, both signals are
         left ignored, so that none cuts the stop short (main restores its caller's handlers). Returns the last
         evaluation's mean return, or None when stopped before."""
-        cfg = self.cfg
-        self.progress = Progress(cfg.steps, self.step)
-        self.progress.show(self.step, self.last_eval, self.episodes)
+        cfg, learner = self.cfg, self.learner
+        self.progress = Progress(cfg.steps, learner.step)
+        self.progress.show(learner.step, self.last_eval, self.episodes)
         handlers = {s: signal.signal(s, self.on_signal) for s in STOP_SIGNALS}
         try:
-            train_sac(self)
+            train_sac(cfg, learner, self)
             self.save()
-            finished = self.step >= cfg.steps and not self.eval_due()
+            finished = learner.step >= cfg.steps and not self.evaluation_due(learner.step)
             if finished:
-                save_atomic({"config": config_dict(cfg), "step": self.step, "action_dim": self.action_dim,
-                             "model": self.agent.state_dict()}, self.files.agent, "lffds-agent")
+                save_atomic({"config": config_dict(cfg), "step": learner.step, "action_dim": learner.action_dim,
+                             "model": learner.agent.state_dict()}, self.files.agent, "lffds-agent")
         finally:
             for s, handler in handlers.items():
-                signal.signal(s, signal.SIG_IGN if self.stop_signal else handler)
+                signal.signal(s, signal.SIG_IGN if self.stop else handler)
         if finished:
             return self.last_eval
-        redo = ", its evaluation is redone on resume" if self.eval_due() else ""
-        print(f"{self.stop_signal}: stopped at step {self.step:,}{redo}; saved {self.files.checkpoint}; continue with: "
+        redo = ", its evaluation is redone on resume" if self.evaluation_due(learner.step) else ""
+        print(f"{self.stop}: stopped at step {learner.step:,}{redo}; saved {self.files.checkpoint}; continue with: "
               f"python lffds.py --resume --out {cfg.out}", file=sys.stderr)
         return None
 
     def on_signal(self, signum, frame):
         """Stop after this step, an evaluation at once; a second signal only repeats it (checkpoints stay whole)."""
-        self.stop_signal = signal.Signals(signum).name
+        self.stop = signal.Signals(signum).name
         if self.evaluating:
             self.evaluating = False
             raise KeyboardInterrupt
 
     # -- the loop's hooks --------------------------------------------------------------------------------------------
-    def eval_due(self):
+    def evaluation_due(self, step):
         """Whether this step's evaluation is still to be written (or a signal cut it short)."""
-        step = self.step
         return self.eval_step < step and (step % self.cfg.eval_every == 0 or step == self.cfg.steps)
 
     def evaluate(self):
         """One evals.csv row of cfg.eval_episodes episodes (final_eval_episodes at the last step); a signal cuts it
         short, unwritten."""
         self.check_weights_finite()
-        n = self.cfg.final_eval_episodes if self.step == self.cfg.steps else self.cfg.eval_episodes
+        step = self.learner.step
+        n = self.cfg.final_eval_episodes if step == self.cfg.steps else self.cfg.eval_episodes
         self.evaluating = True
         with contextlib.suppress(KeyboardInterrupt):
-            row = evaluate(self.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, self.step)
+            row = evaluate(self.learner.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, step)
             self.evaluating = False
             self.files.append(self.files.evals, [f"{v}" if isinstance(v, (str, int)) else f"{v:.6g}"
                                                  for v in map(row.get, EVAL_HEADER)])  # steps exact
             self.last_eval = float(row["return_mean"])
-            self.eval_step = self.step
+            self.eval_step = step
 
-    def end_episode(self, info):
+    def end_episode(self, episode, info):
         """The ended episode's train.csv row; a checkpoint when checkpoint_every steps have passed since the last."""
         self.episodes += 1
-        episode = self.episode
-        self.files.append(self.files.train, (self.step, self.episodes, f"{episode.ret:.6g}", episode.length,
+        step = self.learner.step
+        self.files.append(self.files.train, (step, self.episodes, f"{episode.ret:.6g}", episode.length,
                                              int(bool(info.get("failure")))))
-        self.episode = Episode()
-        if self.step - self.last_checkpoint >= self.cfg.checkpoint_every:
+        if step - self.last_checkpoint >= self.cfg.checkpoint_every:
             self.save()
 
     def show_progress(self):
-        self.progress.show(self.step, self.last_eval, self.episodes)
+        self.progress.show(self.learner.step, self.last_eval, self.episodes)
 
     # -- divergence --------------------------------------------------------------------------------------------------
     def require_finite(self, what, *values):
@@ -1426,7 +1481,8 @@ class Trainer:
 
     def check_weights_finite(self):
         """Raise unless the last losses and the parameters are finite (a host sync: only before saves, evaluations)."""
-        values = [torch.as_tensor(v) for v in (self.losses or {}).values()] + list(self.agent.parameters())
+        learner = self.learner
+        values = [torch.as_tensor(v) for v in (learner.losses or {}).values()] + list(learner.agent.parameters())
         if not torch.stack([torch.isfinite(v).all() for v in values]).all():
             raise self.diverged("loss or weight")
 
@@ -1437,8 +1493,8 @@ class Trainer:
                  else f"a setting too large: b_cut={c.b_cut:g}, init_alpha={c.init_alpha:g}, lr={c.lr:g}")
         kept = ("nothing was saved" if self.last_checkpoint is None else
                 f"{self.files.checkpoint} keeps step {self.last_checkpoint:,}, the last good state")
-        return FloatingPointError(f"non-finite {what} at step {self.step:,}, likely from {cause}: training stopped; "
-                                  f"{kept}")
+        return FloatingPointError(f"non-finite {what} at step {self.learner.step:,}, likely from {cause}: training "
+                                  f"stopped; {kept}")
 
 
 class Progress:
@@ -1574,7 +1630,7 @@ def resume_config(settings, folder):
     """The config and checkpoint of the run in `folder` to continue: its saved settings, with the RESUMABLE ones given
     in `settings`. The checkpoint's settings but the RESUMABLE ones must equal those of the folder's config.json, and
     a given setting of any other kind the saved one."""
-    run = Run(folder)
+    run = RunFolder(folder)
     state = load_file(run.checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
     config_from_dict(saved, run.checkpoint)  # its settings, checked
@@ -1678,14 +1734,14 @@ def run_command(args, given_options):
     folder = settings["out"] if "out" in settings else config_from_dict(settings).resolved().out
     with run_lock(folder, new=command != "resume"):  # the folder's state is read and written under its lock
         cfg, state = resume_config(settings, folder) if command == "resume" else (config_from_dict(settings), None)
-        if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(Run(cfg.out).agent):
+        if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(RunFolder(cfg.out).agent):
             print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains "
                   "it on", file=sys.stderr)
             return None
         trainer = Trainer(cfg, state)
         cfg = trainer.cfg
         print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
-              + (f", resumed at step {trainer.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
+              + (f", resumed at step {trainer.learner.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
         result = trainer.train()
     if result is None:  # stopped by a signal: the shell's code for an interrupt
         sys.exit(130)
@@ -1738,12 +1794,12 @@ def main(argv=None):
 # through pandas) and gives the original's reward, closeness penalty included, or eq. (6).
 # ---------------------------------------------------------------------------------------------------------------------
 
-HIGHWAY_CONFIG = {  # the original implementation's highway-env configuration (highway.md)
+HIGHWAY_CONFIG = {  # the original's highway-env configuration (its LFF-DS repository, c112213)
     "lanes_count": 4, "vehicles_count": 50, "vehicles_density": 3, "offroad_terminal": True,
     "simulation_frequency": 10, "policy_frequency": 10, "duration": 40,  # Hz, Hz, s
     "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True,
                "acceleration_range": (-6.0, 6.0), "steering_range": (-math.pi / 20, math.pi / 20)},  # m/s^2, rad
-    # The original's observation (highway-paper.md): Kinematics' defaults otherwise (normalize, clip, relative, sorted,
+    # The original's observation (LFF-DS c112213, Wrappers/): Kinematics' defaults otherwise (normalize, clip, relative, sorted,
     # see_behind=False). HighwayEnv builds the same table in numpy (Kinematics goes through pandas).
     "observation": {"type": "Kinematics", "vehicles_count": 100,
                     "features": ["presence", "x", "y", "vx", "vy", "heading"],
@@ -1944,7 +2000,7 @@ class HighwayEnv(gymnasium.Env):
 
     ## Observation Space
     `Dict(state=Box((5,)), objects=Box((99, 6)))`, float32: highway-env's `Kinematics` observation as the original
-    configured it (highway-paper.md), built in numpy. World frame; x, y, v_x, v_y are divided by the original's ranges,
+    configured it (LFF-DS c112213, Wrappers/), built in numpy. World frame; x, y, v_x, v_y are divided by the original's ranges,
     80 m, 20 m, 30 m/s, 15 m/s, and clipped to [-1, 1] (velocity = speed times heading direction); headings are raw.
 
     | key | index | meaning |
@@ -1967,7 +2023,7 @@ class HighwayEnv(gymnasium.Env):
     0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road; then -0.2 on a
     step that does not fail and ends with the ego "dangerously close": its danger zone, its own rectangle 1 m longer at
     each end and 0.2 m wider on each side (7 m x 2.4 m), overlaps another road vehicle's rectangle, once a step
-    (highway-paper.md). `reward="eq6"` (the text): r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity
+    (LFF-DS c112213, Wrappers/). `reward="eq6"` (the text): r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity
     along the lane (negative when reversing).
 
     ## Starting State
@@ -1993,7 +2049,7 @@ class HighwayEnv(gymnasium.Env):
     V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
     INITIAL_SPEED = 15.0  # m/s, ego speed after reset (the default 25 m/s start tends to crash at once)
     POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
-    CLOSE_PENALTY = 0.2  # the original's reward per dangerously close step (highway-paper.md)
+    CLOSE_PENALTY = 0.2  # the original's reward per dangerously close step (LFF-DS c112213, Wrappers/)
     DANGER_MARGIN = (1.0, 0.2)  # m, the danger zone's margin at the front and back, on each side
 
     def __init__(self, render_mode=None, reward="original", see_behind=False, **config):
@@ -2050,7 +2106,7 @@ class HighwayEnv(gymnasium.Env):
         info = self._info()
         if self.reward == "eq6":
             reward = -1.0 if info["failure"] else 0.4 * info["speed"] / self.V_MAX  # eq. (6)
-        else:  # HIGHWAY_ORIGINAL_REWARD, then the original wrapper's closeness penalty (highway-paper.md, 5.)
+        else:  # HIGHWAY_ORIGINAL_REWARD, then the original wrapper's closeness penalty (LFF-DS c112213, Wrappers/)
             reward = float(sim_reward) - (self.CLOSE_PENALTY if info["close"] and not info["failure"] else 0.0)
         return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
 
@@ -2089,7 +2145,7 @@ class HighwayEnv(gymnasium.Env):
         return {"state": table[0], "objects": objects}
 
     def _is_close(self):
-        """The original wrapper's "dangerously close" (highway-paper.md, 1.-4.), checked on the positions at the end of
+        """The original wrapper's "dangerously close" (LFF-DS c112213, Wrappers/), checked on the positions at the end of
         the step: the ego's danger zone, its rectangle enlarged by DANGER_MARGIN (7 m x 2.4 m) and rotated with its
         heading, overlaps another road vehicle's rectangle now. Vehicles beyond highway-env's collision pre-check with
         the ego's speed x dt are skipped first, as the original does."""
@@ -2232,6 +2288,7 @@ def highway_env_rate(seed, seconds):
 REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}  # Table II's columns
 REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS", "siren": "SIREN+DS",
                  "lffds": "LFF-DS"}  # the tables' rows, in order
+REPORT_AGENTS.update((name, name) for name in EXTRACTORS if name not in REPORT_AGENTS)  # a new one, by its name, last
 OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")  # of evals.csv: empty on envs without them
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 # (X, Y) of P(X > Y): the pairs the paper compares in Tables II and V

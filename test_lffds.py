@@ -51,7 +51,7 @@ HERE = Path(__file__).resolve().parent
 torch.set_num_threads(1)  # the suite runs beside other work on 2 cores
 
 
-# The envs' observation shapes (interfaces.md, the *-paper.md notes), env: (N slots, S state, F features per object);
+# The envs' observation shapes (the envs' class docstrings), env: (N slots, S state, F features per object);
 # the env-contract tests hold the envs to them.
 ENV_SHAPES = {"parking": (100, 2, 4), "countryroad": (100, 4, 4), "highway": (99, 5, 5)}
 
@@ -208,31 +208,78 @@ def test_deepsets_takes_any_module_as_phi(phi):
     torch.testing.assert_close(extractor(obs), expected, rtol=1e-5, atol=1e-5)
 
 
-def test_deepsets_lifts_out_with_torch_alone():
-    """mlp, LFF and DeepSets pasted into a namespace of math and torch only: the same extractor."""
-    source = "\n\n".join(inspect.getsource(getattr(lffds, name)) for name in ("mlp", "LFF", "DeepSets"))
-    namespace = {}
-    exec("import math\nimport torch\nimport torch.nn as nn\nimport torch.nn.functional as F\n\n" + source, namespace)
-    torch.manual_seed(0)
-    pasted = namespace["DeepSets"](4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
-    torch.manual_seed(0)
-    ours = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
-    obs = random_obs(4, n_present=7)
-    assert torch.equal(pasted(obs), ours(obs))
+def readme_section(heading):
+    text = (HERE / "README.md").read_text(encoding="utf-8")
+    section = text[text.index(f"## {heading}"):]
+    return section[:section.index("\n## ", 1)]
 
 
 def readme_snippets():
     """The python blocks of the README's section "The extractor in other projects"."""
-    text = (HERE / "README.md").read_text(encoding="utf-8")
-    section = text[text.index("## The extractor in other projects"):]
-    section = section[:section.index("\n## ", 1)]
-    return re.findall(r"```python\n(.*?)```", section, re.S)
+    return re.findall(r"```python\n(.*?)```", readme_section("The extractor in other projects"), re.S)
+
+
+LIFT_OUT = """
+import sys
+sys.modules["numpy"] = sys.modules["gymnasium"] = None  # neither can be imported
+import torch
+from lifted import DeepSets
+torch.manual_seed(0)
+net = DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+objects = torch.zeros(8, 100, 5)
+objects[:, :3, 0] = 1.0
+objects[:, :3, 1:] = torch.rand(8, 3, 4)
+obs = {"objects": objects, "state": torch.rand(8, 2)}
+before = [p.detach().clone() for p in net.parameters()]
+optimizer = torch.optim.Adam(net.parameters(), lr=1e-3)
+loss = net(obs).square().mean()
+loss.backward()
+optimizer.step()
+assert all(not torch.equal(a, b) for a, b in zip(before, net.parameters()))
+print(f"{loss.item():.9g}", file=sys.stdout)
+"""
+
+
+def test_deepsets_lifts_out_as_the_readme_says(tmp_path):
+    """The README's recipe, done as it reads: its imports and definitions copied out of lffds.py, in its order, into a
+    fresh module, which trains a step where numpy and gymnasium cannot be imported; the same loss as lffds's own."""
+    recipe = readme_section("The extractor in other projects").split("To lift it out, copy from")[1].split(";")[0]
+    items = re.findall(r"`([^`]+)`", recipe)[1:]  # after `lffds.py`
+    imports, names = [i for i in items if i.startswith("import ")], [i for i in items if not i.startswith("import ")]
+    assert imports and names == ["mlp", "LFF", "DeepSets"]
+    source_lines = inspect.getsource(lffds).split("\n")
+    assert all(line in source_lines for line in imports)  # copied as lffds.py writes them
+    module = "\n".join(imports) + "\n\n\n" + "\n\n".join(inspect.getsource(getattr(lffds, n)) for n in names)
+    (tmp_path / "lifted.py").write_text(module, encoding="utf-8")
+    proc = subprocess.run([sys.executable, "-c", LIFT_OUT], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(tmp_path)})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    torch.manual_seed(0)
+    ours = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
+    objects = torch.zeros(8, 100, 5)  # the subprocess's numbers, drawn in its order after the weights
+    objects[:, :3, 0] = 1.0
+    objects[:, :3, 1:] = torch.rand(8, 3, 4)
+    loss = ours({"objects": objects, "state": torch.rand(8, 2)}).square().mean()
+    assert float(proc.stdout.split()[-1]) == pytest.approx(loss.item(), rel=1e-6)
 
 
 def test_readme_runs_deepsets_in_plain_pytorch():
-    plain = [block for block in readme_snippets() if "stable_baselines3" not in block]
-    assert len(plain) == 1 and "DeepSets(" in plain[0]
+    plain = [block for block in readme_snippets() if "DeepSets(" in block and "stable_baselines3" not in block]
+    assert len(plain) == 1
     exec(compile(plain[0], "README.md", "exec"), {})
+
+
+def test_readme_drives_a_shipped_actor_through_an_episode(capsys, monkeypatch):
+    """The README's snippet that loads the shipped Parking actor and drives evaluation episode 0, as written."""
+    snippet = [block for block in readme_snippets() if "load_agent" in block]
+    assert len(snippet) == 1
+    monkeypatch.chdir(HERE)
+    namespace = {}
+    exec(compile(snippet[0], "README.md", "exec"), namespace)
+    assert namespace["done"] and isinstance(namespace["agent"], lffds.SAC)  # the episode ran to its end
+    printed = capsys.readouterr().out
+    assert re.fullmatch(r"return -?\d+\.\d\d, r_pose \d\.\d\d\n", printed), printed
+    assert float(printed.split()[1].rstrip(",")) == pytest.approx(namespace["total"], abs=0.005)
 
 
 @pytest.mark.slow
@@ -657,7 +704,7 @@ def signal_during_step(monkeypatch, step, signum=signal.SIGINT):
     sent, real_show_progress, real_fsync = [], lffds.Trainer.show_progress, os.fsync
 
     def show_progress(self):  # the last hook of a step
-        if self.step == step:
+        if self.learner.step == step:
             sent.append(os.kill(os.getpid(), signum))
         return real_show_progress(self)
 
@@ -874,7 +921,7 @@ def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path
 
 
 def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
-    for name in lffds.Run.FILES:
+    for name in lffds.RunFolder.FILES:
         folder = tmp_path / name
         folder.mkdir()
         (folder / name).write_text("kept")
@@ -1078,7 +1125,7 @@ def test_non_finite_values_stop_training_and_name_the_likely_setting(tmp_path, m
                                          out=str(tmp_path / "b")))
     saved = (tmp_path / "b" / "checkpoint.pt").read_bytes()
     with torch.no_grad():
-        next(trainer.agent.critic.parameters()).fill_(math.inf)
+        next(trainer.learner.agent.critic.parameters()).fill_(math.inf)
     with pytest.raises(FloatingPointError, match="non-finite loss or weight.*keeps step 0"):
         trainer.save()
     assert (tmp_path / "b" / "checkpoint.pt").read_bytes() == saved
@@ -1389,7 +1436,7 @@ def test_an_evaluation_row_holds_its_step_exactly_and_1e06_still_reads(tmp_path)
     """Steps were written as %.6g: 1,234,567 as 1.23457e+06, and a resume after 1,000,000 steps failed on 1e+06."""
     trainer = lffds.Trainer(lffds.Config(env="parking", extractor="ds", hidden=(16,), buffer_size=500, steps=2_000_000,
                                          eval_episodes=1, device="cpu", out=str(tmp_path / "run")))
-    trainer.step = 1_234_567
+    trainer.learner.step = 1_234_567
     trainer.evaluate()
     assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1234567"]
     with open(tmp_path / "run" / "evals.csv", "a") as f:
@@ -2103,7 +2150,7 @@ def test_env_passes_gymnasium_checker_without_warnings(any_env):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env, skip_render_check=True)
-    # Highway keeps Box(-inf, inf) (interfaces.md): only the checker's infinite-bound notes remain.
+    # Highway keeps Box(-inf, inf) (HighwayEnv's docstring): only the checker's infinite-bound notes remain.
     assert [str(w.message) for w in caught if name != "highway" or "infinity" not in str(w.message)] == []
 
 
@@ -2133,7 +2180,7 @@ def highway_alone(env):
 
 def highway_kinematics(env, see_behind=False):
     """The plain form of the observation: highway-env's own Kinematics with the original's configuration, then the
-    original wrapper's zeroing of the rows at |x| >= 1 (highway-paper.md), as (state, objects)."""
+    original wrapper's zeroing of the rows at |x| >= 1 (LFF-DS c112213, Wrappers/), as (state, objects)."""
     from highway_env.envs.common.observation import KinematicObservation
 
     config = {key: value for key, value in HIGHWAY_CONFIG["observation"].items() if key != "type"}
@@ -2167,7 +2214,7 @@ def test_highway_spaces_and_layout():
 
 def test_highway_observation_is_highway_envs_kinematics():
     """The oracle: on seeded episodes of random actions, ours equals highway-env's own Kinematics with the
-    original's configuration after the original's zeroing of the far rows (highway-paper.md), to float32 precision."""
+    original's configuration after the original's zeroing of the far rows (LFF-DS c112213, Wrappers/), to float32 precision."""
     env, checked, seen_far = make_highway_env(), 0, 0
     for seed in (0, 1, 2):
         obs, _ = env.reset(seed=seed)
@@ -2265,7 +2312,7 @@ def highway_rectangles_overlap(a, b):
 
 
 def highway_dangerously_close(env):
-    """highway-paper.md's definition, read plainly: the 7 m x 2.4 m zone about the ego overlaps a road vehicle's
+    """The original wrapper's definition (LFF-DS c112213, Wrappers/), read plainly: the 7 m x 2.4 m zone about the ego overlaps a road vehicle's
     rectangle, vehicles beyond (diagonals / 2 + ego speed x 0.1 s) skipped."""
     ego = env.vehicle
     zone = highway_rectangle(ego.position, ego.heading, 7.0, 2.4)
@@ -2281,7 +2328,7 @@ def highway_dangerously_close(env):
     (15.0, 0.0, 4.0, math.pi / 2, True),  # the zone turns with the ego's heading
 ])
 def test_highway_dangerously_close_worked_figures(speed, dx, dy, heading, close):
-    """highway-paper.md's worked figures, built from highway-env's own Vehicle on the real road."""
+    """Worked figures of the original wrapper's definition, built from highway-env's own Vehicle on the real road."""
     env = make_highway_env()
     env.reset(seed=0)
     highway_alone(env)
