@@ -18,6 +18,7 @@ REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
 SMALL=(config.json evals.csv train.csv)  # what results/ keeps of a run, with agent.pt once it is done
+BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here -->"  # in results/<task>-100k/README.md
 # The groups of runs, their commits and evaluation intervals. Parking's LFF-DS and DS started at 8033e5c; Country
 # Road's run from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of 100 rows, so that each evaluation episode
 # depends on its seed alone; training is the same at both). Flat and Positional+DS (Tables II and V) run from 93df418,
@@ -76,27 +77,40 @@ start)
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-26s %s\n' "$run" "$(state "$run")"; done ;;
-collect)  # the small files (no checkpoint, no buffer), and each task's README.md: state, commit, hardware, rate
+collect)  # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between its marks
   for task in parking countryroad highway; do
     compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue  # no run of this task has started
-    table=$REPO/results/$task-100k/README.md
-    mkdir -p "$(dirname "$table")"
-    old=$(cat "$table" 2>/dev/null || true)  # the rates of runs finished on another machine (no log.txt here)
-    { echo "# $task-100k: the runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`)"; echo
-      echo "| run | state | commit | hardware | rate of its last progress line |"; echo "|---|---|---|---|---|"; } > "$table"
-    for run in "${RUNS[@]}"; do
-      [ "${run%%-*}" = "$task" ] || continue
-      src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
-      if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |" >> "$table"; continue; fi
-      mkdir -p "$dst"
-      (cd "$src" && cp "${SMALL[@]}" "$dst/")
-      if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
-      info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
-        "|", c.get("hardware") or "?")' "$src/config.json")
-      if [ -f "$src/log.txt" ]; then rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" | tail -1 || true)
-      else rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true); fi
-      echo "| $run | $(state "$run") | $info | ${rate:-} |" >> "$table"
-    done
+    readme=$REPO/results/$task-100k/README.md
+    mkdir -p "$(dirname "$readme")"
+    old=$(cat "$readme" 2>/dev/null || true)  # the rates of runs finished on another machine (no log.txt here)
+    block=$({
+      echo "$BEGIN"; echo; echo "The runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`):"; echo
+      echo "| run | state | commit | hardware | rate of its last progress line |"; echo "|---|---|---|---|---|"
+      for run in "${RUNS[@]}"; do
+        [ "${run%%-*}" = "$task" ] || continue
+        src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
+        if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |"; continue; fi
+        mkdir -p "$dst"
+        (cd "$src" && cp "${SMALL[@]}" "$dst/")
+        if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
+        info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
+          "|", c.get("hardware") or "?")' "$src/config.json")
+        if [ -f "$src/log.txt" ]; then rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" | tail -1 || true)
+        else rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true); fi
+        echo "| $run | $(state "$run") | $info | ${rate:-} |"
+      done
+      echo; echo "$END"; })
+    # the block between the marks is replaced, the rest of README.md kept; a new README.md is the block alone
+    python3 -c 'import sys
+path, task, begin, end, block = sys.argv[1:]
+try:
+    text = open(path, encoding="utf-8").read()
+except FileNotFoundError:
+    text = f"# {task}-100k\n\n{begin}\n{end}\n"
+if begin not in text or end not in text:
+    sys.exit(f"{path}: no {begin!r} ... {end!r} to put the states between")
+head, rest = text.split(begin, 1)
+open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' "$readme" "$task" "$BEGIN" "$END" "$block"
   done ;;
 *)
   sed -n '2,14p' "$0"; exit 2 ;;
