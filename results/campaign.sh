@@ -91,7 +91,10 @@ collect)  # the small files (no checkpoint, no buffer), and in each task's READM
         src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
         if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |"; continue; fi
         mkdir -p "$dst"
-        (cd "$src" && cp "${SMALL[@]}" "$dst/")
+        # a run started again on a new machine leaves a further-evaluated committed copy as it is until it is as far
+        if [ ! -f "$dst/evals.csv" ] || [ "$(wc -l < "$src/evals.csv")" -ge "$(wc -l < "$dst/evals.csv")" ]; then
+          (cd "$src" && cp "${SMALL[@]}" "$dst/")
+        fi
         if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
         info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
           "|", c.get("hardware") or "?")' "$src/config.json")
