@@ -243,7 +243,8 @@ print(f"{loss.item():.9g}", file=sys.stdout)
 def test_deepsets_lifts_out_as_the_readme_says(tmp_path):
     """The README's recipe, done as it reads: its imports and definitions copied out of lffds.py, in its order, into a
     fresh module, which trains a step where numpy and gymnasium cannot be imported; the same loss as lffds's own."""
-    recipe = readme_section("The extractor in other projects").split("To lift it out, copy from")[1].split(";")[0]
+    prose = " ".join(readme_section("The extractor in other projects").split())  # however the lines wrap
+    recipe = prose.split("To lift it out, copy from")[1].split(";")[0]
     items = re.findall(r"`([^`]+)`", recipe)[1:]  # after `lffds.py`
     imports, names = [i for i in items if i.startswith("import ")], [i for i in items if not i.startswith("import ")]
     assert imports and names == ["mlp", "LFF", "DeepSets"]
