@@ -2,10 +2,12 @@
 
 The environment the paper's tables came from (CarEnv 1a3a083, `RACING_FAST`): a random closed road
 marked by cones, driven counter-clockwise by the paper-era car, and eq. (7). numpy and gymnasium
-only (pygame to render, matplotlib to plot tracks). Importing it registers ``lffds/CountryRoad-v0``.
+only (pygame to render, matplotlib to plot tracks). Importing it registers
+``lffds/CountryRoad-v0``.
 
     python countryroad.py                               # drive with the arrow keys (Esc quits)
-    python countryroad.py --bench                       # random actions; last line "bench: steps_per_s=N"
+    python countryroad.py --bench                       # random actions; last line
+                                                        # "bench: steps_per_s=N"
     python countryroad.py --tracks 9 --out tracks.png   # a grid of random tracks, like Fig. 3
 """
 
@@ -28,14 +30,17 @@ ENGINE_POWER, BRAKE_FORCE = 60e3, 7500.0  # W on the front axle; N at full pedal
 K_FRONT, K_REAR, ROLLING = 5.0, 6.0, 0.01  # cornering stiffness per rad per unit of load; C_r
 DRAG = 0.5 * 1.25 * 1.45  # kg/m: 1/2 rho C_d A = 0.90625, applied per body component
 STEER_MAX, STEER_RATE = math.pi / 6.0, math.radians(60.0)  # rad, rad/s
-TOP_SPEED = (ENGINE_POWER / DRAG) ** (1.0 / 3.0)  # m/s, 40.4546, drag only: the velocity normaliser
+# m/s, 40.4546, drag only: the velocity normaliser
+TOP_SPEED = (ENGINE_POWER / DRAG) ** (1.0 / 3.0)
 
 # The track (Track/Generator.py, Track/Util.py)
-SQUARE, MIN_GAP, OFFSET = 150.0, 15.0, 20.0  # m: point square, push_apart gap, make_non_convex shift
+# m: point square, push_apart gap, make_non_convex shift
+SQUARE, MIN_GAP, OFFSET = 150.0, 15.0, 20.0
 SAMPLES = 20  # spline points per segment, both ends included
 ROAD_HALF_WIDTH = 4.0  # m: failure beyond it from the centre line
 CONE_OFFSET, CONE_SPACING, CONE_RADIUS = 3.5, 5.0, 0.3  # m
-CAR_HALF_LENGTH, CAR_HALF_WIDTH = 3.81 / 2.0, 1.48 / 2.0  # m, the collision box, centred on the CoM
+# m, the collision box, centred on the CoM
+CAR_HALF_LENGTH, CAR_HALF_WIDTH = 3.81 / 2.0, 1.48 / 2.0
 
 # The cone sensor (SensorConeMap.py) and the problem (FreeDriveProblem.py)
 VIEW_X, VIEW_Y = (-15.0, 60.0), (-35.0, 35.0)  # m, ego frame, strict bounds
@@ -47,7 +52,8 @@ MAX_STEPS = 100_000  # the longest episode accepted
 
 
 def interpret(action):
-    """(steer target rad, throttle pedal, brake pedal) of an action: pedal = clip(a / 1.8 + 0.5, 0, 1)."""
+    """(steer target rad, throttle pedal, brake pedal) of an action:
+    pedal = clip(a / 1.8 + 0.5, 0, 1)."""
     steer, throttle, brake = action
     return (min(max(steer, -1.0), 1.0) * STEER_MAX, min(max(throttle / 1.8 + 0.5, 0.0), 1.0),
             min(max(brake / 1.8 + 0.5, 0.0), 1.0))
@@ -64,7 +70,8 @@ def tyre(f_long, u, v, k):
     frame, asked for f_long N by drive and brake, with cornering stiffness k."""
     fx = f_long - ROLLING * math.tanh(5.0 * u) * F_Z
     alpha = math.atan2(v, max(abs(u), 0.5))  # slip angle, rad
-    fy = -k * min(max(alpha, -2.1 / k), 2.1 / k) * F_Z * abs(math.tanh(2.5 * v))  # 2.1 = 3 x max_grip 0.7
+    # 2.1 = 3 x max_grip 0.7
+    fy = -k * min(max(alpha, -2.1 / k), 2.1 / k) * F_Z * abs(math.tanh(2.5 * v))
     n = math.sqrt(fx * fx + fy * fy)
     scale = grip(n) / n if n > 0.7 * F_Z else 1.0  # the combined demand, through g above 0.7 F_z
     return fx * scale, fy * scale
@@ -74,8 +81,9 @@ class SimpleModel:
     """The paper-era car: dynamic single-track model, front-wheel drive, no wheel states.
 
     State: x, y (m), yaw (rad), vx_world, vy_world (m/s), yaw_rate (rad/s), steer (rad); seen_vx,
-    seen_vy (m/s): the body velocity at the start of the last sub-step, which the original observes.
-    ``speed``: m/s along the heading. ``step(steer_target rad, throttle, brake)``: one action.
+    seen_vy (m/s): the body velocity at the start of the last sub-step, which the original
+    observes. ``speed``: m/s along the heading. ``step(steer_target rad, throttle, brake)``: one
+    action.
     """
 
     def __init__(self, dt=0.01, substeps=10):
@@ -84,7 +92,8 @@ class SimpleModel:
 
     def reset(self, x=0.0, y=0.0, yaw=0.0, speed=0.0):
         """At (x, y) m facing yaw rad, moving straight ahead at speed m/s, steering straight."""
-        self.x, self.y, self.yaw, self.steer, self.yaw_rate = float(x), float(y), float(yaw), 0.0, 0.0
+        self.x, self.y, self.yaw, self.steer, self.yaw_rate = (
+            float(x), float(y), float(yaw), 0.0, 0.0)
         self.vx_world, self.vy_world = speed * math.cos(yaw), speed * math.sin(yaw)
         self.seen_vx = self.seen_vy = 0.0
 
@@ -99,19 +108,22 @@ class SimpleModel:
         for _ in range(self.substeps):
             new = min(max(steer_target, delta - max_turn), delta + max_turn)
             tau = abs(new - delta) / max_turn  # share of the sub-step spent turning
-            bar = tau * (delta + new) / 2.0 + (1.0 - tau) * new  # the time-average angle, for the forces
+            # the time-average angle, for the forces
+            bar = tau * (delta + new) / 2.0 + (1.0 - tau) * new
             c, s = math.cos(yaw), math.sin(yaw)
             u, w = c * vwx + s * vwy, c * vwy - s * vwx  # body frame
             q = w + AXLE * omega
             cb, sb = math.cos(bar), math.sin(bar)
             u_front, w_front = cb * u + sb * q, cb * q - sb * u  # front axle, wheel frame
-            f_brake = -0.5 * brake * BRAKE_FORCE * math.tanh(5.0 * u)  # per axle; fades out at rest
+            # per axle; fades out at rest
+            f_brake = -0.5 * brake * BRAKE_FORCE * math.tanh(5.0 * u)
             f_engine = throttle * ENGINE_POWER / max(abs(u_front), 2.0)
             fxf, fyf = tyre(f_brake + f_engine, u_front, w_front, K_FRONT)
             fxr, fyr = tyre(f_brake, u, w - AXLE * omega, K_REAR)
             front_x, front_y = cb * fxf - sb * fyf, sb * fxf + cb * fyf  # into the body frame
             seen_u, seen_w = u, w
-            u += dt * (front_x + fxr - DRAG * u * abs(u)) / MASS  # explicit Euler in the old body frame
+            # explicit Euler in the old body frame
+            u += dt * (front_x + fxr - DRAG * u * abs(u)) / MASS
             w += dt * (front_y + fyr - DRAG * w * abs(w)) / MASS
             vwx, vwy = c * u - s * w, s * u + c * w
             x, y = x + dt * vwx, y + dt * vwy
@@ -133,18 +145,21 @@ def push_apart(points):
                 d = math.sqrt(dx * dx + dy * dy)
                 if 0.0 < d < MIN_GAP:
                     k = (MIN_GAP - d) / d
-                    p[i], p[j] = [p[i][0] - k * dx, p[i][1] - k * dy], [p[j][0] + k * dx, p[j][1] + k * dy]
+                    p[i], p[j] = ([p[i][0] - k * dx, p[i][1] - k * dy],
+                                  [p[j][0] + k * dx, p[j][1] + k * dy])
     return np.array(p)
 
 
 def convex_hull(points):
-    """Hull vertices (k, 2), clockwise from the lowest point, as GEOS returns them (gift wrapping)."""
+    """Hull vertices (k, 2), clockwise from the lowest point, as GEOS returns them (gift
+    wrapping)."""
     p = points.tolist()
     hull = [int(np.argmin(points[:, 1]))]
     while True:
         (ox, oy), best = p[hull[-1]], (hull[-1] + 1) % len(p)
         for r, (rx, ry) in enumerate(p):
-            if (p[best][0] - ox) * (ry - oy) - (p[best][1] - oy) * (rx - ox) > 0.0:  # r left of o -> best
+            # r left of o -> best
+            if (p[best][0] - ox) * (ry - oy) - (p[best][1] - oy) * (rx - ox) > 0.0:
                 best = r
         if best == hull[0]:
             return points[hull]
@@ -167,7 +182,8 @@ def catmull_rom(points):
     segment i runs from P_i-1 to P_i in SAMPLES points with both ends, so the first = the last."""
     p = [np.roll(points, r, 0)[:, None] for r in (2, 1, 0, -1)]  # P_i-2 .. P_i+1, (k, 1, 2) each
     gaps = [np.linalg.norm(b - a, axis=2, keepdims=True) ** 0.5 for a, b in zip(p, p[1:])]
-    t0, t1, t2, t3 = np.cumsum([0.0 * gaps[0]] + gaps, axis=0)  # knots: t_j+1 = t_j + |P_j+1 - P_j|^0.5
+    # knots: t_j+1 = t_j + |P_j+1 - P_j|^0.5
+    t0, t1, t2, t3 = np.cumsum([0.0 * gaps[0]] + gaps, axis=0)
     t = t1 + (t2 - t1) * np.linspace(0.0, 1.0, SAMPLES)[None, :, None]
 
     def lerp(ta, tb, a, b):
@@ -196,10 +212,12 @@ def cone_walk(ring):
     points = ring.tolist() + [ring[0].tolist()]
     cones = [points[0]]
     for (ax, ay), (bx, by) in zip(points, points[1:]):
-        while (bx - cones[-1][0]) ** 2 + (by - cones[-1][1]) ** 2 >= CONE_SPACING ** 2:  # the circle cuts a-b
+        # the circle cuts a-b
+        while (bx - cones[-1][0]) ** 2 + (by - cones[-1][1]) ** 2 >= CONE_SPACING ** 2:
             dx, dy, fx, fy = bx - ax, by - ay, ax - cones[-1][0], ay - cones[-1][1]
             a, b = dx * dx + dy * dy, fx * dx + fy * dy
-            t = (-b + math.sqrt(b * b - a * (fx * fx + fy * fy - CONE_SPACING ** 2))) / a  # the far root
+            # the far root
+            t = (-b + math.sqrt(b * b - a * (fx * fx + fy * fy - CONE_SPACING ** 2))) / a
             cones.append([ax + t * dx, ay + t * dy])
     return np.array(cones)
 
@@ -217,23 +235,28 @@ class Track:
 
     def __init__(self, centre):
         c = np.asarray(centre, dtype=np.float64)
-        c = c[np.linalg.norm(np.roll(c, -1, 0) - c, axis=1) > 1e-9]  # the spline repeats its joints
+        # the spline repeats its joints
+        c = c[np.linalg.norm(np.roll(c, -1, 0) - c, axis=1) > 1e-9]
         seg = np.roll(c, -1, 0) - c
         self.centre, self.seg_length = c, np.linalg.norm(seg, axis=1)
         self.tangent = seg / self.seg_length[:, None]
         self.s = np.concatenate([[0.0], np.cumsum(self.seg_length[:-1])])
         self.length = float(self.seg_length.sum())
         mean = self.tangent + np.roll(self.tangent, 1, 0)
-        self.normal = np.stack([-mean[:, 1], mean[:, 0]], 1) / np.linalg.norm(mean, axis=1)[:, None]
+        self.normal = (np.stack([-mean[:, 1], mean[:, 0]], 1)
+                       / np.linalg.norm(mean, axis=1)[:, None])
         self.start_yaw = math.atan2(seg[-1, 1], seg[-1, 0])
-        right, left = cone_walk(np.roll(self._edge(-CONE_OFFSET)[::-1], 1, 0)), cone_walk(self._edge(CONE_OFFSET))
-        self.cones, self.cone_type = np.vstack([right, left]), np.repeat([1, 2], [len(right), len(left)])
+        right, left = (cone_walk(np.roll(self._edge(-CONE_OFFSET)[::-1], 1, 0)),
+                       cone_walk(self._edge(CONE_OFFSET)))
+        self.cones, self.cone_type = (np.vstack([right, left]),
+                                      np.repeat([1, 2], [len(right), len(left)]))
 
     def _edge(self, offset):
         """The edge at signed offset (m, + left) without the points where it folds back inside a
         corner tighter than |offset| (a buffer's ring drops them too)."""
         edge = self.centre + offset * self.normal
-        gap2 = ((edge[:, 0, None] - self.centre[:, 0]) ** 2 + (edge[:, 1, None] - self.centre[:, 1]) ** 2).min(1)
+        gap2 = ((edge[:, 0, None] - self.centre[:, 0]) ** 2
+                + (edge[:, 1, None] - self.centre[:, 1]) ** 2).min(1)
         return edge[gap2 >= (0.999 * offset) ** 2]
 
 
@@ -251,11 +274,12 @@ class CountryRoadEnv(gymnasium.Env):
     """Country Road (Section IV-B): drive fast along a random winding road seen through cones.
 
     ## Description
-    Every reset draws a closed road (about 390-600 m, Fig. 3) as the original's generator does, driven
-    counter-clockwise: cones 3.5 m either side of the centre line every 5 m, type 1 on the right
-    (exterior) edge, type 2 on the left (interior). The car (`SimpleModel`): 700 kg, front-wheel
-    drive, 60 kW, tyres that lose grip past their peak, 10 sub-steps per step, steering 60 deg/s.
-    Unlike the original, no GEOS: a numpy band test (stricter) and offset curves for the cone rows.
+    Every reset draws a closed road (about 390-600 m, Fig. 3) as the original's generator does,
+    driven counter-clockwise: cones 3.5 m either side of the centre line every 5 m, type 1 on the
+    right (exterior) edge, type 2 on the left (interior). The car (`SimpleModel`): 700 kg,
+    front-wheel drive, 60 kW, tyres that lose grip past their peak, 10 sub-steps per step, steering
+    60 deg/s. Unlike the original, no GEOS: a numpy band test (stricter) and offset curves for the
+    cone rows.
 
     ## Action Space
     `Box(-1, 1, (3,), float32)`; values outside are clipped, a wrong shape or a non-finite value
@@ -284,7 +308,8 @@ class CountryRoadEnv(gymnasium.Env):
 
     v_x, v_y are taken at the start of the last sub-step; the state is zero at reset. Objects: each
     remaining cone with -15 < x < 60 and -35 < y < 35 m in the ego frame (origin: centre of mass)
-    in the cone array's order (right edge, then left), then zero rows; over n_objects, the first (one warning).
+    in the cone array's order (right edge, then left), then zero rows; over n_objects, the first
+    (one warning).
 
     ## Rewards
     eq. (7): r = -0.2 x (cones hit this step) + 0.01 v_f, v_f (m/s) the world velocity along the
@@ -322,21 +347,25 @@ class CountryRoadEnv(gymnasium.Env):
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
     RENDER_SIZE, RENDER_SCALE = 600, 8.0  # px, px/m
 
-    def __init__(self, render_mode=None, *, dt=0.1, time_limit=60.0, idle_time=5.0, idle_speed=0.1, n_objects=100,
-                 yaw_rate_scale=None, left_first=False):
+    def __init__(self, render_mode=None, *, dt=0.1, time_limit=60.0, idle_time=5.0, idle_speed=0.1,
+                 n_objects=100, yaw_rate_scale=None, left_first=False):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
-        for name, value in dict(dt=dt, time_limit=time_limit, idle_time=idle_time, idle_speed=idle_speed,
-                                yaw_rate_scale=yaw_rate_scale).items():
+            raise ValueError(f"render_mode={render_mode!r}: expected None or one of "
+                             f"{self.metadata['render_modes']}")
+        for name, value in dict(dt=dt, time_limit=time_limit, idle_time=idle_time,
+                                idle_speed=idle_speed, yaw_rate_scale=yaw_rate_scale).items():
             if not ((value is None and name in ("idle_time", "yaw_rate_scale"))
-                    or (isinstance(value, numbers.Real) and not isinstance(value, bool) and 0 < value < math.inf)):
+                    or (isinstance(value, numbers.Real) and not isinstance(value, bool)
+                        and 0 < value < math.inf)):
                 raise ValueError(f"{name}={value!r}: expected a finite number > 0")
-        if isinstance(n_objects, bool) or not isinstance(n_objects, numbers.Integral) or n_objects < 1:
+        if (isinstance(n_objects, bool) or not isinstance(n_objects, numbers.Integral)
+                or n_objects < 1):
             raise ValueError(f"n_objects={n_objects!r}: expected an integer >= 1")
         if not isinstance(left_first, bool):
             raise ValueError(f"left_first={left_first!r}: expected True or False")
         if time_limit / dt > MAX_STEPS:
-            raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in time_limit={time_limit!r}")
+            raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in "
+                             f"time_limit={time_limit!r}")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / dt}
         self.dt, self.time_limit, self.idle_speed = float(dt), float(time_limit), float(idle_speed)
@@ -349,7 +378,8 @@ class CountryRoadEnv(gymnasium.Env):
         high = [[1.0, VIEW_X[1] / VIEW_SCALE, VIEW_Y[1] / VIEW_SCALE, 1.0, 1.0]] * self.n_objects
         self.action_space = box(-1.0, 1.0, (3,), np.float32)
         self.observation_space = gymnasium.spaces.Dict({
-            "state": box(np.float32([-v, -v, -w, -1.0]), np.float32([v, v, w, 1.0]), dtype=np.float32),
+            "state": box(np.float32([-v, -v, -w, -1.0]), np.float32([v, v, w, 1.0]),
+                         dtype=np.float32),
             "objects": box(np.float32(low), np.float32(high), dtype=np.float32)})
         self.track = self._window = self._clock = self._font = None
         self._warned_full = False
@@ -360,8 +390,10 @@ class CountryRoadEnv(gymnasium.Env):
             raise ValueError(f"options={options!r}: CountryRoadEnv.reset accepts no options")
         track = self.track = make_track(self.np_random)
         self.car.reset(*track.centre[0], track.start_yaw)
-        kind, (first, second) = track.cone_type, (2, 1) if self.left_first else (1, 2)  # types of columns 3, 4
-        self._cone_rows = np.stack([kind > 0, 0 * kind, 0 * kind, kind == first, kind == second], 1).astype(np.float32)
+        # types of columns 3, 4
+        kind, (first, second) = track.cone_type, (2, 1) if self.left_first else (1, 2)
+        self._cone_rows = np.stack([kind > 0, 0 * kind, 0 * kind, kind == first, kind == second],
+                                   1).astype(np.float32)
         self.cone_alive = np.ones(len(track.cones), dtype=bool)
         self.time = self.idle = self.progress = 0.0
         self.cones_hit = 0
@@ -377,7 +409,8 @@ class CountryRoadEnv(gymnasium.Env):
         car, track = self.car, self.track
         x0, y0 = car.x, car.y
         car.step(*interpret(self._check_action(action)))
-        self.time += self.dt  # a running sum, as the original's: step 600 reaches 60.0000000000006 s
+        # a running sum, as the original's: step 600 reaches 60.0000000000006 s
+        self.time += self.dt
         observation, hits = self._observe()
         arc, distance, nx, ny = self._locate()
         self.progress += (arc - self._arc + track.length / 2) % track.length - track.length / 2
@@ -385,7 +418,8 @@ class CountryRoadEnv(gymnasium.Env):
         speed = nx * car.vx_world + ny * car.vy_world  # v_f, m/s
         failure = distance > ROAD_HALF_WIDTH
         reward = -1.0 if failure else -K_CONE * hits + K_SPEED * speed  # eq. (7)
-        self.idle = self.idle + self.dt if math.hypot(car.x - x0, car.y - y0) / self.dt < self.idle_speed else 0.0
+        self.idle = (self.idle + self.dt
+                     if math.hypot(car.x - x0, car.y - y0) / self.dt < self.idle_speed else 0.0)
         truncated = not failure and (self.time >= self.time_limit or self.idle > self.idle_time)
         if self.render_mode == "human":
             self.render()
@@ -393,22 +427,27 @@ class CountryRoadEnv(gymnasium.Env):
 
     def _check_action(self, action):
         a = np.asarray(action)
-        if a.shape != (3,) or a.dtype.kind not in "biuf" or not all(map(math.isfinite, a.tolist())):
-            raise ValueError(f"action={action!r}: expected 3 finite numbers (steer, throttle, brake)")
+        if (a.shape != (3,) or a.dtype.kind not in "biuf"
+                or not all(map(math.isfinite, a.tolist()))):
+            raise ValueError(f"action={action!r}: expected 3 finite numbers "
+                             "(steer, throttle, brake)")
         return [float(v) for v in a.tolist()]
 
     def _locate(self):
-        """(arc length m, distance m, unit track direction x, y) at the car's closest centre-line point."""
+        """(arc length m, distance m, unit track direction x, y) at the car's closest centre-line
+        point."""
         track = self.track
         rel = np.array([self.car.x, self.car.y]) - track.centre
         along = np.einsum("ij,ij->i", rel, track.tangent)
         t = np.clip(along, 0.0, track.seg_length)
-        d2 = np.einsum("ij,ij->i", rel, rel) - t * (2.0 * along - t)  # squared distance to each segment
+        # squared distance to each segment
+        d2 = np.einsum("ij,ij->i", rel, rel) - t * (2.0 * along - t)
         k = j = int(np.argmin(d2))
         ahead = t[k] + CHORD  # m past vertex j
         while ahead > track.seg_length[j]:
             ahead, j = ahead - track.seg_length[j], (j + 1) % len(t)
-        nx, ny = (track.centre[j] + ahead * track.tangent[j] - track.centre[k] - t[k] * track.tangent[k]).tolist()
+        nx, ny = (track.centre[j] + ahead * track.tangent[j] - track.centre[k]
+                  - t[k] * track.tangent[k]).tolist()
         norm = math.hypot(nx, ny)
         return float(track.s[k] + t[k]), math.sqrt(max(float(d2[k]), 0.0)), nx / norm, ny / norm
 
@@ -419,7 +458,8 @@ class CountryRoadEnv(gymnasium.Env):
         rel = self.track.cones - (car.x, car.y)
         ex, ey = rel @ (c, s), rel @ (-s, c)  # ego frame, m
         hit = self.cone_alive & ((np.maximum(np.abs(ex) - CAR_HALF_LENGTH, 0.0) ** 2
-                                  + np.maximum(np.abs(ey) - CAR_HALF_WIDTH, 0.0) ** 2) < CONE_RADIUS ** 2)
+                                  + np.maximum(np.abs(ey) - CAR_HALF_WIDTH, 0.0) ** 2)
+                                 < CONE_RADIUS ** 2)
         hits = int(np.count_nonzero(hit))
         self.cone_alive &= ~hit
         self.cones_hit += hits
@@ -427,29 +467,35 @@ class CountryRoadEnv(gymnasium.Env):
                               & (ey > VIEW_Y[0]) & (ey < VIEW_Y[1]))
         if len(seen) > self.n_objects and not self._warned_full:
             self._warned_full = True
-            warnings.warn(f"CountryRoadEnv: {len(seen)} cones seen, more than n_objects={self.n_objects}; "
-                          "keeping the first in array order", stacklevel=3)
+            warnings.warn(f"CountryRoadEnv: {len(seen)} cones seen, more than "
+                          f"n_objects={self.n_objects}; keeping the first in array order",
+                          stacklevel=3)
         seen = seen[:self.n_objects]
         objects = np.zeros((self.n_objects, 5), np.float32)
         objects[:len(seen)] = self._cone_rows[seen]
-        objects[:len(seen), 1], objects[:len(seen), 2] = ex[seen] / VIEW_SCALE, ey[seen] / VIEW_SCALE
-        state = np.array([car.seen_vx / TOP_SPEED, car.seen_vy / TOP_SPEED, car.yaw_rate / self.yaw_rate_scale,
-                          car.steer / STEER_MAX], np.float32)
+        objects[:len(seen), 1], objects[:len(seen), 2] = (ex[seen] / VIEW_SCALE,
+                                                          ey[seen] / VIEW_SCALE)
+        state = np.array([car.seen_vx / TOP_SPEED, car.seen_vy / TOP_SPEED,
+                          car.yaw_rate / self.yaw_rate_scale, car.steer / STEER_MAX], np.float32)
         return {"state": state, "objects": objects}, hits
 
     def _info(self, failure, speed):
-        return {"failure": failure, "speed": speed, "cones_hit": self.cones_hit, "progress": self.progress}
+        return {"failure": failure, "speed": speed, "cones_hit": self.cones_hit,
+                "progress": self.progress}
 
     def render(self):
-        """Around the car, north up: grass, road, cones (type 1 blue, type 2 yellow), the car (red)."""
+        """Around the car, north up: grass, road, cones (type 1 blue, type 2 yellow), the car
+        (red)."""
         if self.render_mode is None:
-            gymnasium.logger.warn('CountryRoadEnv.render() called without a render_mode; pass "rgb_array" or "human"')
+            gymnasium.logger.warn('CountryRoadEnv.render() called without a render_mode; pass '
+                                  '"rgb_array" or "human"')
             return None
         import pygame
         car, track, size, scale = self.car, self.track, self.RENDER_SIZE, self.RENDER_SCALE
 
         def screen(xy):  # world points (..., 2) m -> pixels
-            return np.stack([size / 2 + (xy[..., 0] - car.x) * scale, size / 2 - (xy[..., 1] - car.y) * scale], -1)
+            return np.stack([size / 2 + (xy[..., 0] - car.x) * scale,
+                             size / 2 - (xy[..., 1] - car.y) * scale], -1)
 
         surface = pygame.Surface((size, size))
         surface.fill((70, 125, 60))
@@ -457,15 +503,20 @@ class CountryRoadEnv(gymnasium.Env):
         pygame.draw.lines(surface, (95, 95, 100), True, centre, round(2 * ROAD_HALF_WIDTH * scale))
         for xy in centre:  # round joins
             pygame.draw.circle(surface, (95, 95, 100), xy, ROAD_HALF_WIDTH * scale)
-        for xy, kind in zip(screen(track.cones[self.cone_alive]).tolist(), track.cone_type[self.cone_alive]):
-            pygame.draw.circle(surface, (40, 90, 255) if kind == 1 else (255, 210, 0), xy, CONE_RADIUS * scale)
+        for xy, kind in zip(screen(track.cones[self.cone_alive]).tolist(),
+                            track.cone_type[self.cone_alive]):
+            pygame.draw.circle(surface, (40, 90, 255) if kind == 1 else (255, 210, 0), xy,
+                               CONE_RADIUS * scale)
         c, s = math.cos(car.yaw), math.sin(car.yaw)
-        body = np.array([[1.2, 0], [1, -1], [-1, -1], [-1, 1], [1, 1]]) * (CAR_HALF_LENGTH, CAR_HALF_WIDTH)  # nosed
-        pygame.draw.polygon(surface, (200, 30, 30), screen(body @ [[c, s], [-s, c]] + (car.x, car.y)).tolist())
+        body = (np.array([[1.2, 0], [1, -1], [-1, -1], [-1, 1], [1, 1]])
+                * (CAR_HALF_LENGTH, CAR_HALF_WIDTH))  # nosed
+        pygame.draw.polygon(surface, (200, 30, 30),
+                            screen(body @ [[c, s], [-s, c]] + (car.x, car.y)).tolist())
         if self._font is None:
             pygame.font.init()
             self._font = pygame.font.Font(None, 24)
-        text = f"{car.speed * 3.6:5.1f} km/h   progress {self.progress:5.0f} m   cones hit {self.cones_hit}"
+        text = (f"{car.speed * 3.6:5.1f} km/h   progress {self.progress:5.0f} m   "
+                f"cones hit {self.cones_hit}")
         surface.blit(self._font.render(text, True, (255, 255, 255)), (8, 8))
         if self.render_mode == "rgb_array":
             return np.transpose(pygame.surfarray.array3d(surface), (1, 0, 2))
@@ -498,14 +549,17 @@ def play(max_steps=None):
     env.reset()
     episode_return, steps = 0.0, 0
     while max_steps is None or steps < max_steps:
-        if any(e.type == pygame.QUIT or getattr(e, "key", None) == pygame.K_ESCAPE for e in pygame.event.get()):
+        if any(e.type == pygame.QUIT or getattr(e, "key", None) == pygame.K_ESCAPE
+               for e in pygame.event.get()):
             break
         keys = pygame.key.get_pressed()
-        action = [keys[pygame.K_LEFT] - keys[pygame.K_RIGHT], 2 * keys[pygame.K_UP] - 1, 2 * keys[pygame.K_DOWN] - 1]
+        action = [keys[pygame.K_LEFT] - keys[pygame.K_RIGHT], 2 * keys[pygame.K_UP] - 1,
+                  2 * keys[pygame.K_DOWN] - 1]
         _, reward, terminated, truncated, info = env.step(action)
         episode_return, steps = episode_return + reward, steps + 1
         if terminated or truncated:
-            print(f"return {episode_return:.2f}, {info['progress']:.0f} m, {info['cones_hit']} cones hit")
+            print(f"return {episode_return:.2f}, {info['progress']:.0f} m, "
+                  f"{info['cones_hit']} cones hit")
             env.reset()
             episode_return = 0.0
     env.close()
@@ -532,7 +586,8 @@ def bench(seconds=5.0, seed=0):
 
 
 def plot_tracks(count, path, seed=0):
-    """Save a grid of count random tracks (centre line, cones by type, start and direction) to path."""
+    """Save a grid of count random tracks (centre line, cones by type, start and direction) to
+    path."""
     import matplotlib.pyplot as plt
     rng, columns = np.random.default_rng(seed), math.ceil(math.sqrt(count))
     rows = math.ceil(count / columns)
@@ -542,7 +597,8 @@ def plot_tracks(count, path, seed=0):
     for ax in axes.flat[:count]:
         track = make_track(rng)
         ax.set_axis_off()
-        ax.plot(*np.vstack([track.centre, track.centre[:1]]).T, color="0.75", lw=0.6)  # centre line
+        # centre line
+        ax.plot(*np.vstack([track.centre, track.centre[:1]]).T, color="0.75", lw=0.6)
         for kind, colour in ((1, "tab:blue"), (2, "gold")):
             ax.scatter(*track.cones[track.cone_type == kind].T, s=2, color=colour)
         (x, y), yaw = track.centre[0], track.start_yaw
@@ -557,11 +613,15 @@ def plot_tracks(count, path, seed=0):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bench", action="store_true", help="time random actions, print steps per second")
-    parser.add_argument("--seconds", type=float, default=5.0, help="bench duration in s (default 5)")
-    parser.add_argument("--tracks", type=int, metavar="N", help="save a grid of N random tracks to --out")
+    parser.add_argument("--bench", action="store_true",
+                        help="time random actions, print steps per second")
+    parser.add_argument("--seconds", type=float, default=5.0,
+                        help="bench duration in s (default 5)")
+    parser.add_argument("--tracks", type=int, metavar="N",
+                        help="save a grid of N random tracks to --out")
     parser.add_argument("--out", default="tracks.png", help="picture file for --tracks")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the bench and the tracks (default 0)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the bench and the tracks (default 0)")
     args = parser.parse_args(argv)
     if not args.seconds > 0 or (args.tracks is not None and args.tracks < 1):
         parser.error(f"--seconds {args.seconds}, --tracks {args.tracks}: expected > 0 and >= 1")

@@ -758,14 +758,15 @@ def train_sac(cfg, learner, hooks):
 # === End of the method ===========================================================================
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# The baseline extractors (Table II, V): Flat, CNN, Positional+DS, SIREN+DS; make_extractor, make_sac
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
+# The baseline extractors (Table II, V): Flat, CNN, Positional+DS, SIREN+DS; make_extractor,
+# make_sac
+# -------------------------------------------------------------------------------------------------
 
 class FlatExtractor(nn.Module):
-    """Flat of Table II: FC + ReLU layers `sizes` on the flattened object table, presence flags included, in the env's
-    row order (the cone envs' array order, Highway's nearest first: the fixed ordering Flat depends on), concatenated
-    with state' as in DeepSets."""
+    """Flat of Table II: FC + ReLU layers `sizes` on the flattened object table, presence flags
+    included, in the env's row order (the cone envs' array order, Highway's nearest first: the
+    fixed ordering Flat depends on), concatenated with state' as in DeepSets."""
 
     def __init__(self, observation_space, sizes, state_fc=None):
         super().__init__()
@@ -775,18 +776,20 @@ class FlatExtractor(nn.Module):
         self.features_dim = sizes[-1] + (state_fc or state_dim)
 
     def forward(self, obs):
-        return torch.cat([self.net(obs["objects"].flatten(1)), self.state_net(obs["state"])], dim=-1)
+        return torch.cat([self.net(obs["objects"].flatten(1)), self.state_net(obs["state"])],
+                         dim=-1)
 
 
 class CNNExtractor(nn.Module):
-    """CNN of Table II: Table III's convolutions, Flatten, FC(256) + ReLU on an occupancy grid of the objects,
-    concatenated with state' as in DeepSets.
+    """CNN of Table II: Table III's convolutions, Flatten, FC(256) + ReLU on an occupancy grid of
+    the objects, concatenated with state' as in DeepSets.
 
-    The grid (`grid()`, built in forward) cuts the env's sensor box (ENV_FACTS) into square cells of `cell` m (default
-    the env's grid_cell). grid[b, c, i, j]: row i covers y in [y_lo + i cell, y_lo + (i + 1) cell), column j covers x
-    likewise, ego frame, so i grows to the left and j forward. An object at exactly x_hi or y_hi falls in the last
-    cell, one outside the box is dropped; any number may share a cell. Channels: the per-cell maximum of the env's
-    grid_max columns, then its grid_nearest columns of the cell's nearest object.
+    The grid (`grid()`, built in forward) cuts the env's sensor box (ENV_FACTS) into square cells
+    of `cell` m (default the env's grid_cell). grid[b, c, i, j]: row i covers y in [y_lo + i cell,
+    y_lo + (i + 1) cell), column j covers x likewise, ego frame, so i grows to the left and j
+    forward. An object at exactly x_hi or y_hi falls in the last cell, one outside the box is
+    dropped; any number may share a cell. Channels: the per-cell maximum of the env's grid_max
+    columns, then its grid_nearest columns of the cell's nearest object.
     """
 
     def __init__(self, observation_space, env_name, cell=None):
@@ -806,35 +809,44 @@ class CNNExtractor(nn.Module):
         for _, kernel, stride in reversed(arch["conv"]):
             need = tuple((n - 1) * s + k for n, k, s in zip(need, kernel, stride))
         if rows < need[0] or cols < need[1]:
-            raise ValueError(f"grid cell {self.cell} m gives a {rows} x {cols} (y x x) grid on {env_name}, but the "
-                             f"Table III convolutions need at least {need[0]} x {need[1]} cells: use a cell of at most "
-                             f"{min((self.y_hi - self.y_lo) / need[0], (self.x_hi - self.x_lo) / need[1]):.4g} m")
+            raise ValueError(
+                f"grid cell {self.cell} m gives a {rows} x {cols} (y x x) grid on {env_name}, but "
+                f"the Table III convolutions need at least {need[0]} x {need[1]} cells: use a "
+                "cell of at most "
+                f"{min((self.y_hi - self.y_lo) / need[0], (self.x_hi - self.x_lo) / need[1]):.4g}"
+                " m")
         for out_channels, kernel, stride in arch["conv"]:
             layers += [nn.Conv2d(channels, out_channels, kernel, stride), nn.ReLU()]
             rows, cols = (rows - kernel[0]) // stride[0] + 1, (cols - kernel[1]) // stride[1] + 1
             channels = out_channels
-        self.net = nn.Sequential(*layers, nn.Flatten(), *mlp(channels * rows * cols, (arch["cnn_fc"],)))
+        self.net = nn.Sequential(*layers, nn.Flatten(),
+                                 *mlp(channels * rows * cols, (arch["cnn_fc"],)))
         self.state_net = mlp(state_dim, (arch["state_fc"],)) if arch["state_fc"] else nn.Identity()
         self.features_dim = arch["cnn_fc"] + (arch["state_fc"] or state_dim)
 
     def grid(self, objects):
-        """Occupancy grid (B, C, H, W) of an object table (B, N, 1 + F), on its device and dtype."""
+        """Occupancy grid (B, C, H, W) of an object table (B, N, 1 + F), on its device and
+        dtype."""
         batch, n_slots, _ = objects.shape
         cells = self.height * self.width
         x = objects[..., 1] * self.scale_x  # m, ego frame
         y = objects[..., 2] * self.scale_y  # m
-        inside = (objects[..., 0] > 0.5) & (x >= self.x_lo) & (x <= self.x_hi) & (y >= self.y_lo) & (y <= self.y_hi)
+        inside = ((objects[..., 0] > 0.5) & (x >= self.x_lo) & (x <= self.x_hi)
+                  & (y >= self.y_lo) & (y <= self.y_hi))
         col = ((x - self.x_lo) / self.cell).floor().clamp(0, self.width - 1).long()
         row = ((y - self.y_lo) / self.cell).floor().clamp(0, self.height - 1).long()
         batch_offset = torch.arange(batch, device=objects.device).unsqueeze(1) * cells
         # Dropped objects go to one spare cell past the end, cut off below: no masking, no sync.
-        target = torch.where(inside, batch_offset + row * self.width + col, batch * cells)  # (B, N)
+        target = torch.where(inside, batch_offset + row * self.width + col,
+                             batch * cells)  # (B, N)
 
         n_max = len(self.max_cols)
-        flat = objects.new_zeros(batch * cells + 1, n_max + len(self.nearest_cols))  # (B * H * W + 1, C)
+        flat = objects.new_zeros(batch * cells + 1,
+                                 n_max + len(self.nearest_cols))  # (B * H * W + 1, C)
         if self.max_cols:
             values = objects[..., list(self.max_cols)].reshape(batch * n_slots, n_max)
-            flat[:, :n_max].scatter_reduce_(0, target.reshape(-1, 1).expand_as(values), values, "amax")
+            flat[:, :n_max].scatter_reduce_(0, target.reshape(-1, 1).expand_as(values), values,
+                                            "amax")
         if self.nearest_cols:
             # The nearest object of each cell wins: rank objects by distance (unique ranks break
             # ties), take each cell's lowest rank, write only the winners' features.
@@ -842,24 +854,28 @@ class CNNExtractor(nn.Module):
             order = distance.argsort(dim=1)
             ranks = torch.arange(n_slots, device=objects.device).expand(batch, -1)
             rank = torch.empty_like(order).scatter_(1, order, ranks)
-            best = torch.full((batch * cells + 1,), n_slots, dtype=rank.dtype, device=objects.device)
+            best = torch.full((batch * cells + 1,), n_slots, dtype=rank.dtype,
+                              device=objects.device)
             best.scatter_reduce_(0, target.reshape(-1), rank.reshape(-1), "amin")
             winner = inside & (best.gather(0, target.reshape(-1)).view_as(rank) == rank)
             values = objects[..., list(self.nearest_cols)].reshape(batch * n_slots, -1)
-            flat[:, n_max:].index_put_((torch.where(winner, target, batch * cells).reshape(-1),), values)
+            flat[:, n_max:].index_put_((torch.where(winner, target, batch * cells).reshape(-1),),
+                                       values)
         return flat[:-1].reshape(batch, self.height, self.width, -1).permute(0, 3, 1, 2)
 
     def forward(self, obs):
-        return torch.cat([self.net(self.grid(obs["objects"])), self.state_net(obs["state"])], dim=-1)
+        return torch.cat([self.net(self.grid(obs["objects"])), self.state_net(obs["state"])],
+                         dim=-1)
 
 
 class PositionalEncoding(nn.Module):
-    """Positional+DS of Table V puts this fixed, parameter-free sinusoidal encoding of each feature in place of
-    LFF-DS's LFF layer (Tancik et al. 2020 with sigma = b_cut):
+    """Positional+DS of Table V puts this fixed, parameter-free sinusoidal encoding of each feature
+    in place of LFF-DS's LFF layer (Tancik et al. 2020 with sigma = b_cut):
 
-    PE(x) = (sin(pi f_k x_i), cos(pi f_k x_i)) with K frequencies f_k = b_cut^(k / (K - 1)), log-spaced from 1 to
-    b_cut (the band of LFF's initial spectrum, eq. (5), in LFF's phase convention). Ordered by frequency k, then sin
-    before cos, then feature i; the first out_features are kept (the last frequency may be partial).
+    PE(x) = (sin(pi f_k x_i), cos(pi f_k x_i)) with K frequencies f_k = b_cut^(k / (K - 1)),
+    log-spaced from 1 to b_cut (the band of LFF's initial spectrum, eq. (5), in LFF's phase
+    convention). Ordered by frequency k, then sin before cos, then feature i; the first
+    out_features are kept (the last frequency may be partial).
     """
 
     def __init__(self, in_features, out_features, b_cut):
@@ -875,8 +891,9 @@ class PositionalEncoding(nn.Module):
 
 
 class SirenLayer(nn.Module):
-    """Sine layer sin(omega_0 (W x + b)) of SIREN (Sitzmann et al. 2020); SIREN+DS of Table V builds all of phi from
-    them. W ~ U(-1/in, 1/in) in the first layer, U(-sqrt(6/in)/omega_0, sqrt(6/in)/omega_0) after it; b as nn.Linear."""
+    """Sine layer sin(omega_0 (W x + b)) of SIREN (Sitzmann et al. 2020); SIREN+DS of Table V
+    builds all of phi from them. W ~ U(-1/in, 1/in) in the first layer, U(-sqrt(6/in)/omega_0,
+    sqrt(6/in)/omega_0) after it; b as nn.Linear."""
 
     def __init__(self, in_features, out_features, omega_0=30.0, is_first=False):
         super().__init__()
@@ -891,9 +908,10 @@ class SirenLayer(nn.Module):
 
 
 def make_phi(name, in_features, sizes, b_cut):
-    """Item encoder phi of a Deep Sets variant other than LFF-DS (DeepSets' own phi; Tables III and V):
-    layers of the widths `sizes`, FC + ReLU (ds), the PositionalEncoding then FC + ReLU (positional), SIREN layers
-    throughout (siren). b_cut sets the band of the positional encoding."""
+    """Item encoder phi of a Deep Sets variant other than LFF-DS (DeepSets' own phi; Tables III and
+    V): layers of the widths `sizes`, FC + ReLU (ds), the PositionalEncoding then FC + ReLU
+    (positional), SIREN layers throughout (siren). b_cut sets the band of the positional
+    encoding."""
     first, rest = sizes[0], tuple(sizes[1:])
     if name == "ds":
         return mlp(in_features, sizes)
@@ -901,7 +919,8 @@ def make_phi(name, in_features, sizes, b_cut):
         return nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
     if name == "siren":
         widths = (in_features, *sizes)
-        return nn.Sequential(*(SirenLayer(i, o, is_first=k == 0) for k, (i, o) in enumerate(zip(widths, widths[1:]))))
+        return nn.Sequential(*(SirenLayer(i, o, is_first=k == 0)
+                               for k, (i, o) in enumerate(zip(widths, widths[1:]))))
     raise ValueError(f"no Deep Sets item encoder named {name!r}")
 
 
@@ -918,35 +937,42 @@ def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None
     n_features = observation_space["objects"].shape[1] - 1  # less the presence flag
     b_cut = facts.b_cut if b_cut is None else b_cut
     phi = None if name == "lffds" else make_phi(name, n_features, arch["phi"], b_cut)
-    return DeepSets(n_features, arch["phi"], arch["rho"], observation_space["state"].shape[0], b_cut,
-                    state_fc=arch["state_fc"], phi=phi)
+    return DeepSets(n_features, arch["phi"], arch["rho"], observation_space["state"].shape[0],
+                    b_cut, state_fc=arch["state_fc"], phi=phi)
 
 
 def make_sac(cfg, observation_space, action_dim):
-    """SAC with cfg.extractor's extractors (one for the actor, one for the critic) for the observation space."""
-    return SAC(cfg, action_dim, lambda: make_extractor(cfg.extractor, observation_space, cfg.env, cfg.b_cut,
-                                                       cfg.grid_cell))
+    """SAC with cfg.extractor's extractors (one for the actor, one for the critic) for the
+    observation space."""
+    return SAC(cfg, action_dim, lambda: make_extractor(cfg.extractor, observation_space, cfg.env,
+                                                       cfg.b_cut, cfg.grid_cell))
 
 
 def count_parameters(module):
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# The run folder around the loop: evaluation, files, checkpoints, the lock, Trainer (train_sac's hooks)
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
+# The run folder around the loop: evaluation, files, checkpoints, the lock, Trainer (train_sac's
+# hooks)
+# -------------------------------------------------------------------------------------------------
 
-EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean", "dx", "dy", "dyaw",
-               "r_pose", "returns")
+EVAL_HEADER = ("step", "episodes", "return_mean", "return_std", "failure_rate", "speed_mean", "dx",
+               "dy", "dyaw", "r_pose", "returns")
 TRAIN_HEADER = ("step", "episode", "return", "length", "failure")
-EVAL_WAVE = 100  # evaluation episodes run in lockstep, one batched forward of this many rows per step
-RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every", "save_buffer")  # may change on --resume
-FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "eval_step", "warmup_end", "action_dim",
-                                   "model", "optimizers", "buffer", "rng"),
+# evaluation episodes run in lockstep, one batched forward of this many rows per step
+EVAL_WAVE = 100
+RESUMABLE = ("steps", "device", "threads", "out", "checkpoint_every",
+             "save_buffer")  # may change on --resume
+# what each kind of file holds
+FILE_KEYS = {"lffds-checkpoint": ("config", "step", "episodes", "last_eval", "eval_step",
+                                  "warmup_end", "action_dim", "model", "optimizers", "buffer",
+                                  "rng"),
              "lffds-agent": ("config", "step", "action_dim", "model"),
-             "lffds-actor": ("config", "step", "action_dim", "actor")}  # what each kind of file holds
+             "lffds-actor": ("config", "step", "action_dim", "actor")}
 FILE_KINDS = tuple(FILE_KEYS)
-FILE_COUNTS = {"step": 0, "action_dim": 1, "episodes": 0, "eval_step": 0, "warmup_end": 0}  # the lowest of each
+FILE_COUNTS = {"step": 0, "action_dim": 1, "episodes": 0, "eval_step": 0,
+               "warmup_end": 0}  # the lowest of each
 
 
 def pick_device(cfg):
@@ -964,33 +990,41 @@ def pick_device(cfg):
 def summarise(step, episodes):
     """One evals.csv row: mean and per-episode returns, failure rate, mean speed, final pose."""
     returns, last = np.array([e.ret for e in episodes]), [e.info for e in episodes]
-    row = {"step": step, "episodes": len(episodes), "return_mean": returns.mean(), "return_std": returns.std(),
-           "failure_rate": np.mean([bool(i.get("failure")) for i in last]), "speed_mean": "", "dx": "", "dy": "",
-           "dyaw": "", "r_pose": "", "returns": " ".join(f"{r:.6g}" for r in returns)}
+    row = {"step": step, "episodes": len(episodes), "return_mean": returns.mean(),
+           "return_std": returns.std(),
+           "failure_rate": np.mean([bool(i.get("failure")) for i in last]),
+           "speed_mean": "", "dx": "", "dy": "", "dyaw": "", "r_pose": "",
+           "returns": " ".join(f"{r:.6g}" for r in returns)}
     if "speed" in last[0]:
-        # Fig. 5's velocity, as the original measures it: the mean over every step of an episode but its last
-        row["speed_mean"] = np.mean([(e.speed_sum - e.info["speed"]) / max(e.length - 1, 1) for e in episodes])
+        # Fig. 5's velocity, as the original measures it: the mean over every step of an episode
+        # but its last
+        row["speed_mean"] = np.mean([(e.speed_sum - e.info["speed"]) / max(e.length - 1, 1)
+                                     for e in episodes])
     if "pose_error" in last[0]:  # Table IV: errors of the final pose, absolute, averaged
-        row["dx"], row["dy"], row["dyaw"] = np.abs(np.array([i["pose_error"] for i in last], dtype=float)).mean(0)
+        row["dx"], row["dy"], row["dyaw"] = np.abs(np.array([i["pose_error"] for i in last],
+                                                            dtype=float)).mean(0)
         row["r_pose"] = np.mean([i["r_pose"] for i in last])
     return row
 
 
 @torch.no_grad()
 def evaluate(agent, envs, n_episodes, first_seed, device, step=0, frames=None):
-    """n_episodes deterministic episodes (the mean action) on seeds first_seed, first_seed + 1, ..., up to len(envs)
-    in lockstep with one batched forward per step. With `frames` (a list), the first env's frames go to it.
+    """n_episodes deterministic episodes (the mean action) on seeds first_seed, first_seed + 1,
+    ..., up to len(envs) in lockstep with one batched forward per step. With `frames` (a list), the
+    first env's frames go to it.
 
-    The batch keeps EVAL_WAVE rows however many episodes run (an ended or unused episode's row stays as it was):
-    matrix products round otherwise for other batch sizes (other kernels, on the CPU below about 4 rows), and the
-    closed loop grows those last-bit differences into other episodes. With one shape, an episode's actions depend on
-    its seed alone, not on the episodes beside it: `--eval --eval-episodes 1` replays the evaluations' episode 0."""
+    The batch keeps EVAL_WAVE rows however many episodes run (an ended or unused episode's row
+    stays as it was): matrix products round otherwise for other batch sizes (other kernels, on the
+    CPU below about 4 rows), and the closed loop grows those last-bit differences into other
+    episodes. With one shape, an episode's actions depend on its seed alone, not on the episodes
+    beside it: `--eval --eval-episodes 1` replays the evaluations' episode 0."""
     agent.eval()
     episodes = []
     for first in range(0, n_episodes, len(envs)):
         wave = envs[:min(len(envs), n_episodes - first)]
         obs = [env.reset(seed=first_seed + first + i)[0] for i, env in enumerate(wave)]
-        batch = {k: np.zeros((max(EVAL_WAVE, len(envs)), *v.shape), np.float32) for k, v in obs[0].items()}
+        batch = {k: np.zeros((max(EVAL_WAVE, len(envs)), *v.shape), np.float32)
+                 for k, v in obs[0].items()}
         stats = [Episode() for _ in wave]
         alive = list(range(len(wave)))
         while alive:
@@ -1016,16 +1050,20 @@ class RunFolder:
     FILES = ("config.json", "evals.csv", "train.csv", "checkpoint.pt", "agent.pt")
 
     def __init__(self, folder):
-        self.config, self.evals, self.train, self.checkpoint, self.agent = (os.path.join(folder, f) for f in self.FILES)
+        self.config, self.evals, self.train, self.checkpoint, self.agent = (
+            os.path.join(folder, f) for f in self.FILES)
 
     def start(self, cfg, step, eval_step, origin):
-        """config.json with the current settings and the `origin` of the run (see provenance), and the CSVs cut to the
-        rows the checkpoint has seen (a killed run writes the later ones again). The CSVs are read before any file is
-        written: one that is not ours is refused, naming it, and changes nothing."""
+        """config.json with the current settings and the `origin` of the run (see provenance), and
+        the CSVs cut to the rows the checkpoint has seen (a killed run writes the later ones
+        again). The CSVs are read before any file is written: one that is not ours is refused,
+        naming it, and changes nothing."""
         kept = {}
-        for path, header, last_step in ((self.train, TRAIN_HEADER, step), (self.evals, EVAL_HEADER, eval_step)):
+        for path, header, last_step in ((self.train, TRAIN_HEADER, step),
+                                        (self.evals, EVAL_HEADER, eval_step)):
             rows = csv_rows(path)[1:] if os.path.exists(path) else []
-            kept[path] = [header, *(r for r in rows if len(r) == len(header) and csv_step(path, r) <= last_step)]
+            kept[path] = [header, *(r for r in rows
+                                    if len(r) == len(header) and csv_step(path, r) <= last_step)]
         write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
         for path, rows in kept.items():
             text = io.StringIO()
@@ -1038,7 +1076,8 @@ class RunFolder:
 
 
 def csv_rows(path):
-    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its writer was killed)."""
+    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its
+    writer was killed)."""
     try:
         with open(path, newline="", encoding="utf-8") as f:
             text = f.read()
@@ -1048,27 +1087,30 @@ def csv_rows(path):
 
 
 def csv_step(path, row):
-    """The step of an evals.csv or train.csv row, a whole number (earlier evals.csv files wrote 1,000,000 as 1e+06), or
-    a one-line ValueError naming the file."""
+    """The step of an evals.csv or train.csv row, a whole number (earlier evals.csv files wrote
+    1,000,000 as 1e+06), or a one-line ValueError naming the file."""
     with contextlib.suppress(ValueError):
         step = float(row[0])
         if step >= 0 and step.is_integer():  # not nan, inf, 300.7 or -1
             return int(step)
-    raise ValueError(f"{path}: step={row[0]!r} in a row: expected a whole number of steps, as lffds writes")
+    raise ValueError(f"{path}: step={row[0]!r} in a row: expected a whole number of steps, as "
+                     "lffds writes")
 
 
 CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's commit names
 
 
 def provenance(device):
-    """What ran a run, for its config.json (not settings: --resume does not match them): the git commit of this code
-    ("-dirty" when one of CODE_FILES differs from it; None outside a git checkout or without git),
-    torch's version and the hardware (the device setting keeps its own key)."""
+    """What ran a run, for its config.json (not settings: --resume does not match them): the git
+    commit of this code ("-dirty" when one of CODE_FILES differs from it; None outside a git
+    checkout or without git), torch's version and the hardware (the device setting keeps its own
+    key)."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
-        head, changes = (subprocess.run(["git", "-C", here, *args], capture_output=True, text=True, timeout=30,
-                                        check=True).stdout.strip()
-                         for args in (["rev-parse", "HEAD"], ["status", "--porcelain", "--", *CODE_FILES]))
+        head, changes = (subprocess.run(["git", "-C", here, *args], capture_output=True, text=True,
+                                        timeout=30, check=True).stdout.strip()
+                         for args in (["rev-parse", "HEAD"],
+                                      ["status", "--porcelain", "--", *CODE_FILES]))
         commit = head + "-dirty" * bool(changes)
     except (OSError, subprocess.SubprocessError):
         commit = None
@@ -1077,7 +1119,8 @@ def provenance(device):
     else:
         name = platform.processor() or platform.machine()
         with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:  # Linux names the model
-            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
+            name = next((line.split(":", 1)[1].strip() for line in f
+                         if line.startswith("model name")), name)
     return {"commit": commit, "torch": torch.__version__, "hardware": f"{device.type}: {name}"}
 
 
@@ -1086,12 +1129,13 @@ def config_dict(cfg):
 
 
 def config_from_dict(values, source=None):
-    """The Config of config_dict's values (lists back to tuples). Those of a file (`source`: its path) are checked at
-    once (Config.resolved), and a one-line ValueError names the file."""
+    """The Config of config_dict's values (lists back to tuples). Those of a file (`source`: its
+    path) are checked at once (Config.resolved), and a one-line ValueError names the file."""
     try:
         cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
     except TypeError as e:  # a file of another lffds version
-        raise ValueError(f"{source or 'the command line'}: not the settings of this lffds version ({e})") from None
+        raise ValueError(f"{source or 'the command line'}: not the settings of this lffds "
+                         f"version ({e})") from None
     if source:
         try:
             cfg.resolved()
@@ -1121,8 +1165,8 @@ def save_atomic(state, path, kind):
 
 
 def load_file(path, kinds=FILE_KINDS):
-    """The state save_atomic wrote to `path`, once its kind, length and SHA-256 check out; else a one-line ValueError
-    naming the file. torch.load(weights_only=True): loading never runs code."""
+    """The state save_atomic wrote to `path`, once its kind, length and SHA-256 check out; else a
+    one-line ValueError naming the file. torch.load(weights_only=True): loading never runs code."""
     try:
         with open(path, "rb") as f:
             header, payload = f.readline(1024), f.read()
@@ -1136,20 +1180,24 @@ def load_file(path, kinds=FILE_KINDS):
     if kind not in kinds:
         raise ValueError(f"{path}: an {kind} file, expected {' or '.join(kinds)}")
     if len(payload) != size or hashlib.sha256(payload).hexdigest() != digest:
-        raise ValueError(f"{path}: truncated or corrupted: its length or SHA-256 differs from the one written with it")
+        raise ValueError(f"{path}: truncated or corrupted: its length or SHA-256 differs from the "
+                         "one written with it")
     try:
         state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
     except Exception as e:  # a hand-made file behind a valid header, e.g. a pickle of code
         raise ValueError(f"{path}: not loadable as weights ({type(e).__name__})") from None
     missing = [k for k in FILE_KEYS[kind] if not isinstance(state, dict) or k not in state]
     if missing or not isinstance(state["config"], dict):
-        raise ValueError(f"{path}: not a whole {kind} file: {', '.join(missing) or 'config'} missing or not a dict")
+        raise ValueError(f"{path}: not a whole {kind} file: {', '.join(missing) or 'config'} "
+                         "missing or not a dict")
     for key, lowest in FILE_COUNTS.items():
         if key in state and not (type(state[key]) is int and state[key] >= lowest):
-            raise ValueError(f"{path}: {key}={state[key]!r} is not accepted: expected an integer >= {lowest}")
+            raise ValueError(f"{path}: {key}={state[key]!r} is not accepted: expected an integer "
+                             f">= {lowest}")
     last_eval = state.get("last_eval")
     if not (last_eval is None or type(last_eval) is float and math.isfinite(last_eval)):
-        raise ValueError(f"{path}: last_eval={last_eval!r} is not accepted: expected None or a finite number")
+        raise ValueError(f"{path}: last_eval={last_eval!r} is not accepted: expected None or a "
+                         "finite number")
     return state
 
 
@@ -1163,27 +1211,33 @@ def read_config(path):
     except ValueError as e:  # truncated or not JSON
         raise ValueError(f"{path}: not a run's settings ({e})") from None
     if not isinstance(config, dict):
-        raise ValueError(f"{path}: not a run's settings (a JSON {type(config).__name__}, expected an object)")
+        raise ValueError(f"{path}: not a run's settings (a JSON {type(config).__name__}, expected "
+                         "an object)")
     return config
 
 
 def load_weights(module, weights, path):
-    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them: weights that do not
-    fit, or that are not finite (lffds never saves a diverged state)."""
+    """module.load_state_dict(weights), or a one-line ValueError naming the file that holds them:
+    weights that do not fit, or that are not finite (lffds never saves a diverged state)."""
     try:
         module.load_state_dict(weights)
-    except (RuntimeError, TypeError, AttributeError) as e:  # a weight missing, unexpected or of another shape
-        raise ValueError(f"{path}: its weights do not fit its settings ({' '.join(str(e).split())})") from None
-    if not all(torch.isfinite(w).all() for w in module.state_dict().values() if w.is_floating_point()):
-        raise ValueError(f"{path}: its weights are not all finite (NaN or inf): not a state that lffds saves")
+    except (RuntimeError, TypeError, AttributeError) as e:
+        # a weight missing, unexpected or of another shape
+        raise ValueError(f"{path}: its weights do not fit its settings "
+                         f"({' '.join(str(e).split())})") from None
+    if not all(torch.isfinite(w).all() for w in module.state_dict().values()
+               if w.is_floating_point()):
+        raise ValueError(f"{path}: its weights are not all finite (NaN or inf): not a state that "
+                         "lffds saves")
 
 
 @contextlib.contextmanager
 def run_lock(folder, new):
-    """Hold the run folder's lock file while the command writes the folder, so no two processes write one run: `lock`,
-    created exclusively, holding this process's PID and host; removed when the command ends (an error, Ctrl-C or
-    SIGTERM included). A lock of a PID that has ended on this host (a killed run) is taken over with a note. A new
-    run makes its folder first, and removes the folders it made if they are left empty (a refused command)."""
+    """Hold the run folder's lock file while the command writes the folder, so no two processes
+    write one run: `lock`, created exclusively, holding this process's PID and host; removed when
+    the command ends (an error, Ctrl-C or SIGTERM included). A lock of a PID that has ended on this
+    host (a killed run) is taken over with a note. A new run makes its folder first, and removes
+    the folders it made if they are left empty (a refused command)."""
     made, parent = [], os.path.abspath(folder)
     while new and not os.path.lexists(parent):
         made.append(parent)
@@ -1191,14 +1245,16 @@ def run_lock(folder, new):
     if new:
         os.makedirs(folder, exist_ok=True)
     elif not os.path.isdir(folder):
-        raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read ({folder} is no folder)")
+        raise ValueError(f"{os.path.join(folder, 'checkpoint.pt')}: cannot be read "
+                         f"({folder} is no folder)")
     path, pid = os.path.join(folder, "lock"), os.getpid()
     mine = f"{pid} {socket.gethostname()} {_process_identity(pid)}".strip() + "\n"
     try:
         _take_lock(path, mine)
         yield
     finally:
-        with _signals_ignored(), contextlib.suppress(ValueError):  # ValueError: a folder named lock, refused
+        # ValueError: a folder named lock, refused
+        with _signals_ignored(), contextlib.suppress(ValueError):
             if _read_lock(path) == mine:  # ours, if _take_lock got that far
                 os.unlink(path)
             for made_folder in made:
@@ -1210,9 +1266,10 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _interrupt(signum, frame):
-    """SIGINT or SIGTERM while a command runs, outside training (main's handler): unwind as Ctrl-C does, the finally
-    blocks on the way removing the lock; from then on both signals are ignored, so that no second one cuts that short
-    or, in the interpreter's shutdown, changes the exit code."""
+    """SIGINT or SIGTERM while a command runs, outside training (main's handler): unwind as Ctrl-C
+    does, the finally blocks on the way removing the lock; from then on both signals are ignored,
+    so that no second one cuts that short or, in the interpreter's shutdown, changes the exit
+    code."""
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
     raise KeyboardInterrupt
@@ -1220,7 +1277,8 @@ def _interrupt(signum, frame):
 
 @contextlib.contextmanager
 def _signals_ignored():
-    """SIGINT and SIGTERM ignored while the block runs (one that comes then is lost): none cuts it in two."""
+    """SIGINT and SIGTERM ignored while the block runs (one that comes then is lost): none cuts it
+    in two."""
     previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
     try:
         yield
@@ -1237,12 +1295,14 @@ def _read_lock(path):
     except FileNotFoundError:
         return None
     except IsADirectoryError:
-        raise ValueError(f"{path}: a folder, not a lock file: remove it if no process uses the run folder") from None
+        raise ValueError(f"{path}: a folder, not a lock file: remove it if no process uses the "
+                         "run folder") from None
 
 
 def _take_lock(path, mine):
-    """Create the lock file `path` holding `mine`, or refuse in one line naming its holder, or saying what the file is
-    and how to clear it. A lock of a PID that has ended on this host is taken over with a note."""
+    """Create the lock file `path` holding `mine`, or refuse in one line naming its holder, or
+    saying what the file is and how to clear it. A lock of a PID that has ended on this host is
+    taken over with a note."""
     host = socket.gethostname()
     for attempt in range(2):
         with _signals_ignored(), contextlib.suppress(FileExistsError):  # whole, or not at all
@@ -1255,14 +1315,16 @@ def _take_lock(path, mine):
             continue
         pid, holder_host, identity = (text.split() + ["", "", ""])[:3]
         if not text.strip():
-            raise ValueError(f"{path}: an empty lock: a process is taking the folder now, or was killed as it did; "
-                             "remove the lock if no process uses the folder")
+            raise ValueError(f"{path}: an empty lock: a process is taking the folder now, or was "
+                             "killed as it did; remove the lock if no process uses the folder")
         if not (pid.isascii() and pid.isdigit() and 0 < int(pid) < 2**31 and holder_host):
-            raise ValueError(f"{path}: not a lock of lffds ({text.strip()[:60]!r}: expected a process ID and a host); "
-                             "remove it if no process uses the folder")
-        if attempt or holder_host != host or (int(pid) != os.getpid() and _alive(int(pid), identity)):
-            raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one process per run folder "
-                             "(remove the lock if that process is not an lffds run)")
+            raise ValueError(f"{path}: not a lock of lffds ({text.strip()[:60]!r}: expected a "
+                             "process ID and a host); remove it if no process uses the folder")
+        if attempt or holder_host != host or (int(pid) != os.getpid()
+                                              and _alive(int(pid), identity)):
+            raise ValueError(f"{path}: the folder is in use by PID {pid} on {holder_host}: one "
+                             "process per run folder (remove the lock if that process is not an "
+                             "lffds run)")
         print(f"{path}: taking over the lock of PID {pid}, which has ended", file=sys.stderr)
         with contextlib.suppress(FileNotFoundError):  # another process took it over first
             _remove_stale_lock(path, text)
@@ -1270,20 +1332,22 @@ def _take_lock(path, mine):
 
 
 def _process_identity(pid):
-    """The boot and start time of process `pid` ("" where /proc does not tell): a PID that a reboot or a later process
-    reuses is not the lock's holder."""
+    """The boot and start time of process `pid` ("" where /proc does not tell): a PID that a reboot
+    or a later process reuses is not the lock's holder."""
     try:
         with open("/proc/sys/kernel/random/boot_id") as f:
             boot = f.read().strip()
         with open(f"/proc/{pid}/stat") as f:
-            start = f.read().rpartition(")")[2].split()[19]  # field 22, the start time in clock ticks since boot
+            # field 22, the start time in clock ticks since boot
+            start = f.read().rpartition(")")[2].split()[19]
     except (OSError, IndexError):
         return ""
     return f"{boot}:{start}"
 
 
 def _alive(pid, identity=""):
-    if identity and _process_identity(os.getpid()):  # /proc tells: alive only if it is the same process
+    # /proc tells: alive only if it is the same process
+    if identity and _process_identity(os.getpid()):
         return _process_identity(pid) == identity
     try:
         os.kill(pid, 0)
@@ -1295,8 +1359,8 @@ def _alive(pid, identity=""):
 
 
 def _remove_stale_lock(path, text):
-    """Remove the lock file `path` if it still holds `text`: of two processes taking over one stale lock, the second
-    must not remove the lock the first has just created."""
+    """Remove the lock file `path` if it still holds `text`: of two processes taking over one stale
+    lock, the second must not remove the lock the first has just created."""
     aside = f"{path}.{os.getpid()}.stale"
     os.rename(path, aside)  # atomic: one process moves the stale lock
     if _read_lock(aside) != text:  # the lock of a process faster than this one: put it back
@@ -1305,31 +1369,37 @@ def _remove_stale_lock(path, text):
 
 
 def check_sizes(space, action_dim, batch_size, buffer_size=None):
-    """Refuse, naming the setting, a batch or a replay buffer (of observations of `space`) that alone would not fit
-    this machine's memory."""
+    """Refuse, naming the setting, a batch or a replay buffer (of observations of `space`) that
+    alone would not fit this machine's memory."""
     obs_bytes = sum(4 * math.prod(s.shape) for s in space.spaces.values())  # float32
     _check_fits("batch_size", batch_size, 2 * batch_size * obs_bytes, "a batch's observations")
-    if buffer_size is not None:  # ReplayBuffer's slots: an observation, action, reward, terminated and valid each
+    # ReplayBuffer's slots: an observation, action, reward, terminated and valid each
+    if buffer_size is not None:
         slots = buffer_size + buffer_size // 100 + 2
-        _check_fits("buffer_size", buffer_size, slots * (obs_bytes + 4 * action_dim + 9), "the replay buffer")
+        _check_fits("buffer_size", buffer_size, slots * (obs_bytes + 4 * action_dim + 9),
+                    "the replay buffer")
 
 
 class Trainer(Hooks):
-    """The run folder around train_sac: its Learner (self.learner), its hooks (evaluations, episode rows, checkpoints,
-    finite checks, progress), signals, resume."""
+    """The run folder around train_sac: its Learner (self.learner), its hooks (evaluations, episode
+    rows, checkpoints, finite checks, progress), signals, resume."""
 
-    def __init__(self, cfg, checkpoint=None):  # a new run in cfg.out, or the one a loaded checkpoint.pt continues
+    # a new run in cfg.out, or the one a loaded checkpoint.pt continues
+    def __init__(self, cfg, checkpoint=None):
         self.cfg = cfg = cfg.resolved()
         self.device = pick_device(cfg)
         self.files = RunFolder(cfg.out)
-        if checkpoint is None:  # a new run never replaces a folder that holds any run's file, finished or not
-            run_files = [name for name in RunFolder.FILES if os.path.lexists(os.path.join(cfg.out, name))]
+        # a new run never replaces a folder that holds any run's file, finished or not
+        if checkpoint is None:
+            run_files = [name for name in RunFolder.FILES
+                         if os.path.lexists(os.path.join(cfg.out, name))]
             if run_files:
-                raise ValueError(f"{cfg.out} holds a run ({', '.join(run_files)}): continue it with --resume, or "
-                                 "choose another --out")
+                raise ValueError(f"{cfg.out} holds a run ({', '.join(run_files)}): continue it "
+                                 "with --resume, or choose another --out")
         overrides = env_overrides(cfg)
         env = make_env(cfg.env, **overrides)
-        check_sizes(env.observation_space, env.action_space.shape[0], cfg.batch_size, cfg.buffer_size)
+        check_sizes(env.observation_space, env.action_space.shape[0], cfg.batch_size,
+                    cfg.buffer_size)
         n_eval = min(EVAL_WAVE, max(cfg.eval_episodes, cfg.final_eval_episodes))
         self.eval_envs = [make_env(cfg.env, **overrides) for _ in range(n_eval)]
         self.learner = make_learner(cfg, env, self.device)
@@ -1346,7 +1416,7 @@ class Trainer(Hooks):
         else:
             self.resume(checkpoint)
 
-    # -- checkpoints -------------------------------------------------------------------------------------------------
+    # -- checkpoints ------------------------------------------------------------------------------
     def state_dict(self):
         learner = self.learner
         rng = {"torch": torch.get_rng_state(), "numpy": rng_state(learner.rng),
@@ -1354,7 +1424,8 @@ class Trainer(Hooks):
         if torch.cuda.is_available():
             rng["cuda"] = torch.cuda.get_rng_state_all()
         return {"config": config_dict(self.cfg), "step": learner.step, "episodes": self.episodes,
-                "last_eval": self.last_eval, "eval_step": self.eval_step, "warmup_end": learner.warmup_end,
+                "last_eval": self.last_eval, "eval_step": self.eval_step,
+                "warmup_end": learner.warmup_end,
                 "action_dim": learner.action_dim, "model": learner.agent.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in learner.agent.optimizers().items()},
                 "buffer": learner.buffer.state_dict(self.cfg.save_buffer), "rng": rng}
@@ -1366,7 +1437,8 @@ class Trainer(Hooks):
         self.last_checkpoint = self.learner.step
 
     def resume(self, state):
-        """Continue from a loaded checkpoint.pt; nothing is written before all of it has been taken in."""
+        """Continue from a loaded checkpoint.pt; nothing is written before all of it has been taken
+        in."""
         learner = self.learner
         load_weights(learner.agent, state["model"], self.files.checkpoint)
         try:
@@ -1378,8 +1450,10 @@ class Trainer(Hooks):
                 torch.cuda.set_rng_state_all(state["rng"]["cuda"])
             set_rng_state(learner.rng, state["rng"]["numpy"])
             env_rng = state["rng"]["env"]
-        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:  # a hand-made or foreign checkpoint
-            raise ValueError(f"{self.files.checkpoint}: its optimiser, buffer or RNG state does not fit its settings "
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
+            # a hand-made or foreign checkpoint
+            raise ValueError(f"{self.files.checkpoint}: its optimiser, buffer or RNG state does "
+                             "not fit its settings "
                              f"({type(e).__name__}: {' '.join(str(e).split())})") from None
         learner.buffer.end_episode()  # saved mid-episode, that episode ends there
         learner.step = state["step"]
@@ -1388,8 +1462,8 @@ class Trainer(Hooks):
         self.eval_step = state["eval_step"]
         learner.warmup_end = state["warmup_end"]
         self.last_checkpoint = learner.step
-        # step 0 starts as a new run (make_learner's first observation); later the env's RNG continues (exactly, if
-        # saved at an episode end)
+        # step 0 starts as a new run (make_learner's first observation); later the env's RNG
+        # continues (exactly, if saved at an episode end)
         if learner.step:
             set_rng_state(learner.env.unwrapped.np_random, env_rng)
             learner.obs, _ = learner.env.reset()
@@ -1398,21 +1472,25 @@ class Trainer(Hooks):
             learner.warmup_end = learner.step + self.cfg.learning_starts
         now = provenance(self.device)
         started = read_config(self.files.config) if os.path.exists(self.files.config) else now
-        origin = {k: started.get(k) for k in now}  # what started the run (None: a run of an earlier lffds)
-        self.files.start(self.cfg, learner.step, self.eval_step, origin)  # refuses CSVs that are not ours
+        # what started the run (None: a run of an earlier lffds)
+        origin = {k: started.get(k) for k in now}
+        # refuses CSVs that are not ours
+        self.files.start(self.cfg, learner.step, self.eval_step, origin)
         if refill:
-            print(f"the replay buffer was not saved (no --save-buffer): {self.cfg.learning_starts:,} steps of random "
-                  "actions refill it before the updates go on", file=sys.stderr)
+            print(f"the replay buffer was not saved (no --save-buffer): "
+                  f"{self.cfg.learning_starts:,} steps of random actions refill it before the "
+                  "updates go on", file=sys.stderr)
         if origin["commit"] != now["commit"]:
-            print(f"{self.files.config}: the run started at commit {origin['commit']} and goes on at {now['commit']}; "
-                  "config.json keeps the first", file=sys.stderr)
+            print(f"{self.files.config}: the run started at commit {origin['commit']} and goes on "
+                  f"at {now['commit']}; config.json keeps the first", file=sys.stderr)
 
-    # -- around the loop ---------------------------------------------------------------------------------------------
+    # -- around the loop --------------------------------------------------------------------------
     def train(self):
-        """train_sac up to cfg.steps, then the last checkpoint and agent.pt. SIGINT or SIGTERM stops it after the
-        current step with a checkpoint (an evaluation at once; it is redone on resume); once stopped, both signals are
-        left ignored, so that none cuts the stop short (main restores its caller's handlers). Returns the last
-        evaluation's mean return, or None when stopped before."""
+        """train_sac up to cfg.steps, then the last checkpoint and agent.pt. SIGINT or SIGTERM
+        stops it after the current step with a checkpoint (an evaluation at once; it is redone on
+        resume); once stopped, both signals are left ignored, so that none cuts the stop short
+        (main restores its caller's handlers). Returns the last evaluation's mean return, or None
+        when stopped before."""
         cfg, learner = self.cfg, self.learner
         self.progress = Progress(cfg.steps, learner.step)
         self.progress.show(learner.step, self.last_eval, self.episodes)
@@ -1422,7 +1500,8 @@ class Trainer(Hooks):
             self.save()
             finished = learner.step >= cfg.steps and not self.evaluation_due(learner.step)
             if finished:
-                save_atomic({"config": config_dict(cfg), "step": learner.step, "action_dim": learner.action_dim,
+                save_atomic({"config": config_dict(cfg), "step": learner.step,
+                             "action_dim": learner.action_dim,
                              "model": learner.agent.state_dict()}, self.files.agent, "lffds-agent")
         finally:
             for s, handler in handlers.items():
@@ -1430,59 +1509,67 @@ class Trainer(Hooks):
         if finished:
             return self.last_eval
         redo = ", its evaluation is redone on resume" if self.evaluation_due(learner.step) else ""
-        print(f"{self.stop}: stopped at step {learner.step:,}{redo}; saved {self.files.checkpoint}; continue with: "
-              f"python lffds.py --resume --out {cfg.out}", file=sys.stderr)
+        print(f"{self.stop}: stopped at step {learner.step:,}{redo}; saved "
+              f"{self.files.checkpoint}; continue with: python lffds.py --resume --out {cfg.out}",
+              file=sys.stderr)
         return None
 
     def on_signal(self, signum, frame):
-        """Stop after this step, an evaluation at once; a second signal only repeats it (checkpoints stay whole)."""
+        """Stop after this step, an evaluation at once; a second signal only repeats it
+        (checkpoints stay whole)."""
         self.stop = signal.Signals(signum).name
         if self.evaluating:
             self.evaluating = False
             raise KeyboardInterrupt
 
-    # -- the loop's hooks --------------------------------------------------------------------------------------------
+    # -- the loop's hooks -------------------------------------------------------------------------
     def evaluation_due(self, step):
         """Whether this step's evaluation is still to be written (or a signal cut it short)."""
-        return self.eval_step < step and (step % self.cfg.eval_every == 0 or step == self.cfg.steps)
+        return self.eval_step < step and (step % self.cfg.eval_every == 0
+                                          or step == self.cfg.steps)
 
     def evaluate(self):
-        """One evals.csv row of cfg.eval_episodes episodes (final_eval_episodes at the last step); a signal cuts it
-        short, unwritten."""
+        """One evals.csv row of cfg.eval_episodes episodes (final_eval_episodes at the last step);
+        a signal cuts it short, unwritten."""
         self.check_weights_finite()
         step = self.learner.step
         n = self.cfg.final_eval_episodes if step == self.cfg.steps else self.cfg.eval_episodes
         self.evaluating = True
         with contextlib.suppress(KeyboardInterrupt):
-            row = evaluate(self.learner.agent, self.eval_envs, n, self.cfg.eval_seed, self.device, step)
+            row = evaluate(self.learner.agent, self.eval_envs, n, self.cfg.eval_seed, self.device,
+                           step)
             self.evaluating = False
-            self.files.append(self.files.evals, [f"{v}" if isinstance(v, (str, int)) else f"{v:.6g}"
-                                                 for v in map(row.get, EVAL_HEADER)])  # steps exact
+            self.files.append(self.files.evals,
+                              [f"{v}" if isinstance(v, (str, int)) else f"{v:.6g}"
+                               for v in map(row.get, EVAL_HEADER)])  # steps exact
             self.last_eval = float(row["return_mean"])
             self.eval_step = step
 
     def end_episode(self, episode, info):
-        """The ended episode's train.csv row; a checkpoint when checkpoint_every steps have passed since the last."""
+        """The ended episode's train.csv row; a checkpoint when checkpoint_every steps have passed
+        since the last."""
         self.episodes += 1
         step = self.learner.step
-        self.files.append(self.files.train, (step, self.episodes, f"{episode.ret:.6g}", episode.length,
-                                             int(bool(info.get("failure")))))
+        self.files.append(self.files.train, (step, self.episodes, f"{episode.ret:.6g}",
+                                             episode.length, int(bool(info.get("failure")))))
         if step - self.last_checkpoint >= self.cfg.checkpoint_every:
             self.save()
 
     def show_progress(self):
         self.progress.show(self.learner.step, self.last_eval, self.episodes)
 
-    # -- divergence --------------------------------------------------------------------------------------------------
+    # -- divergence -------------------------------------------------------------------------------
     def require_finite(self, what, *values):
         """Stop the run (diverged) unless every value (arrays, numbers) is finite."""
         if not all(np.isfinite(v).all() for v in values):
             raise self.diverged(what)
 
     def check_weights_finite(self):
-        """Raise unless the last losses and the parameters are finite (a host sync: only before saves, evaluations)."""
+        """Raise unless the last losses and the parameters are finite (a host sync: only before
+        saves, evaluations)."""
         learner = self.learner
-        values = [torch.as_tensor(v) for v in (learner.losses or {}).values()] + list(learner.agent.parameters())
+        values = ([torch.as_tensor(v) for v in (learner.losses or {}).values()]
+                  + list(learner.agent.parameters()))
         if not torch.stack([torch.isfinite(v).all() for v in values]).all():
             raise self.diverged("loss or weight")
 
@@ -1490,15 +1577,18 @@ class Trainer(Hooks):
         """The error that stops a run whose `what` went non-finite, naming the likely settings."""
         c = self.cfg
         cause = (f"the env's settings (env_kw {list(c.env_kw)})" if what == "observation or reward"
-                 else f"a setting too large: b_cut={c.b_cut:g}, init_alpha={c.init_alpha:g}, lr={c.lr:g}")
+                 else f"a setting too large: b_cut={c.b_cut:g}, init_alpha={c.init_alpha:g}, "
+                      f"lr={c.lr:g}")
         kept = ("nothing was saved" if self.last_checkpoint is None else
-                f"{self.files.checkpoint} keeps step {self.last_checkpoint:,}, the last good state")
-        return FloatingPointError(f"non-finite {what} at step {self.learner.step:,}, likely from {cause}: training "
-                                  f"stopped; {kept}")
+                f"{self.files.checkpoint} keeps step {self.last_checkpoint:,}, the last good "
+                "state")
+        return FloatingPointError(f"non-finite {what} at step {self.learner.step:,}, likely from "
+                                  f"{cause}: training stopped; {kept}")
 
 
 class Progress:
-    """The rate line on stderr: one as training starts, then one every 60 s (on a tty as in a file)."""
+    """The rate line on stderr: one as training starts, then one every 60 s (on a tty as in a
+    file)."""
 
     def __init__(self, total, start):
         self.total, self.start_step, self.t0, self.shown = total, start, time.time(), -math.inf
@@ -1509,16 +1599,17 @@ class Progress:
             return
         self.shown = now
         rate = (step - self.start_step) / max(now - self.t0, 1e-9)
-        speed = f"{rate:.1f} steps/s | ETA {(self.total - step) / rate / 60:,.0f} min" if rate > 0 else "starting"
+        speed = (f"{rate:.1f} steps/s | ETA {(self.total - step) / rate / 60:,.0f} min" if rate > 0
+                 else "starting")
         ev = "-" if last_eval is None else f"{last_eval:.2f}"
-        print(f"step {step:,}/{self.total:,} | {speed} | eval {ev} | episodes {episodes:,}", file=sys.stderr,
-              flush=True)
+        print(f"step {step:,}/{self.total:,} | {speed} | eval {ev} | episodes {episodes:,}",
+              file=sys.stderr, flush=True)
 
 
 def load_agent(path, render_mode=None, env_kw=(), **changes):
-    """The agent (on the CPU) of a checkpoint, agent or actor file, its config (env_kw added to its env keywords, other
-    fields replaced by `changes`, e.g. device) and its env. An actor file holds the policy alone: its critics keep
-    their initial weights."""
+    """The agent (on the CPU) of a checkpoint, agent or actor file, its config (env_kw added to its
+    env keywords, other fields replaced by `changes`, e.g. device) and its env. An actor file holds
+    the policy alone: its critics keep their initial weights."""
     return agent_of_state(load_file(path), path, render_mode, env_kw, **changes)
 
 
@@ -1528,8 +1619,8 @@ def agent_of_state(state, path, render_mode=None, env_kw=(), **changes):
     cfg = dataclasses.replace(saved, env_kw=saved.env_kw + tuple(env_kw), **changes).resolved()
     env = make_env(cfg.env, render_mode=render_mode, **env_overrides(cfg))
     if state["action_dim"] != env.action_space.shape[0]:
-        raise ValueError(f"{path}: action_dim={state['action_dim']} does not fit {cfg.env}, whose actions have "
-                         f"{env.action_space.shape[0]} dimensions")
+        raise ValueError(f"{path}: action_dim={state['action_dim']} does not fit {cfg.env}, whose "
+                         f"actions have {env.action_space.shape[0]} dimensions")
     agent = make_sac(cfg, env.observation_space, state["action_dim"])
     if "actor" in state:
         load_weights(agent.actor, state["actor"], path)
@@ -1539,8 +1630,8 @@ def agent_of_state(state, path, render_mode=None, env_kw=(), **changes):
 
 
 def export_actor(path, out):
-    """--export-actor: the policy of a checkpoint or agent file alone (what --eval, --video and --activations use), a
-    quarter of an agent file's size, to `out`, which must not exist yet."""
+    """--export-actor: the policy of a checkpoint or agent file alone (what --eval, --video and
+    --activations use), a quarter of an agent file's size, to `out`, which must not exist yet."""
     _check("out", out, not os.path.lexists(out), "a path where no file is yet")
     state = load_file(path, ("lffds-checkpoint", "lffds-agent"))
     agent, _, _ = agent_of_state(state, path)  # the file is read and verified once
@@ -1551,30 +1642,34 @@ def export_actor(path, out):
     return out
 
 
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 # Command line
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 
 COMMANDS = ("resume", "eval", "bench", "report", "activations", "list_extractors", "export_actor")
 SETTINGS = tuple(f.name for f in dataclasses.fields(Config))
 ENV_FACT_NAMES = {f.name for f in dataclasses.fields(EnvFacts)}
 OPTIONS = {  # the options each command reads besides its own; training reads every setting
     None: SETTINGS, "resume": SETTINGS, "bench": SETTINGS + ("bench_seconds",),
-    "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video", "render"),
-    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": (), "export_actor": ("out",)}
+    "eval": ("env", "env_kw", "eval_episodes", "eval_seed", "device", "threads", "video",
+             "render"),
+    "report": ("out", "n_boot"), "activations": ("out",), "list_extractors": (),
+    "export_actor": ("out",)}
 
 
 def flag(name):
     return "--" + name.replace("_", "-")
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter):  # no "(default: None)": those helps say their fallback
+# no "(default: None)": those helps say their fallback
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
     def _get_help_string(self, action):
         return action.help if action.default is None else super()._get_help_string(action)
 
 
 def build_parser():
-    parser = argparse.ArgumentParser(prog="lffds.py", description=__doc__.split("\n\n")[0], formatter_class=_Help)
+    parser = argparse.ArgumentParser(prog="lffds.py", description=__doc__.split("\n\n")[0],
+                                     formatter_class=_Help)
     settings = parser.add_argument_group("settings (paper defaults)")
     for f in dataclasses.fields(Config):
         kind = f.type  # X, X | None or tuple[X, ...]
@@ -1585,39 +1680,52 @@ def build_parser():
             per_env = (f"{env} {getattr(facts, f.name)}" for env, facts in ENV_FACTS.items())
             help += f" (default: {', '.join(per_env)})".replace("None", "as --eval-episodes")
         if kind is bool:
-            settings.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, default=f.default, help=help)
+            settings.add_argument(flag(f.name), action=argparse.BooleanOptionalAction,
+                                  default=f.default, help=help)
         elif kind == tuple[str, ...]:
-            settings.add_argument(flag(f.name), action="append", default=None, metavar="KEY=VALUE", help=help)
+            settings.add_argument(flag(f.name), action="append", default=None, metavar="KEY=VALUE",
+                                  help=help)
         elif typing.get_origin(kind) is tuple:
-            settings.add_argument(flag(f.name), nargs="+", type=typing.get_args(kind)[0], default=f.default, help=help)
+            settings.add_argument(flag(f.name), nargs="+", type=typing.get_args(kind)[0],
+                                  default=f.default, help=help)
         else:
-            settings.add_argument(flag(f.name), type=kind, default=f.default, help=help, choices=CHOICES.get(f.name))
+            settings.add_argument(flag(f.name), type=kind, default=f.default, help=help,
+                                  choices=CHOICES.get(f.name))
     commands = parser.add_argument_group("commands (default: train)")
-    commands.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint, "
-                          f"with its settings; only {', '.join(flag(k) for k in RESUMABLE if k != 'out')} "
-                          "may change")
-    commands.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a saved agent (checkpoint.pt, agent.pt or an "
-                          "actor file) on "
-                          "its env with its settings; --env must match, --env-kw adds to its env keywords, "
+    commands.add_argument("--resume", action="store_true", help="continue the run in --out from "
+                          "its checkpoint, with its settings; only "
+                          f"{', '.join(flag(k) for k in RESUMABLE if k != 'out')} may change")
+    commands.add_argument("--eval", metavar="CHECKPOINT", help="evaluate a saved agent "
+                          "(checkpoint.pt, agent.pt or an actor file) on its env with its "
+                          "settings; --env must match, --env-kw adds to its env keywords, "
                           "--eval-episodes, --eval-seed, --device, --threads replace its own")
     commands.add_argument("--bench", action="store_true",
                           help="measure env steps/s, SAC updates/s, replay bytes per transition")
-    commands.add_argument("--bench-seconds", type=float, default=10.0, help="with --bench: its duration")
-    commands.add_argument("--list-extractors", action="store_true", help="print each extractor's parameters per env")
-    commands.add_argument("--video", metavar="GIF", help="with --eval: record the first episode as an animated gif")
-    commands.add_argument("--render", action="store_true", help="with --eval: show the episodes in a window")
-    commands.add_argument("--report", nargs="+", metavar="RUNS_DIR", help="tables (report.md) and figures of the runs "
-                          "below these folders, written to --out (default: report)")
-    commands.add_argument("--n-boot", type=int, default=50_000, help="with --report: bootstrap resamples per cell")
-    commands.add_argument("--export-actor", metavar="CHECKPOINT", help="write the actor alone of a checkpoint.pt or "
-                          "agent.pt (enough for --eval, --video, --activations) to --out (default: actor.pt)")
-    commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT", help="Fig. 7: the item encoder phi of "
-                          "agents on a grid of object positions, saved to --out (default: activations.png)")
+    commands.add_argument("--bench-seconds", type=float, default=10.0,
+                          help="with --bench: its duration")
+    commands.add_argument("--list-extractors", action="store_true",
+                          help="print each extractor's parameters per env")
+    commands.add_argument("--video", metavar="GIF",
+                          help="with --eval: record the first episode as an animated gif")
+    commands.add_argument("--render", action="store_true",
+                          help="with --eval: show the episodes in a window")
+    commands.add_argument("--report", nargs="+", metavar="RUNS_DIR",
+                          help="tables (report.md) and figures of the runs below these folders, "
+                          "written to --out (default: report)")
+    commands.add_argument("--n-boot", type=int, default=50_000,
+                          help="with --report: bootstrap resamples per cell")
+    commands.add_argument("--export-actor", metavar="CHECKPOINT",
+                          help="write the actor alone of a checkpoint.pt or agent.pt (enough for "
+                          "--eval, --video, --activations) to --out (default: actor.pt)")
+    commands.add_argument("--activations", nargs="+", metavar="CHECKPOINT",
+                          help="Fig. 7: the item encoder phi of agents on a grid of object "
+                          "positions, saved to --out (default: activations.png)")
     return parser
 
 
 def parse_command_line(parser, argv):
-    """(args, given_options): every option, defaults filled in; only those the command line gave."""
+    """(args, given_options): every option, defaults filled in; only those the command line
+    gave."""
     defaults = vars(parser.parse_args([]))
     unset = object()  # no default can be it: tells an option given its default from an omitted one
     parsed = parser.parse_args(argv, argparse.Namespace(
@@ -1627,43 +1735,48 @@ def parse_command_line(parser, argv):
 
 
 def resume_config(settings, folder):
-    """The config and checkpoint of the run in `folder` to continue: its saved settings, with the RESUMABLE ones given
-    in `settings`. The checkpoint's settings but the RESUMABLE ones must equal those of the folder's config.json, and
-    a given setting of any other kind the saved one."""
+    """The config and checkpoint of the run in `folder` to continue: its saved settings, with the
+    RESUMABLE ones given in `settings`. The checkpoint's settings but the RESUMABLE ones must equal
+    those of the folder's config.json, and a given setting of any other kind the saved one."""
     run = RunFolder(folder)
     state = load_file(run.checkpoint, ("lffds-checkpoint",))
     saved = state["config"]
     config_from_dict(saved, run.checkpoint)  # its settings, checked
-    if os.path.exists(run.config):  # absent only when the run was killed before it wrote its first rows
+    # absent only when the run was killed before it wrote its first rows
+    if os.path.exists(run.config):
         written = read_config(run.config)
-        foreign = [f"{k} (checkpoint: {saved.get(k)!r}, config.json: {written.get(k)!r})" for k in SETTINGS
-                   if k not in RESUMABLE and saved.get(k) != written.get(k)]
+        foreign = [f"{k} (checkpoint: {saved.get(k)!r}, config.json: {written.get(k)!r})"
+                   for k in SETTINGS if k not in RESUMABLE and saved.get(k) != written.get(k)]
         if foreign:
-            raise ValueError(f"{run.checkpoint} is not the checkpoint of the run in {run.config}: {', '.join(foreign)}")
+            raise ValueError(f"{run.checkpoint} is not the checkpoint of the run in {run.config}: "
+                             f"{', '.join(foreign)}")
     differ = [f"{flag(k)} (run: {saved.get(k)!r}, now: {v!r})" for k, v in settings.items()
               if k not in RESUMABLE and saved.get(k) != v]
     if differ:
-        raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume only "
-                         f"{', '.join(map(flag, RESUMABLE))} may change")
+        raise ValueError(f"{folder} is a run of other settings: {', '.join(differ)}; on --resume "
+                         f"only {', '.join(map(flag, RESUMABLE))} may change")
     resumable = {k: v for k, v in settings.items() if k in RESUMABLE}
     cfg = config_from_dict({**saved, **resumable, "out": folder}).resolved()
     if state["step"] > cfg.steps:
-        raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step {state['step']:,}")
+        raise ValueError(f"steps={cfg.steps} is not accepted: {folder} is at step "
+                         f"{state['step']:,}")
     return cfg, state
 
 
 def list_extractors():
     for env_name in ENVS:
         env = make_env(env_name)
-        counts = (f"{name} {count_parameters(make_extractor(name, env.observation_space, env_name)):,}"
+        counts = (f"{name} "
+                  f"{count_parameters(make_extractor(name, env.observation_space, env_name)):,}"
                   for name in EXTRACTORS)
         print(f"{env_name}: {', '.join(counts)}")
         env.close()
 
 
 def check_output_file(name, path, suffixes):
-    """Refuse, before any work, an output file `path` that does not end in one of `suffixes`, is a folder, or cannot be
-    written: a file named as write_atomic's temporary ones is made beside it and removed."""
+    """Refuse, before any work, an output file `path` that does not end in one of `suffixes`, is a
+    folder, or cannot be written: a file named as write_atomic's temporary ones is made beside it
+    and removed."""
     _check(name, path, path.lower().endswith(suffixes), "a path ending in " + ", ".join(suffixes))
     _check(name, path, not os.path.isdir(path), "a file, not a folder")
     probe = f"{path}.{os.getpid()}.tmp"
@@ -1676,16 +1789,20 @@ def check_output_file(name, path, suffixes):
 
 
 def eval_command(args, given_options):
-    """--eval: the saved agent on its env with its settings, changed by the options given (see build_parser)."""
+    """--eval: the saved agent on its env with its settings, changed by the options given (see
+    build_parser)."""
     if args.render and args.video:
         raise ValueError("--render and --video cannot be combined: a window or a gif")
     if args.video:  # checked before the evaluation, not after it
         check_output_file("video", args.video, (".gif",))
     render_mode = "human" if args.render else "rgb_array" if args.video else None
-    changes = {k: given_options[k] for k in ("eval_episodes", "eval_seed", "device", "threads") if k in given_options}
-    agent, cfg, env = load_agent(args.eval, render_mode, given_options.get("env_kw", ()), **changes)
+    changes = {k: given_options[k] for k in ("eval_episodes", "eval_seed", "device", "threads")
+               if k in given_options}
+    agent, cfg, env = load_agent(args.eval, render_mode, given_options.get("env_kw", ()),
+                                 **changes)
     if given_options.get("env", cfg.env) != cfg.env:
-        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given_options['env']} does not match")
+        raise ValueError(f"{args.eval} holds a {cfg.env} agent: --env {given_options['env']} does "
+                         "not match")
     device = pick_device(cfg)
     agent.to(device)
     n, frames, envs = cfg.eval_episodes, [] if args.video else None, [env]
@@ -1699,11 +1816,12 @@ def eval_command(args, given_options):
         images[0].save(args.video, save_all=True, append_images=images[1:], loop=0,
                        duration=round(1000 / env.metadata.get("render_fps", 10)))
         print(f"{args.video}: {len(frames)} frames of the first episode")
-    print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: return "
-          f"{row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate {row['failure_rate']:.2f}"
+    print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: "
+          f"return {row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate "
+          f"{row['failure_rate']:.2f}"
           + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
-          + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| {row['dyaw']:.2f} deg r_pose "
-             f"{row['r_pose']:.3f}" if row["dx"] != "" else ""))
+          + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| "
+             f"{row['dyaw']:.2f} deg r_pose {row['r_pose']:.3f}" if row["dx"] != "" else ""))
     return row
 
 
@@ -1712,9 +1830,11 @@ def run_command(args, given_options):
     if len(commands) > 1:
         raise ValueError(f"{' and '.join(map(flag, commands))}: one command at a time")
     command = commands[0] if commands else None
-    foreign_options = [flag(k) for k in given_options if k not in COMMANDS and k not in OPTIONS[command]]
+    foreign_options = [flag(k) for k in given_options
+                       if k not in COMMANDS and k not in OPTIONS[command]]
     if foreign_options:
-        raise ValueError(f"{', '.join(foreign_options)}: not an option of {flag(command) if command else 'training'}")
+        raise ValueError(f"{', '.join(foreign_options)}: not an option of "
+                         f"{flag(command) if command else 'training'}")
     _check("out", given_options.get("out"), given_options.get("out") != "", "a path")
     if command == "list_extractors":
         return list_extractors()
@@ -1732,16 +1852,20 @@ def run_command(args, given_options):
     if command == "bench":
         return bench(config_from_dict(settings), args.bench_seconds)
     folder = settings["out"] if "out" in settings else config_from_dict(settings).resolved().out
-    with run_lock(folder, new=command != "resume"):  # the folder's state is read and written under its lock
-        cfg, state = resume_config(settings, folder) if command == "resume" else (config_from_dict(settings), None)
-        if state and state["step"] == state["eval_step"] == cfg.steps and os.path.exists(RunFolder(cfg.out).agent):
-            print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a larger --steps trains "
-                  "it on", file=sys.stderr)
+    # the folder's state is read and written under its lock
+    with run_lock(folder, new=command != "resume"):
+        cfg, state = (resume_config(settings, folder) if command == "resume"
+                      else (config_from_dict(settings), None))
+        if (state and state["step"] == state["eval_step"] == cfg.steps
+                and os.path.exists(RunFolder(cfg.out).agent)):
+            print(f"{cfg.out} is finished: {cfg.steps:,} steps, evaluated, agent.pt written; a "
+                  "larger --steps trains it on", file=sys.stderr)
             return None
         trainer = Trainer(cfg, state)
         cfg = trainer.cfg
         print(f"training {cfg.extractor} on {cfg.env} for {cfg.steps:,} steps on {trainer.device}"
-              + (f", resumed at step {trainer.learner.step:,}" if state else "") + f"; run folder {cfg.out}", file=sys.stderr)
+              + (f", resumed at step {trainer.learner.step:,}" if state else "")
+              + f"; run folder {cfg.out}", file=sys.stderr)
         result = trainer.train()
     if result is None:  # stopped by a signal: the shell's code for an interrupt
         sys.exit(130)
@@ -1749,75 +1873,92 @@ def run_command(args, given_options):
 
 
 def keep_freed_pages():
-    """Let glibc keep the pages of freed tensors: by default it returns them to the OS, and each update faults them
-    in again (the README's Speed section gives the cost). Other C libraries: nothing changes."""
+    """Let glibc keep the pages of freed tensors: by default it returns them to the OS, and each
+    update faults them in again (the README's Speed section gives the cost). Other C libraries:
+    nothing changes."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
         return
-    mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: blocks up to 32 MiB (glibc's largest) come from the heap,
-    mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD: whose free top goes back to the OS only past 1 GiB
+    # M_MMAP_THRESHOLD: blocks up to 32 MiB (glibc's largest) come from the heap,
+    # M_TRIM_THRESHOLD: whose free top goes back to the OS only past 1 GiB
+    mallopt(-3, 32 << 20)
+    mallopt(-1, 1 << 30)
 
 
 def main(argv=None):
-    """The command line: the command's result, or SystemExit with the README's exit code: 2 refused (one line), 1 a
-    diverged run, 130 SIGINT or SIGTERM. While it runs, those signals are its own (_interrupt, Trainer.on_signal);
-    then its caller's handlers are back."""
+    """The command line: the command's result, or SystemExit with the README's exit code: 2 refused
+    (one line), 1 a diverged run, 130 SIGINT or SIGTERM. While it runs, those signals are its own
+    (_interrupt, Trainer.on_signal); then its caller's handlers are back."""
     handlers = {s: signal.signal(s, _interrupt) for s in STOP_SIGNALS}
     try:
         try:
             keep_freed_pages()
             parser = build_parser()
-            args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None else list(argv))
+            args, given_options = parse_command_line(parser, sys.argv[1:] if argv is None
+                                                     else list(argv))
             try:
                 return run_command(args, given_options)
-            except (ValueError, TypeError, OSError, MemoryError) as e:  # values, files, env keywords
+            except (ValueError, TypeError, OSError, MemoryError) as e:
+                # values, files, env keywords
                 parser.exit(2, f"{parser.prog}: error: {e}\n")
             except FloatingPointError as e:  # a diverged run
                 parser.exit(1, f"{parser.prog}: {e}\n")
         finally:
             for s, handler in handlers.items():
                 signal.signal(s, handler)
-    except KeyboardInterrupt:  # outside training: nothing to save (a signal that cut an error's line short too)
+    except KeyboardInterrupt:
+        # outside training: nothing to save (a signal that cut an error's line short too)
         sys.exit(130)
 
 
-# =====================================================================================================================
+# =================================================================================================
 # === Appendix: not the method ===
 # The highway-env adapter, the benchmark and the experiments (report tables, figures, Fig. 7).
-# =====================================================================================================================
+# =================================================================================================
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented. highway-env moves the traffic
-# and the ego (its loops over all vehicles in numpy, the same decisions: highway_sim_class); the adapter sets the
-# original's configuration, maps the action, builds the original's observation in numpy (highway-env's Kinematics goes
-# through pandas) and gives the original's reward, closeness penalty included, or eq. (6).
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
+# Highway (Section IV-A, eq. (6)): highway-env's `highway-v0`, adapted, not reimplemented.
+# highway-env moves the traffic and the ego (its loops over all vehicles in numpy, the same
+# decisions: highway_sim_class); the adapter sets the original's configuration, maps the action,
+# builds the original's observation in numpy (highway-env's Kinematics goes through pandas) and
+# gives the original's reward, closeness penalty included, or eq. (6).
+# -------------------------------------------------------------------------------------------------
 
 HIGHWAY_CONFIG = {  # the original's highway-env configuration (its LFF-DS repository, c112213)
     "lanes_count": 4, "vehicles_count": 50, "vehicles_density": 3, "offroad_terminal": True,
     "simulation_frequency": 10, "policy_frequency": 10, "duration": 40,  # Hz, Hz, s
     "action": {"type": "ContinuousAction", "longitudinal": True, "lateral": True,
-               "acceleration_range": (-6.0, 6.0), "steering_range": (-math.pi / 20, math.pi / 20)},  # m/s^2, rad
-    # The original's observation (LFF-DS c112213, Wrappers/): Kinematics' defaults otherwise (normalize, clip, relative, sorted,
-    # see_behind=False). HighwayEnv builds the same table in numpy (Kinematics goes through pandas).
+               "acceleration_range": (-6.0, 6.0),  # m/s^2
+               "steering_range": (-math.pi / 20, math.pi / 20)},  # rad
+    # The original's observation (LFF-DS c112213, Wrappers/): Kinematics' defaults otherwise
+    # (normalize, clip, relative, sorted, see_behind=False). HighwayEnv builds the same table in
+    # numpy (Kinematics goes through pandas).
     "observation": {"type": "Kinematics", "vehicles_count": 100,
                     "features": ["presence", "x", "y", "vx", "vy", "heading"],
-                    "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30], "vy": [-15, 15]}},
+                    "features_range": {"x": [-80, 80], "y": [-20, 20], "vx": [-30, 30],
+                                       "vy": [-15, 15]}},
 }
-HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}  # highway-env's cheapest; never read
-# highway-env's reward with the original's settings: -1 per collision plus 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s,
-# 0, 1), times 0 off the road.
-HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2, "right_lane_reward": 0.0,
+# highway-env's cheapest; never read
+HIGHWAY_NULL_OBSERVATION = {"type": "AttributesObservation", "attributes": []}
+# highway-env's reward with the original's settings: -1 per collision plus
+# 0.2 clip((v cos(heading) - 5 m/s) / 25 m/s, 0, 1), times 0 off the road.
+HIGHWAY_ORIGINAL_REWARD = {"collision_reward": -1.0, "high_speed_reward": 0.2,
+                           "right_lane_reward": 0.0,
                            "reward_speed_range": [5.0, 30.0], "normalize_reward": False}
-HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD, "lane_change_reward"}  # would do nothing, or change r
+HIGHWAY_OWN_KEYS = {"observation", *HIGHWAY_ORIGINAL_REWARD,
+                    "lane_change_reward"}  # would do nothing, or change r
 HIGHWAY_REWARDS = ("original", "eq6")
-HIGHWAY_VEHICLE_TYPES = tuple(f"highway_env.vehicle.behavior.{name}Vehicle"  # IDMVehicle and its subclasses
+# IDMVehicle and its subclasses
+HIGHWAY_VEHICLE_TYPES = tuple(f"highway_env.vehicle.behavior.{name}Vehicle"
                               for name in ("IDM", "Linear", "Aggressive", "Defensive"))
-HIGHWAY_VALUES = {  # key: (type, lowest, highest): highway-env fails below; above, a step or a reset would crawl
-    "lanes_count": (int, 1, 100), "vehicles_count": (int, 0, 10_000), "controlled_vehicles": (int, 1, 1),  # one ego
+# key: (type, lowest, highest): highway-env fails below; above, a step or a reset would crawl
+HIGHWAY_VALUES = {
+    "lanes_count": (int, 1, 100), "vehicles_count": (int, 0, 10_000),
+    "controlled_vehicles": (int, 1, 1),  # one ego
     "simulation_frequency": (int, 1, 1000), "policy_frequency": (int, 1, 1000),  # Hz
-    "duration": (float, 0.1, 3600.0),  # s; the road is 10 km long: at 30 m/s the ego leaves it after 333 s
+    # the road is 10 km long: at 30 m/s the ego leaves it after 333 s
+    "duration": (float, 0.1, 3600.0),  # s
     "vehicles_density": (float, 0.01, 100.0), "ego_spacing": (float, 0.0, 100.0)}
 
 
@@ -1826,40 +1967,47 @@ def highway_config(sim_defaults, overrides):
     config = copy.deepcopy({**sim_defaults, **HIGHWAY_CONFIG, **HIGHWAY_ORIGINAL_REWARD})
     for key, value in overrides.items():
         if key in HIGHWAY_OWN_KEYS:
-            raise ValueError(f"{key}={value!r}: expected no such key, HighwayEnv computes its own observation and "
-                             "reward (the original's or eq. (6))")
+            raise ValueError(f"{key}={value!r}: expected no such key, HighwayEnv computes its own "
+                             "observation and reward (the original's or eq. (6))")
         if key not in sim_defaults:
             raise ValueError(f"{key}={value!r}: expected a highway-env config key, one of "
                              f"{', '.join(sorted(set(sim_defaults) - HIGHWAY_OWN_KEYS))}")
-        if key == "other_vehicles_type":  # highway-env imports it by name: only its own classes, never a module
+        # highway-env imports it by name: only its own classes, never a module
+        if key == "other_vehicles_type":
             _check_choice(key, value, HIGHWAY_VEHICLE_TYPES)
         if key == "action":
-            _check(key, value, isinstance(value, dict), "a JSON object of ContinuousAction settings")
+            _check(key, value, isinstance(value, dict),
+                   "a JSON object of ContinuousAction settings")
             value = dict(config["action"], **value)
-            if value.get("type") != "ContinuousAction" or not (value.get("longitudinal") and value.get("lateral")):
-                raise ValueError(f"action={value!r}: expected a ContinuousAction with longitudinal and lateral control")
+            if (value.get("type") != "ContinuousAction"
+                    or not (value.get("longitudinal") and value.get("lateral"))):
+                raise ValueError(f"action={value!r}: expected a ContinuousAction with "
+                                 "longitudinal and lateral control")
         if key in HIGHWAY_VALUES:
             kind, low, high = HIGHWAY_VALUES[key]
-            number = isinstance(value, (int, float) if kind is float else int) and not isinstance(value, bool)
+            number = (isinstance(value, (int, float) if kind is float else int)
+                      and not isinstance(value, bool))
             if not (number and low <= value <= high):
-                raise ValueError(f"{key}={value!r}: expected {'an integer' if kind is int else 'a number'} from {low} "
+                raise ValueError(f"{key}={value!r}: expected "
+                                 f"{'an integer' if kind is int else 'a number'} from {low} "
                                  f"to {high}")
         config[key] = value
-    if config["policy_frequency"] > config["simulation_frequency"]:  # highway-env would skip the simulation
-        raise ValueError(f"policy_frequency={config['policy_frequency']!r}: expected at most simulation_frequency="
-                         f"{config['simulation_frequency']!r}")
+    # highway-env would skip the simulation
+    if config["policy_frequency"] > config["simulation_frequency"]:
+        raise ValueError(f"policy_frequency={config['policy_frequency']!r}: expected at most "
+                         f"simulation_frequency={config['simulation_frequency']!r}")
     lane = config["initial_lane_id"]
     if lane is not None and not (type(lane) is int and 0 <= lane < config["lanes_count"]):
-        raise ValueError(f"initial_lane_id={lane!r}: expected None or a lane index below lanes_count="
-                         f"{config['lanes_count']}")
+        raise ValueError(f"initial_lane_id={lane!r}: expected None or a lane index below "
+                         f"lanes_count={config['lanes_count']}")
     return config
 
 
 @functools.cache
 def highway_sim_class():
-    """highway-env's `highway-v0` env (highway-env 1.12.1, `envs.highway_env.HighwayEnv`) on a FastRoad and a
-    FastNetwork: the same simulation, decision for decision, in well under half the time. Built on first use, as
-    highway-env is imported only when a Highway env is made."""
+    """highway-env's `highway-v0` env (highway-env 1.12.1, `envs.highway_env.HighwayEnv`) on a
+    FastRoad and a FastNetwork: the same simulation, decision for decision, in well under half the
+    time. Built on first use, as highway-env is imported only when a Highway env is made."""
     from highway_env import utils
     from highway_env.envs.highway_env import HighwayEnv as HighwaySim
     from highway_env.road.lane import StraightLane
@@ -1867,26 +2015,32 @@ def highway_sim_class():
     from highway_env.vehicle.objects import Landmark
 
     def along_x(lane):
-        """Whether `lane.local_coordinates(p)` is exactly p - lane.start, numpy over many p at once: on a StraightLane
-        along world x (highway-v0's), its dot products with direction (1, 0) and direction_lateral (-0, 1) add an
-        exact zero, whatever order or fused multiply-add BLAS uses."""
+        """Whether `lane.local_coordinates(p)` is exactly p - lane.start, numpy over many p at
+        once: on a StraightLane along world x (highway-v0's), its dot products with direction
+        (1, 0) and direction_lateral (-0, 1) add an exact zero, whatever order or fused
+        multiply-add BLAS uses."""
         return (type(lane) is StraightLane and tuple(lane.direction) == (1.0, 0.0)
                 and tuple(lane.direction_lateral) == (0.0, 1.0))
 
     class FastNetwork(RoadNetwork):
-        """highway-env's `road.road.RoadNetwork`, with get_closest_lane_index, which every vehicle calls once a
-        simulation step, over all lanes at once. highway-v0 builds its lanes once, before the first call."""
+        """highway-env's `road.road.RoadNetwork`, with get_closest_lane_index, which every vehicle
+        calls once a simulation step, over all lanes at once. highway-v0 builds its lanes once,
+        before the first call."""
 
-        lanes = None  # (lane indexes, starts (L, 2) m, lengths (L,) m, headings (L,) rad), or () off highway-v0's lanes
+        # (lane indexes, starts (L, 2) m, lengths (L,) m, headings (L,) rad), or () off
+        # highway-v0's lanes
+        lanes = None
 
         def get_closest_lane_index(self, position, heading=None):
-            """`RoadNetwork.get_closest_lane_index`: the first lane, in the graph's order, of the least
-            `distance_with_heading`, |lateral| + the distance beyond either end (+ |heading - the lane's|, heading
-            weight 1, when a heading is given), summed in its order."""
+            """`RoadNetwork.get_closest_lane_index`: the first lane, in the graph's order, of the
+            least `distance_with_heading`, |lateral| + the distance beyond either end
+            (+ |heading - the lane's|, heading weight 1, when a heading is given), summed in its
+            order."""
             if self.lanes is None:
                 lanes = self.lanes_dict()
                 self.lanes = () if not all(map(along_x, lanes.values())) else (
-                    list(lanes), np.array([lane.start for lane in lanes.values()], dtype=np.float64).reshape(-1, 2),
+                    list(lanes), np.array([lane.start for lane in lanes.values()],
+                                          dtype=np.float64).reshape(-1, 2),
                     np.array([lane.length for lane in lanes.values()]),
                     np.array([lane.heading for lane in lanes.values()]))
             if not self.lanes:
@@ -1895,21 +2049,26 @@ def highway_sim_class():
             s, lateral = (position - start).T  # (L,) m each: local_coordinates
             distance = np.abs(lateral) + np.maximum(s - length, 0) + np.maximum(0 - s, 0)  # (L,) m
             if heading is not None:
-                distance = distance + np.abs(utils.wrap_to_pi(heading - lane_heading))  # local_angle
+                # local_angle
+                distance = distance + np.abs(utils.wrap_to_pi(heading - lane_heading))
             return indexes[int(np.argmin(distance))]
 
     class FastRoad(Road):
-        """highway-env's `road.road.Road`, with its two loops over all vehicles, neighbour_vehicles and step's
-        collision checks (3/4 of a step), over numpy arrays of all the road's vehicles and objects at once."""
+        """highway-env's `road.road.Road`, with its two loops over all vehicles, neighbour_vehicles
+        and step's collision checks (3/4 of a step), over numpy arrays of all the road's vehicles
+        and objects at once."""
 
-        table = None  # while the road acts: entities, their index by id, their positions (n, 2) m, a cache by lane
+        # while the road acts: entities, their index by id, their positions (n, 2) m, a cache by
+        # lane
+        table = None
 
         @contextlib.contextmanager
         def tabled(self):
-            """The positions of the vehicles and non-Landmark objects, tabled once for every neighbour_vehicles call
-            within: the vehicles decide in act and move only in step."""
+            """The positions of the vehicles and non-Landmark objects, tabled once for every
+            neighbour_vehicles call within: the vehicles decide in act and move only in step."""
             entities = [v for v in self.vehicles + self.objects if not isinstance(v, Landmark)]
-            position = np.array([v.position for v in entities], dtype=np.float64).reshape(-1, 2)  # (n, 2) m
+            position = np.array([v.position for v in entities],
+                                dtype=np.float64).reshape(-1, 2)  # (n, 2) m
             self.table = entities, {id(v): i for i, v in enumerate(entities)}, position, {}
             try:
                 yield
@@ -1921,10 +2080,11 @@ def highway_sim_class():
                 super().act()
 
         def neighbour_vehicles(self, vehicle, lane_index=None):
-            """`Road.neighbour_vehicles`: of the entities but the vehicle itself on the lane (within 1 m of its
-            width, from 5 m before its start to 5 m after its end), the nearest ahead (s_v >= s; of equal ones the
-            last, as the loop replaces on s_v <= s_front) and behind (s_v < s; the first of equal ones, s_v >
-            s_rear). highway-env's own loop outside `tabled`, on connected lanes, off highway-v0's lanes."""
+            """`Road.neighbour_vehicles`: of the entities but the vehicle itself on the lane
+            (within 1 m of its width, from 5 m before its start to 5 m after its end), the nearest
+            ahead (s_v >= s; of equal ones the last, as the loop replaces on s_v <= s_front) and
+            behind (s_v < s; the first of equal ones, s_v > s_rear). highway-env's own loop outside
+            `tabled`, on connected lanes, off highway-v0's lanes."""
             lane_index = lane_index or vehicle.lane_index
             if not lane_index or self.table is None or self.neighbour_vehicles_connected_lanes:
                 return super().neighbour_vehicles(vehicle, lane_index)
@@ -1935,25 +2095,31 @@ def highway_sim_class():
                 if along_x(lane):
                     s_v, lateral = (position - lane.start).T  # (n,) m each: local_coordinates
                     on_lane = ((np.abs(lateral) <= lane.width / 2 + 1)  # on_lane(margin=1)
-                               & (-lane.VEHICLE_LENGTH <= s_v) & (s_v < lane.length + lane.VEHICLE_LENGTH))
-                    lanes[lane_index] = np.where(on_lane, s_v, np.nan)  # NaN: off the lane, in no comparison
+                               & (-lane.VEHICLE_LENGTH <= s_v)
+                               & (s_v < lane.length + lane.VEHICLE_LENGTH))
+                    # NaN: off the lane, in no comparison
+                    lanes[lane_index] = np.where(on_lane, s_v, np.nan)
             s_v = lanes[lane_index]
             if s_v is None:
                 return super().neighbour_vehicles(vehicle, lane_index)
             s = lane.local_coordinates(vehicle.position)[0]  # m
-            ahead, behind = np.where(s <= s_v, s_v, np.inf), np.where(s_v < s, s_v, -np.inf)  # (n,) m
+            ahead, behind = (np.where(s <= s_v, s_v, np.inf),
+                             np.where(s_v < s, s_v, -np.inf))  # (n,) m
             if id(vehicle) in index:
-                ahead[index[id(vehicle)]] = np.inf  # `v is vehicle`; it is not behind itself, s_v = s
-            front = len(s_v) - 1 - int(np.argmin(ahead[::-1]))  # argmin keeps the first: the last of equal ones
+                # `v is vehicle`; it is not behind itself, s_v = s
+                ahead[index[id(vehicle)]] = np.inf
+            # argmin keeps the first: the last of equal ones
+            front = len(s_v) - 1 - int(np.argmin(ahead[::-1]))
             rear = int(np.argmax(behind))  # the first of equal ones
-            return (entities[front] if ahead[front] < np.inf else None), (entities[rear] if behind[rear] > -np.inf
-                                                                          else None)
+            return ((entities[front] if ahead[front] < np.inf else None),
+                    (entities[rear] if behind[rear] > -np.inf else None))
 
         def step(self, dt):
-            """`Road.step`: every vehicle moves, then `handle_collisions` of (vehicles[i], vehicles[j > i]) and
-            (vehicles[i], objects[k]) in the loop's order, for only the pairs within 1 um of `_is_colliding`'s
-            pre-check (centre distance <= the mean of both diagonals + the first's speed x dt): nearly all are
-            beyond it, and handle_collisions repeats it exactly, so the same pairs reach the polygon test. What a
+            """`Road.step`: every vehicle moves, then `handle_collisions` of
+            (vehicles[i], vehicles[j > i]) and (vehicles[i], objects[k]) in the loop's order, for
+            only the pairs within 1 um of `_is_colliding`'s pre-check (centre distance <= the mean
+            of both diagonals + the first's speed x dt): nearly all are beyond it, and
+            handle_collisions repeats it exactly, so the same pairs reach the polygon test. What a
             pair changes (crashed, impact, hit) moves no one before the next step."""
             for vehicle in self.vehicles:
                 vehicle.step(dt)
@@ -1965,7 +2131,8 @@ def highway_sim_class():
             speed = np.array([v.speed for v in self.vehicles])  # (n,) m/s
             offset = position[None, :] - position[:n, None]  # (n, n + m, 2) m
             distance = np.sqrt((offset * offset).sum(axis=2))  # (n, n + m) m
-            reach = (diagonal[:n, None] + diagonal[None, :]) / 2 + speed[:, None] * dt  # (n, n + m) m
+            reach = ((diagonal[:n, None] + diagonal[None, :]) / 2
+                     + speed[:, None] * dt)  # (n, n + m) m
             near = distance <= reach + 1e-6
             near[:, :n] &= np.triu(np.ones((n, n), dtype=bool), 1)  # vehicles[i + 1:]
             for i, j in zip(*np.nonzero(near)):  # row-major: the loop's order
@@ -1984,24 +2151,26 @@ class HighwayEnv(gymnasium.Env):
     """Highway driving (paper Section IV-A) on highway-env's `highway-v0`, continuous control.
 
     ## Description
-    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, 4 m apart, y growing with the lane index) with
-    50 IDM vehicles; drive the ego through traffic as fast as it can without crashing or leaving the road.
-    `self.sim` is highway-env's env (its own `highway-v0`, faster: highway_sim_class), `self.vehicle` the ego
-    (`position` m, `heading` rad, `speed` m/s).
+    A straight 4-lane highway (lanes along world x, lane 0 at y = 0 m, 4 m apart, y growing with
+    the lane index) with 50 IDM vehicles; drive the ego through traffic as fast as it can without
+    crashing or leaving the road. `self.sim` is highway-env's env (its own `highway-v0`, faster:
+    highway_sim_class), `self.vehicle` the ego (`position` m, `heading` rad, `speed` m/s).
 
     ## Action Space
-    `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong shape or a non-finite
-    value raises ValueError.
+    `Box(-1, 1, (2,), float32)` = (accel, steer). Values outside [-1, 1] are clipped; a wrong shape
+    or a non-finite value raises ValueError. A positive acceleration command uses half the positive
+    range, as the original.
 
     | index | meaning | mapping |
     |---|---|---|
-    | 0 | longitudinal acceleration | a > 0: 0.5 a 6 m/s^2 (half the positive range, as the original); else 6 a m/s^2 |
+    | 0 | longitudinal acceleration | a > 0: 0.5 a 6 m/s^2; else 6 a m/s^2 |
     | 1 | steering angle, applied at once | s pi/20 rad, positive towards higher y |
 
     ## Observation Space
-    `Dict(state=Box((5,)), objects=Box((99, 6)))`, float32: highway-env's `Kinematics` observation as the original
-    configured it (LFF-DS c112213, Wrappers/), built in numpy. World frame; x, y, v_x, v_y are divided by the original's ranges,
-    80 m, 20 m, 30 m/s, 15 m/s, and clipped to [-1, 1] (velocity = speed times heading direction); headings are raw.
+    `Dict(state=Box((5,)), objects=Box((99, 6)))`, float32: highway-env's `Kinematics` observation
+    as the original configured it (LFF-DS c112213, Wrappers/), built in numpy. World frame; x, y,
+    v_x, v_y are divided by the original's ranges, 80 m, 20 m, 30 m/s, 15 m/s, and clipped to
+    [-1, 1] (velocity = speed times heading direction); headings are raw.
 
     | key | index | meaning |
     |---|---|---|
@@ -2009,47 +2178,54 @@ class HighwayEnv(gymnasium.Env):
     | state | 2, 3 | ego v_x, v_y |
     | state | 4 | ego heading, rad, not normalised |
     | objects | i, 0 | presence, exactly 1.0 or 0.0 |
-    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego (other minus ego) |
+    | objects | i, 1-4 | dx, dy, dv_x, dv_y of another vehicle relative to the ego (other - ego) |
     | objects | i, 5 | that vehicle's heading, rad, absolute, not normalised |
 
-    A vehicle is seen when |dx| < 80 m (the original zeroes the rows beyond) and, with `see_behind=False`
-    (Kinematics' default), dx > -2 ego lengths (-10 m); `see_behind=True` also shows those behind within 80 m. Present
-    rows first, sorted by the absolute lane distance |dx| (ties keep the simulator's order), then zero rows. 99 rows
-    whatever vehicles_count (the original's observation has 100 rows, the ego's first); if more are seen, the
-    nearest 99 are kept, with one warning.
+    A vehicle is seen when |dx| < 80 m (the original zeroes the rows beyond) and, with
+    `see_behind=False` (Kinematics' default), dx > -2 ego lengths (-10 m); `see_behind=True` also
+    shows those behind within 80 m. Present rows first, sorted by the absolute lane distance |dx|
+    (ties keep the simulator's order), then zero rows. 99 rows whatever vehicles_count (the
+    original's observation has 100 rows, the ego's first); if more are seen, the nearest 99 are
+    kept, with one warning.
 
     ## Rewards
     `reward="original"` (default, the code behind Table II): highway-env's reward, collision -1,
-    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road; then -0.2 on a
-    step that does not fail and ends with the ego "dangerously close": its danger zone, its own rectangle 1 m longer at
-    each end and 0.2 m wider on each side (7 m x 2.4 m), overlaps another road vehicle's rectangle, once a step
-    (LFF-DS c112213, Wrappers/). `reward="eq6"` (the text): r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity
+    0.2 clip((v_f - 5) / 25, 0, 1) with v_f = speed cos(heading) in m/s, 0 on a step off the road;
+    then -0.2 on a step that does not fail and ends with the ego "dangerously close": its danger
+    zone, its own rectangle 1 m longer at each end and 0.2 m wider on each side (7 m x 2.4 m),
+    overlaps another road vehicle's rectangle, once a step (LFF-DS c112213, Wrappers/).
+    `reward="eq6"` (the text): r = -1 on a failing step, else 0.4 v_x / 30 m/s, v_x the velocity
     along the lane (negative when reversing).
 
     ## Starting State
-    highway-env's random traffic; the ego in a random lane at 15 m/s, and the first observation shows it at 15 m/s
-    (the original's showed highway-env's 25 m/s start). Same seed, same episode, bit for bit: the one highway-env's
-    own `highway-v0` drives with the same seed, ego speed and mapped actions (a test drives the two side by side).
+    highway-env's random traffic; the ego in a random lane at 15 m/s, and the first observation
+    shows it at 15 m/s (the original's showed highway-env's 25 m/s start). Same seed, same episode,
+    bit for bit: the one highway-env's own `highway-v0` drives with the same seed, ego speed and
+    mapped actions (a test drives the two side by side).
 
     ## Episode End
     Terminated on a collision or off the road (more than half a lane outside the outer lanes; with
-    `offroad_terminal=False` leaving the road ends nothing): `info["failure"]` True. Truncated after duration x
-    policy_frequency = 400 steps (40 s). info: `failure`, `speed` (v_x along the lane, m/s), `crashed`, `offroad`,
-    `close` (the ego dangerously close, as above; penalised unless the step fails).
+    `offroad_terminal=False` leaving the road ends nothing): `info["failure"]` True. Truncated
+    after duration x policy_frequency = 400 steps (40 s). info: `failure`, `speed` (v_x along the
+    lane, m/s), `crashed`, `offroad`, `close` (the ego dangerously close, as above; penalised
+    unless the step fails).
 
     ## Arguments
-    `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode` None, "rgb_array" or
-    "human"; other keywords override highway-env's config (e.g. `vehicles_count`, `duration`); an unknown key raises
-    ValueError. `action` must stay a two-axis ContinuousAction; `observation` and the reward keys raise ValueError;
-    `other_vehicles_type`, which highway-env imports by name, must be one of HIGHWAY_VEHICLE_TYPES (its own).
+    `HighwayEnv(render_mode=None, reward="original", see_behind=False, **config)`: `render_mode`
+    None, "rgb_array" or "human"; other keywords override highway-env's config (e.g.
+    `vehicles_count`, `duration`); an unknown key raises ValueError. `action` must stay a two-axis
+    ContinuousAction; `observation` and the reward keys raise ValueError; `other_vehicles_type`,
+    which highway-env imports by name, must be one of HIGHWAY_VEHICLE_TYPES (its own).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
 
     V_MAX = 30.0  # m/s, eq. (6): top of the original's reward speed range
-    INITIAL_SPEED = 15.0  # m/s, ego speed after reset (the default 25 m/s start tends to crash at once)
+    # m/s, ego speed after reset (the default 25 m/s start tends to crash at once)
+    INITIAL_SPEED = 15.0
     POSITIVE_ACCEL_SCALE = 0.5  # positive commands use half the acceleration range
-    CLOSE_PENALTY = 0.2  # the original's reward per dangerously close step (LFF-DS c112213, Wrappers/)
+    # the original's reward per dangerously close step (LFF-DS c112213, Wrappers/)
+    CLOSE_PENALTY = 0.2
     DANGER_MARGIN = (1.0, 0.2)  # m, the danger zone's margin at the front and back, on each side
 
     def __init__(self, render_mode=None, reward="original", see_behind=False, **config):
@@ -2063,13 +2239,16 @@ class HighwayEnv(gymnasium.Env):
             raise ValueError(f"see_behind={see_behind!r}: expected True or False")
         self.render_mode, self.reward, self.see_behind = render_mode, reward, see_behind
         self.config = highway_config(HighwaySim.default_config(), config)
-        self.sim = highway_sim_class()(config=dict(self.config, observation=HIGHWAY_NULL_OBSERVATION),
+        self.sim = highway_sim_class()(config=dict(self.config,
+                                                   observation=HIGHWAY_NULL_OBSERVATION),
                                        render_mode=render_mode)
         self.metadata = dict(self.metadata, render_fps=self.config["policy_frequency"])
         r = HIGHWAY_CONFIG["observation"]["features_range"]
-        self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1], r["vy"][1]])  # m, m, m/s, m/s
+        self.feature_range = np.array([r["x"][1], r["y"][1], r["vx"][1],
+                                       r["vy"][1]])  # m, m, m/s, m/s
         self.scale = 1.0 / self.feature_range
-        self.slots = HIGHWAY_CONFIG["observation"]["vehicles_count"] - 1  # Kinematics' rows but the ego's
+        # Kinematics' rows but the ego's
+        self.slots = HIGHWAY_CONFIG["observation"]["vehicles_count"] - 1
         self.max_steps = round(self.config["duration"] * self.config["policy_frequency"])
         self.steps, self.warned_overflow = None, False  # None: not reset yet
         self.observation_space = gymnasium.spaces.Dict({
@@ -2106,37 +2285,48 @@ class HighwayEnv(gymnasium.Env):
         info = self._info()
         if self.reward == "eq6":
             reward = -1.0 if info["failure"] else 0.4 * info["speed"] / self.V_MAX  # eq. (6)
-        else:  # HIGHWAY_ORIGINAL_REWARD, then the original wrapper's closeness penalty (LFF-DS c112213, Wrappers/)
-            reward = float(sim_reward) - (self.CLOSE_PENALTY if info["close"] and not info["failure"] else 0.0)
+        else:
+            # HIGHWAY_ORIGINAL_REWARD, then the original wrapper's closeness penalty
+            # (LFF-DS c112213, Wrappers/)
+            reward = float(sim_reward) - (self.CLOSE_PENALTY
+                                          if info["close"] and not info["failure"] else 0.0)
         return self._observe(), reward, info["failure"], self.steps >= self.max_steps, info
 
     def _check_action(self, action):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action={action!r}: expected two finite numbers (accel, steer), shape (2,)")
+            raise ValueError(f"action={action!r}: expected two finite numbers (accel, steer), "
+                             "shape (2,)")
         return np.clip(a, -1.0, 1.0).tolist()
 
     def _observe(self):
-        """The observation dict (see the class docstring): Kinematics' table of the simulator's vehicles with the
-        original's far rows dropped, built in numpy. The plain form is highway-env's own `KinematicObservation` with
-        HIGHWAY_CONFIG's observation, then zero rows where |x| >= 1; a test holds the two equal."""
+        """The observation dict (see the class docstring): Kinematics' table of the simulator's
+        vehicles with the original's far rows dropped, built in numpy. The plain form is
+        highway-env's own `KinematicObservation` with HIGHWAY_CONFIG's observation, then zero rows
+        where |x| >= 1; a test holds the two equal."""
         ego, road = self.sim.vehicle, self.sim.road
-        vehicles = [ego] + [v for v in road.vehicles if v is not ego] + road.objects  # no road objects on highway-v0
-        kin = np.array([(v.position[0], v.position[1], v.speed, v.heading) for v in vehicles])  # m, m, m/s, rad
+        # no road objects on highway-v0
+        vehicles = [ego] + [v for v in road.vehicles if v is not ego] + road.objects
+        kin = np.array([(v.position[0], v.position[1], v.speed, v.heading)
+                        for v in vehicles])  # m, m, m/s, rad
         x, y, speed, heading = kin.T
         table = np.column_stack([x, y, speed * np.cos(heading), speed * np.sin(heading), heading])
         table[1:, :4] -= table[0, :4]  # relative to the ego; the heading stays absolute
-        table[:, :4] = np.clip(table[:, :4] * self.scale, -1.0, 1.0)  # normalised, then clipped as Kinematics does
+        # normalised, then clipped as Kinematics does
+        table[:, :4] = np.clip(table[:, :4] * self.scale, -1.0, 1.0)
         table = table.astype(np.float32)
         lane_distance = x[1:] - x[0]  # m: the lanes run along x from x = 0
         seen = np.abs(table[1:, 0]) < 1.0  # the original zeroes the rows at |x| >= 1, |dx| >= 80 m
-        if not self.see_behind:  # Kinematics' see_behind=False: more than two ego lengths behind unseen
+        # Kinematics' see_behind=False: more than two ego lengths behind unseen
+        if not self.see_behind:
             seen &= lane_distance > -2.0 * ego.LENGTH
-        # Kinematics' order: absolute lane distance, nearest first; the stable sort keeps the simulator's order on ties
+        # Kinematics' order: absolute lane distance, nearest first; the stable sort keeps the
+        # simulator's order on ties
         order = np.flatnonzero(seen)[np.argsort(np.abs(lane_distance[seen]), kind="stable")]
         if len(order) > self.slots:
             if not self.warned_overflow:
-                warnings.warn(f"more vehicles seen than slots={self.slots}; keeping the nearest", stacklevel=2)
+                warnings.warn(f"more vehicles seen than slots={self.slots}; keeping the nearest",
+                              stacklevel=2)
                 self.warned_overflow = True
             order = order[:self.slots]
         objects = np.zeros((self.slots, 6), np.float32)
@@ -2145,34 +2335,41 @@ class HighwayEnv(gymnasium.Env):
         return {"state": table[0], "objects": objects}
 
     def _is_close(self):
-        """The original wrapper's "dangerously close" (LFF-DS c112213, Wrappers/), checked on the positions at the end of
-        the step: the ego's danger zone, its rectangle enlarged by DANGER_MARGIN (7 m x 2.4 m) and rotated with its
-        heading, overlaps another road vehicle's rectangle now. Vehicles beyond highway-env's collision pre-check with
-        the ego's speed x dt are skipped first, as the original does."""
+        """The original wrapper's "dangerously close" (LFF-DS c112213, Wrappers/), checked on the
+        positions at the end of the step: the ego's danger zone, its rectangle enlarged by
+        DANGER_MARGIN (7 m x 2.4 m) and rotated with its heading, overlaps another road vehicle's
+        rectangle now. Vehicles beyond highway-env's collision pre-check with the ego's speed x dt
+        are skipped first, as the original does."""
         from highway_env import utils
 
         ego, dt = self.sim.vehicle, 1.0 / self.config["policy_frequency"]  # s
-        others = [v for v in self.sim.road.vehicles if v is not ego]  # vehicles only, not static road objects
+        # vehicles only, not static road objects
+        others = [v for v in self.sim.road.vehicles if v is not ego]
         if not others:
             return False
         offset = np.array([v.position for v in others]) - ego.position  # m
-        reach = (ego.diagonal + np.array([v.diagonal for v in others])) / 2 + ego.speed * dt  # m, the pre-check
+        reach = ((ego.diagonal + np.array([v.diagonal for v in others])) / 2
+                 + ego.speed * dt)  # m, the pre-check
         near = np.flatnonzero(np.sqrt((offset * offset).sum(axis=1)) <= reach)
         if len(near) == 0:
             return False
-        half_length, half_width = ego.LENGTH / 2 + self.DANGER_MARGIN[0], ego.WIDTH / 2 + self.DANGER_MARGIN[1]  # m
+        half_length, half_width = (ego.LENGTH / 2 + self.DANGER_MARGIN[0],
+                                   ego.WIDTH / 2 + self.DANGER_MARGIN[1])  # m
+        # highway-env's polygon() order
         corners = np.array([[-half_length, -half_width], [-half_length, half_width],
-                            [half_length, half_width], [half_length, -half_width]])  # highway-env's polygon() order
+                            [half_length, half_width], [half_length, -half_width]])
         c, s = math.cos(ego.heading), math.sin(ego.heading)
-        zone = corners @ np.array([[c, s], [-s, c]]) + ego.position  # rotated by the heading, about the ego's centre
+        # rotated by the heading, about the ego's centre
+        zone = corners @ np.array([[c, s], [-s, c]]) + ego.position
         zone = np.vstack([zone, zone[:1]])  # closed, as polygon() returns it
-        # The first value, "intersecting now"; the displacements only change "will intersect", which is not read.
+        # The first value, "intersecting now"; the displacements only change "will intersect",
+        # which is not read.
         return any(utils.are_polygons_intersecting(zone, others[i].polygon(), ego.velocity * dt,
                                                    others[i].velocity * dt)[0] for i in near)
 
     def _info(self):
-        """failure, speed (the ego's velocity along the lane at its position, m/s: v_x of eq. (6)), crashed, offroad,
-        close."""
+        """failure, speed (the ego's velocity along the lane at its position, m/s: v_x of eq. (6)),
+        crashed, offroad, close."""
         ego = self.sim.vehicle
         offroad = not ego.on_road
         lane_heading = ego.lane.heading_at(ego.lane.local_coordinates(ego.position)[0])  # rad
@@ -2182,13 +2379,15 @@ class HighwayEnv(gymnasium.Env):
 
     def render(self):
         if self.render_mode is None:
-            gymnasium.logger.warn('HighwayEnv.render() called without a render_mode; pass "rgb_array" or "human"')
+            gymnasium.logger.warn('HighwayEnv.render() called without a render_mode; pass '
+                                  '"rgb_array" or "human"')
             return None
         if self.render_mode == "rgb_array" and self.sim.viewer is None:
             from highway_env.envs.common.graphics import EnvViewer
 
             self.sim.viewer = EnvViewer(self.sim)
-            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing does not need
+            # highway-env stops drawing under SDL's dummy video driver, which offscreen drawing
+            # does not need
             self.sim.viewer.enabled = True
         return self.sim.render()
 
@@ -2196,15 +2395,16 @@ class HighwayEnv(gymnasium.Env):
         self.sim.close()
 
 
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 # Benchmark
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
 
 def bench(cfg, seconds=10.0):
-    """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and batch on real
-    observations of the env, and replay bytes per transition."""
+    """Env steps/s (random actions, resets included), SAC updates/s at the paper's architecture and
+    batch on real observations of the env, and replay bytes per transition."""
     cfg = cfg.resolved()
-    _check("bench_seconds", seconds, 0 < seconds <= 86_400, "a positive number of seconds, at most a day")
+    _check("bench_seconds", seconds, 0 < seconds <= 86_400,
+           "a positive number of seconds, at most a day")
     device = pick_device(cfg)
     env = make_env(cfg.env, **env_overrides(cfg))
     action_dim = env.action_space.shape[0]
@@ -2228,8 +2428,8 @@ def bench(cfg, seconds=10.0):
     print(f"env {cfg.env}: {env_rate:,.0f} steps/s (random actions, resets included)")
     if cfg.env == "highway":
         sim_rate = highway_env_rate(cfg.seed, seconds / 2)
-        print(f"highway-env's own loop with its Kinematics observation: {sim_rate:,.1f} steps/s (the same episodes); "
-              f"the adapter x{env_rate / sim_rate:.2f}")
+        print(f"highway-env's own loop with its Kinematics observation: {sim_rate:,.1f} steps/s "
+              f"(the same episodes); the adapter x{env_rate / sim_rate:.2f}")
 
     torch.manual_seed(cfg.seed)
     agent = make_sac(cfg, env.observation_space, action_dim).to(device)
@@ -2244,24 +2444,27 @@ def bench(cfg, seconds=10.0):
         n += 1
     sync()
     update_rate = n / (time.perf_counter() - t0)
-    memory = f", at most {torch.cuda.max_memory_allocated(device) / 2**20:,.0f} MiB GPU memory" if cuda else ""
-    print(f"SAC {cfg.extractor} on {device}, batch {cfg.batch_size}, {torch.get_num_threads()} threads: "
-          f"{update_rate:.1f} updates/s{memory}")
+    memory = (f", at most {torch.cuda.max_memory_allocated(device) / 2**20:,.0f} MiB GPU memory"
+              if cuda else "")
+    print(f"SAC {cfg.extractor} on {device}, batch {cfg.batch_size}, "
+          f"{torch.get_num_threads()} threads: {update_rate:.1f} updates/s{memory}")
     env_ms, update_ms = 1e3 / env_rate, 1e3 / update_rate
     print(f"training step: env {env_ms:.3f} ms + update {update_ms:.2f} ms; the update is "
           f"{100 * update_ms / (env_ms + update_ms):.1f} % of a step")
     full = ReplayBuffer(1_000_000, env.observation_space, action_dim)  # pages stay untouched
     per_transition = full.nbytes / full.capacity
-    print(f"replay: {per_transition:,.0f} bytes per transition, {full.nbytes / 1e9:.2f} GB for 1,000,000 transitions")
+    print(f"replay: {per_transition:,.0f} bytes per transition, {full.nbytes / 1e9:.2f} GB for "
+          "1,000,000 transitions")
     print(f"bench: env={cfg.env} updates_per_s={update_rate:.2f} env_steps_per_s={env_rate:.0f} "
           f"buffer_bytes_per_transition={per_transition:.0f}")
     return update_rate, env_rate, per_transition
 
 
 def highway_env_rate(seed, seconds):
-    """Steps/s of highway-env's own `highway-v0` loop with its Kinematics observation of HIGHWAY_CONFIG (pandas
-    included), what the adapter replaces: bench's random actions, mapped as HighwayEnv maps them, resets included, the
-    ego at 15 m/s after each reset, so the same seed drives the same episodes."""
+    """Steps/s of highway-env's own `highway-v0` loop with its Kinematics observation of
+    HIGHWAY_CONFIG (pandas included), what the adapter replaces: bench's random actions, mapped as
+    HighwayEnv maps them, resets included, the ego at 15 m/s after each reset, so the same seed
+    drives the same episodes."""
     from highway_env.envs.highway_env import HighwayEnv as HighwaySim
 
     sim = HighwaySim(config=highway_config(HighwaySim.default_config(), {}))
@@ -2281,26 +2484,32 @@ def highway_env_rate(seed, seconds):
     return n / (time.perf_counter() - t0)
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Experiments: IQM over runs with stratified-bootstrap CIs (Agarwal et al. 2021); Tables II, IV, V; Fig. 4-7
-# ---------------------------------------------------------------------------------------------------------------------
+# -------------------------------------------------------------------------------------------------
+# Experiments: IQM over runs with stratified-bootstrap CIs (Agarwal et al. 2021); Tables II, IV, V;
+# Fig. 4-7
+# -------------------------------------------------------------------------------------------------
 
-REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road", "parking": "Parking"}  # Table II's columns
-REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS", "siren": "SIREN+DS",
-                 "lffds": "LFF-DS"}  # the tables' rows, in order
-REPORT_AGENTS.update((name, name) for name in EXTRACTORS if name not in REPORT_AGENTS)  # a new one, by its name, last
-OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")  # of evals.csv: empty on envs without them
+REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road",
+               "parking": "Parking"}  # Table II's columns
+REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS",
+                 "siren": "SIREN+DS", "lffds": "LFF-DS"}  # the tables' rows, in order
+# a new one, by its name, last
+REPORT_AGENTS.update((name, name) for name in EXTRACTORS if name not in REPORT_AGENTS)
+# of evals.csv: empty on envs without them
+OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 # (X, Y) of P(X > Y): the pairs the paper compares in Tables II and V
-IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"), ("ds", "cnn"),
-                     ("positional", "ds"), ("lffds", "positional"), ("siren", "ds"), ("lffds", "siren"))
-TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2), ("dyaw", "Δyaw [deg] ↓", 2),
-                  ("r_pose", "r_pose ↑", 3), ("failure_rate", "failure rate ↓ (not in the paper's table)", 2))
+IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"),
+                     ("ds", "cnn"), ("positional", "ds"), ("lffds", "positional"), ("siren", "ds"),
+                     ("lffds", "siren"))
+TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2),
+                  ("dyaw", "Δyaw [deg] ↓", 2), ("r_pose", "r_pose ↑", 3),
+                  ("failure_rate", "failure rate ↓ (not in the paper's table)", 2))
 
 
 def iqm(scores):
-    """Interquartile mean over the last axis: rliable's 25 % trimmed mean, which cuts floor(n / 4) scores from each end
-    (n = 10 keeps the middle 6; n < 4 trims nothing)."""
+    """Interquartile mean over the last axis: rliable's 25 % trimmed mean, which cuts floor(n / 4)
+    scores from each end (n = 10 keeps the middle 6; n < 4 trims nothing)."""
     x = np.asarray(scores, dtype=float)
     n = x.shape[-1]
     k = n // 4  # floor(0.25 n) as scipy.stats.trim_mean, which rliable calls
@@ -2310,8 +2519,9 @@ def iqm(scores):
 
 
 def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
-    """(point, low, high): the IQM of the run scores and the central `ci` of its bootstrap distribution (rliable's
-    percentile interval; each report cell is one task, so rliable's stratified bootstrap is this plain one)."""
+    """(point, low, high): the IQM of the run scores and the central `ci` of its bootstrap
+    distribution (rliable's percentile interval; each report cell is one task, so rliable's
+    stratified bootstrap is this plain one)."""
     x = np.asarray(scores, dtype=float)
     boot = iqm(x[np.random.default_rng(seed).integers(0, x.size, size=(n_boot, x.size))])
     low, high = np.percentile(boot, [50.0 * (1.0 - ci), 50.0 * (1.0 + ci)])
@@ -2319,16 +2529,17 @@ def bootstrap_ci(scores, n_boot=50_000, ci=0.95, seed=0):
 
 
 def probability_of_improvement(x, y):
-    """P(X > Y) of Agarwal et al. (2021) on one task: the chance that a run of X scores above a run of Y, a tie
-    counting one half (the Mann-Whitney U statistic over n_x n_y, as rliable's probability_of_improvement), over the
-    last two axes (..., n_x) and (..., n_y)."""
+    """P(X > Y) of Agarwal et al. (2021) on one task: the chance that a run of X scores above a run
+    of Y, a tie counting one half (the Mann-Whitney U statistic over n_x n_y, as rliable's
+    probability_of_improvement), over the last two axes (..., n_x) and (..., n_y)."""
     x, y = np.asarray(x, dtype=float)[..., :, None], np.asarray(y, dtype=float)[..., None, :]
     return ((x > y) + 0.5 * (x == y)).mean(axis=(-2, -1))
 
 
 def improvement_ci(x, y, n_boot=50_000, ci=0.95, seed=0):
-    """(point, low, high): P(X > Y) and the central `ci` of its bootstrap distribution, X's runs and Y's resampled
-    independently (rliable's StratifiedIndependentBootstrap on one task, percentile interval)."""
+    """(point, low, high): P(X > Y) and the central `ci` of its bootstrap distribution, X's runs
+    and Y's resampled independently (rliable's StratifiedIndependentBootstrap on one task,
+    percentile interval)."""
     x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
     rng = np.random.default_rng(seed)
     boot = probability_of_improvement(x[rng.integers(0, x.size, size=(n_boot, x.size))],
@@ -2337,18 +2548,20 @@ def improvement_ci(x, y, n_boot=50_000, ci=0.95, seed=0):
     return float(probability_of_improvement(x, y)), float(low), float(high)
 
 
-RUN_IDENTITY = tuple(k for k in SETTINGS if k not in ("out", "device", "threads", "checkpoint_every", "save_buffer"))
+RUN_IDENTITY = tuple(k for k in SETTINGS
+                     if k not in ("out", "device", "threads", "checkpoint_every", "save_buffer"))
 
 
 def load_runs(paths):
-    """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env, extractor, seed,
-    steps, b_cut and evals (evals.csv's columns, empty cells NaN). A run that cannot be read (foreign, incomplete, a
-    bad number) is left out with a warning naming the file. A copy of a run (every setting of RUN_IDENTITY equal:
-    those but where and how fast it ran; other --steps make another run) counts once, as the furthest evaluated, with
-    a warning."""
+    """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env,
+    extractor, seed, steps, b_cut and evals (evals.csv's columns, empty cells NaN). A run that
+    cannot be read (foreign, incomplete, a bad number) is left out with a warning naming the file.
+    A copy of a run (every setting of RUN_IDENTITY equal: those but where and how fast it ran;
+    other --steps make another run) counts once, as the furthest evaluated, with a warning."""
     folders = {}
     for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
-        configs = [root / "config.json"] if (root / "config.json").is_file() else sorted(root.rglob("config.json"))
+        configs = ([root / "config.json"] if (root / "config.json").is_file()
+                   else sorted(root.rglob("config.json")))
         if not configs:
             raise FileNotFoundError(f"no runs in {root}: no config.json in it or below it")
         folders.update((path.parent.resolve(), None) for path in configs)
@@ -2359,29 +2572,35 @@ def load_runs(paths):
         except ValueError as e:
             print(f"warning: {e}: left out of the report", file=sys.stderr)
             continue
-        by_key.setdefault(tuple(json.dumps(run["config"].get(k)) for k in RUN_IDENTITY), []).append(run)
+        by_key.setdefault(tuple(json.dumps(run["config"].get(k)) for k in RUN_IDENTITY),
+                          []).append(run)
     if not by_key:
-        raise ValueError(f"no run in {', '.join(map(str, folders))} can be read (the warnings say why)")
+        raise ValueError(f"no run in {', '.join(map(str, folders))} can be read "
+                         "(the warnings say why)")
     kept = []
     for same in by_key.values():
-        kept.append(max(same, key=lambda r: r["evals"]["step"][-1] if r["evals"]["step"].size else -1))
+        kept.append(max(same, key=lambda r: (r["evals"]["step"][-1] if r["evals"]["step"].size
+                                             else -1)))
         if len(same) > 1:
             r = kept[-1]
-            print(f"warning: {len(same)} runs of {r['env']}/{r['extractor']} seed {r['seed']} (b_cut {r['b_cut']}) "
-                  f"with the same settings: {', '.join(str(r['path']) for r in same)}; counted once, as {r['path']}",
+            print(f"warning: {len(same)} runs of {r['env']}/{r['extractor']} seed {r['seed']} "
+                  f"(b_cut {r['b_cut']}) with the same settings: "
+                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {r['path']}",
                   file=sys.stderr)
     return kept
 
 
 def _load_run(folder):
-    """One run of load_runs, or a one-line ValueError naming the file that is not an lffds run's."""
+    """One run of load_runs, or a one-line ValueError naming the file that is not an lffds
+    run's."""
     path = folder / "config.json"
     config = read_config(path)
-    env, extractor, seed, steps, b_cut = (config.get(k) for k in ("env", "extractor", "seed", "steps", "b_cut"))
-    if (env not in ENVS or extractor not in EXTRACTORS or type(seed) is not int or type(steps) is not int
-            or not isinstance(b_cut, (type(None), int, float))):
-        raise ValueError(f"{path}: env={env!r}, extractor={extractor!r}, seed={seed!r}, steps={steps!r}, "
-                         f"b_cut={b_cut!r}: expected an lffds run's config")
+    env, extractor, seed, steps, b_cut = (config.get(k)
+                                          for k in ("env", "extractor", "seed", "steps", "b_cut"))
+    if (env not in ENVS or extractor not in EXTRACTORS or type(seed) is not int
+            or type(steps) is not int or not isinstance(b_cut, (type(None), int, float))):
+        raise ValueError(f"{path}: env={env!r}, extractor={extractor!r}, seed={seed!r}, "
+                         f"steps={steps!r}, b_cut={b_cut!r}: expected an lffds run's config")
     path = folder / "evals.csv"
     if not path.is_file():
         raise ValueError(f"{path}: missing, an incomplete run")
@@ -2396,21 +2615,25 @@ def _load_run(folder):
         for column, text in zip(header, row):
             if column == "step" or column not in EVAL_HEADER:
                 continue
-            if not text and column in OPTIONAL_COLUMNS:  # the env has no such measure (speed, final pose)
+            if not text and column in OPTIONAL_COLUMNS:
+                # the env has no such measure (speed, final pose)
                 values = [math.nan]
             else:  # a bad or non-finite number: the run is left out of every table alike
                 values = []
                 with contextlib.suppress(ValueError):
                     values = [float(t) for t in text.split()]
-                if not (values and (len(values) == 1 or column == "returns") and all(map(math.isfinite, values))):
-                    raise ValueError(f"{path}: {column}={text!r} in the row of step {step}: expected "
-                                     f"{'finite numbers' if column == 'returns' else 'a finite number'}")
+                if not (values and (len(values) == 1 or column == "returns")
+                        and all(map(math.isfinite, values))):
+                    raise ValueError(
+                        f"{path}: {column}={text!r} in the row of step {step}: expected "
+                        f"{'finite numbers' if column == 'returns' else 'a finite number'}")
             if column in evals:
                 evals[column].append(values[0])
         evals["step"].append(step)
-    evals = {c: np.array(values, dtype=np.int64 if c == "step" else float) for c, values in evals.items()}
-    return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed, "steps": steps,
-            "b_cut": None if b_cut is None else float(b_cut), "evals": evals}
+    evals = {c: np.array(values, dtype=np.int64 if c == "step" else float)
+             for c, values in evals.items()}
+    return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed,
+            "steps": steps, "b_cut": None if b_cut is None else float(b_cut), "evals": evals}
 
 
 def _group_runs(runs):
@@ -2420,27 +2643,31 @@ def _group_runs(runs):
         by_pair.setdefault((run["env"], run["extractor"]), []).append(run)
     groups = []
     for (env, extractor), pair_runs in by_pair.items():
-        b_cuts = sorted({r["b_cut"] for r in pair_runs}, key=lambda b: -math.inf if b is None else b)
+        b_cuts = sorted({r["b_cut"] for r in pair_runs},
+                        key=lambda b: -math.inf if b is None else b)
         split = len(b_cuts) > 1
         for b_cut in b_cuts if split else [None]:
             label = REPORT_AGENTS[extractor]
             if split:
                 label += " (b_cut=null)" if b_cut is None else f" (b_cut={b_cut:g})"
-            groups.append({"env": env, "extractor": extractor, "b_cut": b_cut, "split": split, "label": label,
-                           "order": (list(REPORT_AGENTS).index(extractor), -math.inf if b_cut is None else b_cut),
+            groups.append({"env": env, "extractor": extractor, "b_cut": b_cut, "split": split,
+                           "label": label,
+                           "order": (list(REPORT_AGENTS).index(extractor),
+                                     -math.inf if b_cut is None else b_cut),
                            "runs": [r for r in pair_runs if not split or r["b_cut"] == b_cut]})
     return sorted(groups, key=lambda g: (list(REPORT_ENVS).index(g["env"]), g["order"]))
 
 
 def _cell(pairs, n_boot, seed):
-    """IQM over runs [CI], the run count and the evaluation steps behind it, from the runs' (step, value) pairs; runs
-    whose value is empty are left out (None when none is left)."""
+    """IQM over runs [CI], the run count and the evaluation steps behind it, from the runs'
+    (step, value) pairs; runs whose value is empty are left out (None when none is left)."""
     pairs = [(s, v) for s, v in pairs if math.isfinite(v)]
     if not pairs:
         return None
     steps, values = zip(*pairs)
     point, low, high = bootstrap_ci(values, n_boot, seed=seed)
-    return {"point": point, "low": low, "high": high, "n": len(values), "steps": (int(min(steps)), int(max(steps)))}
+    return {"point": point, "low": low, "high": high, "n": len(values),
+            "steps": (int(min(steps)), int(max(steps)))}
 
 
 def _curve(runs, metric, n_boot, seed):
@@ -2476,35 +2703,43 @@ def _markdown_table(header, rows):
 
 
 def _agent_table(groups, extractors, title):
-    """The section `title` of Tables II and V: final returns, rows agents of `extractors`, columns envs; [] if empty."""
+    """The section `title` of Tables II and V: final returns, rows agents of `extractors`, columns
+    envs; [] if empty."""
     chosen = [g for g in groups if g["extractor"] in extractors and g["final"]["return_mean"]]
     envs = [e for e in REPORT_ENVS if any(g["env"] == e for g in chosen)]
     cells = {(g["label"], g["env"]): _format(g["final"]["return_mean"], 2) for g in chosen}
     labels = sorted({g["label"]: g["order"] for g in chosen}.items(), key=lambda kv: kv[1])
     rows = [[label] + [cells.get((label, env), "-") for env in envs] for label, _ in labels]
-    return ["", f"## {title}", "", _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows)] if rows else []
+    return (["", f"## {title}", "",
+             _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows)] if rows else [])
 
 
 def _improvement_table(groups, n_boot, seed):
-    """P(X > Y) of the final returns [95 % CI] for each pair of IMPROVEMENT_PAIRS an env has runs of; [] if none."""
-    finals = {(g["env"], g["extractor"]): [(r["evals"]["step"][-1], r["evals"]["return_mean"][-1]) for r in g["runs"]
+    """P(X > Y) of the final returns [95 % CI] for each pair of IMPROVEMENT_PAIRS an env has runs
+    of; [] if none."""
+    finals = {(g["env"], g["extractor"]): [(r["evals"]["step"][-1], r["evals"]["return_mean"][-1])
+                                           for r in g["runs"]
                                            if math.isfinite(r["evals"]["return_mean"][-1])]
               for g in groups if not g["split"]}  # each run's last evaluation
     rows = []
     for env in REPORT_ENVS:
         for x, y in IMPROVEMENT_PAIRS:
             if finals.get((env, x)) and finals.get((env, y)):
-                (x_steps, x_returns), (y_steps, y_returns) = zip(*finals[env, x]), zip(*finals[env, y])
+                (x_steps, x_returns), (y_steps, y_returns) = (zip(*finals[env, x]),
+                                                              zip(*finals[env, y]))
                 point, low, high = improvement_ci(x_returns, y_returns, n_boot, seed=seed)
                 steps = x_steps + y_steps
-                where = f"n={len(x_returns)} vs {len(y_returns)}, {_steps_label(min(steps), max(steps))}"
+                where = (f"n={len(x_returns)} vs {len(y_returns)}, "
+                         f"{_steps_label(min(steps), max(steps))}")
                 rows.append([REPORT_ENVS[env], f"{REPORT_AGENTS[x]} > {REPORT_AGENTS[y]}",
-                             f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})", "yes" if low > 0.5 else "no"])
+                             f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})",
+                             "yes" if low > 0.5 else "no"])
     if not rows:
         return []
     return ["", "## Probability of improvement, final evaluation return", "",
-            "P(X > Y): the chance that a run of X ends above a run of Y, ties counting half (Agarwal et al. 2021), "
-            f"[95 % percentile interval, X's and Y's runs resampled independently, {n_boot} resamples, seed {seed}]. "
+            "P(X > Y): the chance that a run of X ends above a run of Y, ties counting half "
+            "(Agarwal et al. 2021), [95 % percentile interval, X's and Y's runs resampled "
+            f"independently, {n_boot} resamples, seed {seed}]. "
             "X is significantly better than Y where the interval lies above 0.5.", "",
             _markdown_table(["Env", "X > Y", "P(X > Y) [95 % CI]", "interval above 0.5"], rows)]
 
@@ -2512,16 +2747,19 @@ def _improvement_table(groups, n_boot, seed):
 def _curve_table(groups, metric, decimals):
     """Rows: evaluation steps; columns: agents; cells: IQM [CI] (n) of `metric` at that step."""
     steps = sorted({s for g in groups for s, _ in g["curve"][metric]})
-    rows = [[_steps_label(step)] + [_format(dict(g["curve"][metric]).get(step), decimals, with_steps=False)
+    rows = [[_steps_label(step)] + [_format(dict(g["curve"][metric]).get(step), decimals,
+                                            with_steps=False)
                                     for g in groups] for step in steps]
     return _markdown_table(["Step"] + [g["label"] for g in groups], rows)
 
 
 def report(paths, out_dir, n_boot=50_000, seed=0):
-    """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md (returned) with the
-    figures fig4_return.png, fig5_countryroad.png (Country Road runs), fig6_bcut.png (one extractor at several b_cut).
-    Cells: IQM over runs [95 % CI] (n runs, evaluation step(s)); n_boot and seed set every cell's bootstrap."""
-    _check("n_boot", n_boot, isinstance(n_boot, int) and 0 < n_boot <= 10**7, "a positive integer, at most 10^7")
+    """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md
+    (returned) with the figures fig4_return.png, fig5_countryroad.png (Country Road runs),
+    fig6_bcut.png (one extractor at several b_cut). Cells: IQM over runs [95 % CI] (n runs,
+    evaluation step(s)); n_boot and seed set every cell's bootstrap."""
+    _check("n_boot", n_boot, isinstance(n_boot, int) and 0 < n_boot <= 10**7,
+           "a positive integer, at most 10^7")
     runs = load_runs(paths)
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
@@ -2531,23 +2769,26 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     groups = _group_runs(evaluated)
     for g in groups:
         metrics = ["return_mean"] + [m for m, _, _ in TABLE4_METRICS] * (g["env"] == "parking")
-        g["final"] = {m: _cell([(r["evals"]["step"][-1], r["evals"][m][-1]) for r in g["runs"]], n_boot, seed)
+        g["final"] = {m: _cell([(r["evals"]["step"][-1], r["evals"][m][-1]) for r in g["runs"]],
+                               n_boot, seed)
                       for m in metrics}  # each run's last evaluation
         metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] == "countryroad")
         g["curve"] = {m: _curve(g["runs"], m, n_boot, seed) for m in metrics}
     colours = {label: f"C{i % 10}" for i, label in
-               enumerate(dict.fromkeys(g["label"] for g in sorted(groups, key=lambda g: g["order"])))}
+               enumerate(dict.fromkeys(g["label"]
+                                       for g in sorted(groups, key=lambda g: g["order"])))}
 
-    text = ["# Results", "", f"{len(evaluated)} runs. Cells: IQM over runs [95 % percentile interval of a stratified "
-            f"bootstrap, {n_boot} resamples, seed {seed}] (n = runs, evaluation step(s) behind the cell; final = each "
-            "run's last evaluation)."]
+    text = ["# Results", "", f"{len(evaluated)} runs. Cells: IQM over runs [95 % percentile "
+            f"interval of a stratified bootstrap, {n_boot} resamples, seed {seed}] (n = runs, "
+            "evaluation step(s) behind the cell; final = each run's last evaluation)."]
     skipped = [r for r in runs if not r["evals"]["step"].size]
     if skipped:
         text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
     text += _agent_table(groups, TABLE2_ROWS, "Table II: final evaluation return")
     pose_agents = [g for g in groups if g["env"] == "parking" and g["final"]["dx"]]
     if pose_agents:
-        rows = [[title] + [_format(g["final"][m], d) for g in pose_agents] for m, title, d in TABLE4_METRICS]
+        rows = [[title] + [_format(g["final"][m], d) for g in pose_agents]
+                for m, title, d in TABLE4_METRICS]
         text += ["", "## Table IV: final pose on Parking", "",
                  _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
     text += _agent_table(groups, TABLE5_ROWS, "Table V: Fourier variants, final evaluation return")
@@ -2566,17 +2807,22 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     road = [g for g in groups if g["env"] == "countryroad"]
     if road:
         panels = []
-        for metric, title, d in (("failure_rate", "failure rate", 3), ("speed_mean", "mean velocity [m/s]", 2)):
-            text += ["", f"## Fig. 5 data: {title} over training, Country Road", "", _curve_table(road, metric, d)]
-            panels.append(("Country Road", title, [(g["label"], g["curve"][metric]) for g in road]))
+        for metric, title, d in (("failure_rate", "failure rate", 3),
+                                 ("speed_mean", "mean velocity [m/s]", 2)):
+            text += ["", f"## Fig. 5 data: {title} over training, Country Road", "",
+                     _curve_table(road, metric, d)]
+            panels.append(("Country Road", title,
+                           [(g["label"], g["curve"][metric]) for g in road]))
         _plot_curve_panels(panels, colours, out_dir / "fig5_countryroad.png")
         figures.append("fig5_countryroad.png")
 
     sweeps = [g for g in groups if g["split"] and g["b_cut"] is not None]
     if sweeps:
         for g in sweeps:  # each run's first evaluation after 10 % of its planned steps
-            g["early"] = _cell([(r["evals"]["step"][i], r["evals"]["return_mean"][i]) for r in g["runs"]
-                                for i in np.flatnonzero(r["evals"]["step"] >= 0.1 * r["steps"])[:1]], n_boot, seed)
+            g["early"] = _cell(
+                [(r["evals"]["step"][i], r["evals"]["return_mean"][i]) for r in g["runs"]
+                 for i in np.flatnonzero(r["evals"]["step"] >= 0.1 * r["steps"])[:1]],
+                n_boot, seed)
         rows = [[REPORT_ENVS[g["env"]], REPORT_AGENTS[g["extractor"]], f"{g['b_cut']:g}",
                  _format(g["final"]["return_mean"], 2), _format(g["early"], 2)] for g in sweeps]
         text += ["", "## Fig. 6 data: final return over b_cut", "", _markdown_table(
@@ -2599,8 +2845,8 @@ def _plot_curve_panels(panels, colours, out_png):
         for label, curve in lines:
             steps, cells = np.array([s for s, _ in curve]), [c for _, c in curve]
             ax.plot(steps, [c["point"] for c in cells], color=colours[label], label=label)
-            ax.fill_between(steps, [c["low"] for c in cells], [c["high"] for c in cells], color=colours[label],
-                            alpha=0.25, linewidth=0)
+            ax.fill_between(steps, [c["low"] for c in cells], [c["high"] for c in cells],
+                            color=colours[label], alpha=0.25, linewidth=0)
         ax.set(title=title, xlabel="environment steps", ylabel=ylabel)
         ax.xaxis.set_major_formatter(FuncFormatter(lambda s, _: _steps_label(int(s))))
         ax.grid(alpha=0.3)
@@ -2617,13 +2863,16 @@ def _plot_bcut(sweeps, out_png):
     for ax, env in zip(np.atleast_1d(fig.subplots(1, len(envs))), envs):
         for extractor in REPORT_AGENTS:
             members = [g for g in sweeps if g["env"] == env and g["extractor"] == extractor]
-            for cells, style, when in (([g["final"]["return_mean"] for g in members], "o-", "final"),
-                                       ([g["early"] for g in members], "s--", "after 10 % of steps")):
+            for cells, style, when in (
+                    ([g["final"]["return_mean"] for g in members], "o-", "final"),
+                    ([g["early"] for g in members], "s--", "after 10 % of steps")):
                 points = [(g["b_cut"], c) for g, c in zip(members, cells) if c is not None]
                 if points:
                     b, y = [p for p, _ in points], [c["point"] for _, c in points]
-                    err = [[c["point"] - c["low"] for _, c in points], [c["high"] - c["point"] for _, c in points]]
-                    ax.errorbar(b, y, yerr=err, fmt=style, capsize=3, label=f"{REPORT_AGENTS[extractor]}, {when}")
+                    err = [[c["point"] - c["low"] for _, c in points],
+                           [c["high"] - c["point"] for _, c in points]]
+                    ax.errorbar(b, y, yerr=err, fmt=style, capsize=3,
+                                label=f"{REPORT_AGENTS[extractor]}, {when}")
         ax.set_xscale("log")
         ax.set(title=REPORT_ENVS[env], xlabel="b_cut", ylabel="evaluation return (IQM)")
         ax.grid(alpha=0.3)
@@ -2632,11 +2881,13 @@ def _plot_bcut(sweeps, out_png):
 
 
 def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
-    """Fig. 7: phi alone on a grid of one-object positions over extent (x_min, x_max, y_min, y_max) m, vehicle frame;
-    features_fn maps (M, 2) positions (x, y) m to phi's input rows. Returns (index, magnitude) of the largest of phi's
-    first n_features outputs, (resolution, resolution): [i, j] at x = linspace(x_min, x_max)[i], y likewise [j]."""
+    """Fig. 7: phi alone on a grid of one-object positions over extent (x_min, x_max, y_min, y_max)
+    m, vehicle frame; features_fn maps (M, 2) positions (x, y) m to phi's input rows. Returns
+    (index, magnitude) of the largest of phi's first n_features outputs, (resolution, resolution):
+    [i, j] at x = linspace(x_min, x_max)[i], y likewise [j]."""
     x_min, x_max, y_min, y_max = extent
-    gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution), np.linspace(y_min, y_max, resolution), indexing="ij")
+    gx, gy = np.meshgrid(np.linspace(x_min, x_max, resolution),
+                         np.linspace(y_min, y_max, resolution), indexing="ij")
     features = np.asarray(features_fn(np.stack([gx.ravel(), gy.ravel()], axis=1)), np.float32)
     with torch.no_grad():
         magnitude, index = phi(torch.as_tensor(features))[:, :n_features].max(dim=1)
@@ -2644,9 +2895,9 @@ def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
 
 
 def plot_activations(grids, extent, out_png):
-    """Fig. 7: one panel per {label: (index, magnitude)} from activation_grid, side by side, seen from above with x
-    forward pointing up and y (left) pointing left; colour = feature index, brightness = magnitude relative to the
-    panel's largest. Returns the Figure."""
+    """Fig. 7: one panel per {label: (index, magnitude)} from activation_grid, side by side, seen
+    from above with x forward pointing up and y (left) pointing left; colour = feature index,
+    brightness = magnitude relative to the panel's largest. Returns the Figure."""
     from matplotlib import colormaps
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import BoundaryNorm
@@ -2662,14 +2913,16 @@ def plot_activations(grids, extent, out_png):
         peak = magnitude.max()
         brightness = np.clip(magnitude / peak, 0.0, 1.0) if peak > 0 else np.zeros_like(magnitude)
         # image columns run over y, rows over x; the y axis is then flipped so +y is left
-        ax.imshow(cmap(index)[..., :3] * brightness[..., None], origin="lower", extent=(y_min, y_max, x_min, x_max),
-                  aspect="equal", interpolation="nearest")
+        ax.imshow(cmap(index)[..., :3] * brightness[..., None], origin="lower",
+                  extent=(y_min, y_max, x_min, x_max), aspect="equal", interpolation="nearest")
         ax.set_xlim(y_max, y_min)
         ax.set_ylim(x_min, x_max)
         for tip, colour in (((0.0, arrow), "red"), ((arrow, 0.0), "limegreen")):
-            ax.annotate("", xy=tip, xytext=(0.0, 0.0), arrowprops={"color": colour, "width": 2.0, "headwidth": 7.0})
+            ax.annotate("", xy=tip, xytext=(0.0, 0.0),
+                        arrowprops={"color": colour, "width": 2.0, "headwidth": 7.0})
         ax.set(title=label, xlabel="y [m] (left)", ylabel="x [m] (forward)")
-    fig.colorbar(ScalarMappable(norm=BoundaryNorm(np.arange(n_colours + 1) - 0.5, n_colours), cmap=cmap),
+    fig.colorbar(ScalarMappable(norm=BoundaryNorm(np.arange(n_colours + 1) - 0.5, n_colours),
+                                cmap=cmap),
                  ax=list(axes), label="index of the strongest feature",
                  ticks=range(0, n_colours, max(1, n_colours // 10)))
     fig.savefig(out_png, dpi=120)
@@ -2677,11 +2930,12 @@ def plot_activations(grids, extent, out_png):
 
 
 def activations_command(paths, out):
-    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour), written to `out` in
-    the format its suffix names."""
+    """Fig. 7 for the actor's item encoder phi of each checkpoint (one object, one cone colour),
+    written to `out` in the format its suffix names."""
     from matplotlib.backend_bases import FigureCanvasBase
 
-    check_output_file("out", out, tuple("." + s for s in FigureCanvasBase.get_supported_filetypes()))
+    check_output_file("out", out,
+                      tuple("." + s for s in FigureCanvasBase.get_supported_filetypes()))
     grids, extent = {}, None
     for path in paths:
         agent, cfg, env = load_agent(path)
@@ -2708,8 +2962,9 @@ def activations_command(paths, out):
 
 
 if __name__ == "__main__":
-    # Loaded: main takes SIGINT and SIGTERM over while it runs. Outside it they are ignored, so that none in the
-    # interpreter's shutdown (atexit callbacks, then the default handlers) changes main's exit code.
+    # Loaded: main takes SIGINT and SIGTERM over while it runs. Outside it they are ignored, so
+    # that none in the interpreter's shutdown (atexit callbacks, then the default handlers) changes
+    # main's exit code.
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
     main()

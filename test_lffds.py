@@ -1,6 +1,8 @@
 """The lffds test suite: python -m pytest -q test_lffds.py
 
-Sections, in order: the agent: LFF, Deep Sets, SAC, OU noise, replay buffer, training CLI; the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS; experiments: IQM, bootstrap, report, activations; highway: the highway-env adapter; parking.py; countryroad.py.
+Sections, in order: the agent: LFF, Deep Sets, SAC, OU noise, replay buffer, training CLI; the
+comparison extractors: Flat, CNN, Positional+DS, SIREN+DS; experiments: IQM, bootstrap, report,
+activations; highway: the highway-env adapter; parking.py; countryroad.py.
 """
 import os
 
@@ -38,9 +40,9 @@ import countryroad
 import lffds
 import parking
 from countryroad import CountryRoadEnv
-from lffds import (activation_grid, CNNExtractor, count_parameters, ENV_FACTS, HIGHWAY_CONFIG, HighwayEnv, iqm,
-                   LFF, load_runs, make_extractor, make_phi, plot_activations, PositionalEncoding, report,
-                   SirenLayer, bootstrap_ci)
+from lffds import (activation_grid, CNNExtractor, count_parameters, ENV_FACTS, HIGHWAY_CONFIG,
+                   HighwayEnv, iqm, LFF, load_runs, make_extractor, make_phi, plot_activations,
+                   PositionalEncoding, report, SirenLayer, bootstrap_ci)
 
 
 # =============================================================================================
@@ -51,8 +53,8 @@ HERE = Path(__file__).resolve().parent
 torch.set_num_threads(1)  # the suite runs beside other work on 2 cores
 
 
-# The envs' observation shapes (the envs' class docstrings), env: (N slots, S state, F features per object);
-# the env-contract tests hold the envs to them.
+# The envs' observation shapes (the envs' class docstrings), env: (N slots, S state, F features per
+# object); the env-contract tests hold the envs to them.
 ENV_SHAPES = {"parking": (100, 2, 4), "countryroad": (100, 4, 4), "highway": (99, 5, 5)}
 
 
@@ -156,13 +158,15 @@ def test_deepsets_empty_set_is_finite(deepsets):
 @pytest.mark.parametrize("env_name", lffds.ENVS)
 def test_lffds_and_ds_have_equal_parameter_counts(env_name):
     space = obs_space(*ENV_SHAPES[env_name])
-    n = {k: lffds.count_parameters(lffds.make_extractor(k, space, env_name)) for k in ("lffds", "ds")}
+    n = {k: lffds.count_parameters(lffds.make_extractor(k, space, env_name))
+         for k in ("lffds", "ds")}
     assert n["lffds"] == n["ds"]
 
 
 def test_highway_deepsets_has_table_iii_sizes():
     ex = lffds.make_extractor("lffds", obs_space(*ENV_SHAPES["highway"]), "highway")
-    assert ex.phi[0].linear.weight.shape == (128, 5)  # phi reads the five features after the presence flag
+    # phi reads the five features after the presence flag
+    assert ex.phi[0].linear.weight.shape == (128, 5)
     widths = [m.out_features for m in ex.phi.modules() if isinstance(m, torch.nn.Linear)]
     assert widths == [128, 64, 256]
     assert [m.out_features for m in ex.rho if isinstance(m, torch.nn.Linear)] == [256, 256]
@@ -179,17 +183,20 @@ def test_make_extractor_rejects_unknown_names():
 
 
 def test_deepsets_from_plain_sizes_is_make_extractors_lffds():
-    """The constructor needs no env name: Parking's sizes give make_extractor's extractor, weight for weight."""
+    """The constructor needs no env name: Parking's sizes give make_extractor's extractor, weight
+    for weight."""
     torch.manual_seed(0)
     plain = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
     torch.manual_seed(0)
     made = lffds.make_extractor("lffds", obs_space(), "parking")
     assert plain.features_dim == made.features_dim == 128 + 2
-    assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), made.state_dict().values()))
+    assert all(torch.equal(a, b)
+               for a, b in zip(plain.state_dict().values(), made.state_dict().values()))
     assert list(plain.state_dict()) == list(made.state_dict())
 
 
-class OneLayerPhi(torch.nn.Module):  # an item encoder of one's own: no nn.Sequential, no trailing FC + ReLU
+# an item encoder of one's own: no nn.Sequential, no trailing FC + ReLU
+class OneLayerPhi(torch.nn.Module):
     def __init__(self):
         super().__init__()
         self.layer = torch.nn.Linear(4, 16)
@@ -198,7 +205,8 @@ class OneLayerPhi(torch.nn.Module):  # an item encoder of one's own: no nn.Seque
         return torch.tanh(self.layer(x))
 
 
-@pytest.mark.parametrize("phi", [OneLayerPhi(), torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh()),
+@pytest.mark.parametrize("phi", [OneLayerPhi(),
+                                 torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh()),
                                  torch.nn.Sequential(lffds.LFF(4, 16, 30.0))])
 def test_deepsets_takes_any_module_as_phi(phi):
     extractor = lffds.DeepSets(4, (16,), (8,), 2, phi=phi)
@@ -216,7 +224,8 @@ def readme_section(heading):
 
 def readme_snippets():
     """The python blocks of the README's section "The extractor in other projects"."""
-    return re.findall(r"```python\n(.*?)```", readme_section("The extractor in other projects"), re.S)
+    return re.findall(r"```python\n(.*?)```", readme_section("The extractor in other projects"),
+                      re.S)
 
 
 LIFT_OUT = """
@@ -241,23 +250,28 @@ print(f"{loss.item():.9g}", file=sys.stdout)
 
 
 def test_deepsets_lifts_out_as_the_readme_says(tmp_path):
-    """The README's recipe, done as it reads: its imports and definitions copied out of lffds.py, in its order, into a
-    fresh module, which trains a step where numpy and gymnasium cannot be imported; the same loss as lffds's own."""
-    prose = " ".join(readme_section("The extractor in other projects").split())  # however the lines wrap
+    """The README's recipe, done as it reads: its imports and definitions copied out of lffds.py,
+    in its order, into a fresh module, which trains a step where numpy and gymnasium cannot be
+    imported; the same loss as lffds's own."""
+    # however the lines wrap
+    prose = " ".join(readme_section("The extractor in other projects").split())
     recipe = prose.split("To lift it out, copy from")[1].split(";")[0]
     items = re.findall(r"`([^`]+)`", recipe)[1:]  # after `lffds.py`
-    imports, names = [i for i in items if i.startswith("import ")], [i for i in items if not i.startswith("import ")]
+    imports, names = ([i for i in items if i.startswith("import ")],
+                      [i for i in items if not i.startswith("import ")])
     assert imports and names == ["mlp", "LFF", "DeepSets"]
     source_lines = inspect.getsource(lffds).split("\n")
     assert all(line in source_lines for line in imports)  # copied as lffds.py writes them
-    module = "\n".join(imports) + "\n\n\n" + "\n\n".join(inspect.getsource(getattr(lffds, n)) for n in names)
+    module = ("\n".join(imports) + "\n\n\n"
+              + "\n\n".join(inspect.getsource(getattr(lffds, n)) for n in names))
     (tmp_path / "lifted.py").write_text(module, encoding="utf-8")
-    proc = subprocess.run([sys.executable, "-c", LIFT_OUT], cwd=tmp_path, capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(tmp_path)})
+    proc = subprocess.run([sys.executable, "-c", LIFT_OUT], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(tmp_path)})
     assert proc.returncode == 0, proc.stderr[-2000:]
     torch.manual_seed(0)
     ours = lffds.DeepSets(4, (64, 32, 128), (128, 128), 2, b_cut=30.0)
-    objects = torch.zeros(8, 100, 5)  # the subprocess's numbers, drawn in its order after the weights
+    # the subprocess's numbers, drawn in its order after the weights
+    objects = torch.zeros(8, 100, 5)
     objects[:, :3, 0] = 1.0
     objects[:, :3, 1:] = torch.rand(8, 3, 4)
     loss = ours({"objects": objects, "state": torch.rand(8, 2)}).square().mean()
@@ -265,19 +279,22 @@ def test_deepsets_lifts_out_as_the_readme_says(tmp_path):
 
 
 def test_readme_runs_deepsets_in_plain_pytorch():
-    plain = [block for block in readme_snippets() if "DeepSets(" in block and "stable_baselines3" not in block]
+    plain = [block for block in readme_snippets()
+             if "DeepSets(" in block and "stable_baselines3" not in block]
     assert len(plain) == 1
     exec(compile(plain[0], "README.md", "exec"), {})
 
 
 def test_readme_drives_a_shipped_actor_through_an_episode(capsys, monkeypatch):
-    """The README's snippet that loads the shipped Parking actor and drives evaluation episode 0, as written."""
+    """The README's snippet that loads the shipped Parking actor and drives evaluation episode 0,
+    as written."""
     snippet = [block for block in readme_snippets() if "load_agent" in block]
     assert len(snippet) == 1
     monkeypatch.chdir(HERE)
     namespace = {}
     exec(compile(snippet[0], "README.md", "exec"), namespace)
-    assert namespace["done"] and isinstance(namespace["agent"], lffds.SAC)  # the episode ran to its end
+    # the episode ran to its end
+    assert namespace["done"] and isinstance(namespace["agent"], lffds.SAC)
     printed = capsys.readouterr().out
     assert re.fullmatch(r"return -?\d+\.\d\d, r_pose \d\.\d\d\n", printed), printed
     assert float(printed.split()[1].rstrip(",")) == pytest.approx(namespace["total"], abs=0.005)
@@ -295,21 +312,24 @@ def test_readme_runs_deepsets_in_stable_baselines3():
 
 
 def test_docstring_gives_the_reading_path():
-    """The module docstring's line ranges are the method's sections, in order, each within 100 columns; every name
-    it lists is defined in its range."""
+    """The module docstring's line ranges are the method's sections, in order, each within 100
+    columns; every name it lists is defined in its range."""
     lines = inspect.getsource(lffds).split("\n")
     path = [re.match(r"    lines (\d+)-(\d+) +(.*)", line) for line in lffds.__doc__.split("\n")]
     path = [(int(m[1]), int(m[2]), m[3]) for m in path if m]
     end = next(i + 1 for i, line in enumerate(lines) if line.startswith("# === End of the method"))
     assert path[0][0] < path[-1][1] < end and len(path) == 5
     for (first, last, _), (following, _, _) in zip(path, path[1:] + [(end, 0, "")]):
-        assert lines[first - 1].startswith("# ---") and lines[first].startswith("# ")  # a section banner
+        # a section banner
+        assert lines[first - 1].startswith("# ---") and lines[first].startswith("# ")
         assert first < last < following and not "".join(lines[last:following - 1]).strip()
     for first, last, names in path:
         for name in re.findall(r"\b([A-Z][A-Za-z_]+|[a-z]+_[a-z_]+)\b", names):
             if hasattr(lffds, name):
-                start = inspect.getsourcelines(getattr(lffds, name))[1] if callable(getattr(lffds, name)) else next(
-                    i + 1 for i, line in enumerate(lines) if line.startswith(f"{name} = "))
+                start = (inspect.getsourcelines(getattr(lffds, name))[1]
+                         if callable(getattr(lffds, name))
+                         else next(i + 1 for i, line in enumerate(lines)
+                                   if line.startswith(f"{name} = ")))
                 assert first <= start <= last, (name, start, first, last)
     too_long = [i + 1 for i, line in enumerate(lines[:end]) if len(line) > 100]
     assert not too_long, f"lines longer than 100 columns in the method: {too_long}"
@@ -326,7 +346,8 @@ def small_sac(env="parking", **kw):
 
 
 def random_batch(n=32, seed=0, terminated=None):
-    obs, next_obs = random_obs(n, n_present=10, seed=seed), random_obs(n, n_present=10, seed=seed + 1)
+    obs, next_obs = (random_obs(n, n_present=10, seed=seed),
+                     random_obs(n, n_present=10, seed=seed + 1))
     g = torch.Generator().manual_seed(seed)
     action = torch.rand(n, 2, generator=g) * 2 - 1
     reward = torch.randn(n, generator=g)
@@ -365,17 +386,20 @@ def test_one_sac_update_runs_with_each_extractor(extractor):
 
 @functools.lru_cache(maxsize=None)
 def _real_transitions(env_name, n=49, seed=0):
-    """n + 1 observations of env_name's own env under uniform random actions (episodes restart on their end), as
-    arrays; the object tables of samples 0 and 5 emptied, so that the batch holds samples with no object at all."""
+    """n + 1 observations of env_name's own env under uniform random actions (episodes restart on
+    their end), as arrays; the object tables of samples 0 and 5 emptied, so that the batch holds
+    samples with no object at all."""
     env, rng = lffds.make_env(env_name), np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     rows = [obs]
     while len(rows) <= n:
-        obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        obs, _, terminated, truncated, _ = env.step(
+            rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
         rows.append(env.reset()[0] if terminated or truncated else obs)
     arrays = {k: np.stack([o[k] for o in rows]) for k in rows[0]}
     arrays["objects"][[0, 5]] = 0.0
-    assert arrays["objects"][..., 0].any(1).sum() == n + 1 - 2  # every other sample holds an object
+    # every other sample holds an object
+    assert arrays["objects"][..., 0].any(1).sum() == n + 1 - 2
     return arrays, env.observation_space, env.action_space.shape[0]
 
 
@@ -385,7 +409,8 @@ def real_obs(env_name):
 
 
 def masked_sum_over_all_slots(deep_sets, obs):
-    """eq. (3) as the masked sum over every slot: phi on all N rows, each times its presence flag (0 or 1)."""
+    """eq. (3) as the masked sum over every slot: phi on all N rows, each times its presence flag
+    (0 or 1)."""
     objects = obs["objects"]
     pooled = (deep_sets.phi(objects[..., 1:]) * objects[..., :1]).sum(1)
     return torch.cat([deep_sets.rho(pooled), deep_sets.state_net(obs["state"])], dim=-1)
@@ -394,8 +419,9 @@ def masked_sum_over_all_slots(deep_sets, obs):
 @pytest.mark.parametrize("env_name", lffds.ENVS)
 @pytest.mark.parametrize("name", ["lffds", "ds", "positional", "siren"])
 def test_deepsets_sum_over_present_rows_is_the_masked_sum_over_all_slots(name, env_name):
-    """DeepSets' gather-and-add form of eq. (3) against the masked sum over all slots, on real observations of the
-    task (two samples with no object at all): the features and the gradient of every parameter."""
+    """DeepSets' gather-and-add form of eq. (3) against the masked sum over all slots, on real
+    observations of the task (two samples with no object at all): the features and the gradient of
+    every parameter."""
     obs = real_obs(env_name)
     torch.manual_seed(0)
     net = lffds.make_extractor(name, _real_transitions(env_name)[1], env_name)
@@ -410,23 +436,26 @@ def test_deepsets_sum_over_present_rows_is_the_masked_sum_over_all_slots(name, e
     torch.testing.assert_close(outputs[0], outputs[1], rtol=1e-5, atol=1e-5)
     assert torch.equal(outputs[0][[0, 5]], outputs[1][[0, 5]])  # an empty set: rho(0) in both
     for (param_name, _), mine, masked in zip(net.named_parameters(), *grads):
-        # a sum's rounding error scales with its largest terms: within 1e-5 of the gradient's largest entry
-        # (SIREN's gradients reach 6e4 where others are near 0)
+        # a sum's rounding error scales with its largest terms: within 1e-5 of the gradient's
+        # largest entry (SIREN's gradients reach 6e4 where others are near 0)
         scale = masked.abs().max().item()
-        torch.testing.assert_close(mine, masked, rtol=1e-5, atol=1e-5 * scale, msg=lambda m: f"{param_name}: {m}")
+        torch.testing.assert_close(mine, masked, rtol=1e-5, atol=1e-5 * scale,
+                                   msg=lambda m: f"{param_name}: {m}")
     assert any(g.abs().sum() > 0 for g in grads[0])
 
 
 @pytest.mark.parametrize("env_name", lffds.ENVS)
 @pytest.mark.parametrize("extractor", ["lffds", "ds"])
-def test_one_update_with_the_sum_over_present_rows_is_the_masked_sums(extractor, env_name, monkeypatch):
-    """From the same weights, on the same batch of real transitions, with the same torch seed: one SAC update with
-    DeepSets' sum over present rows gives the losses and new parameters of the masked sum over all slots (the form
-    before this one), to float32 rounding."""
+def test_one_update_with_the_sum_over_present_rows_is_the_masked_sums(extractor, env_name,
+                                                                      monkeypatch):
+    """From the same weights, on the same batch of real transitions, with the same torch seed: one
+    SAC update with DeepSets' sum over present rows gives the losses and new parameters of the
+    masked sum over all slots (the form before this one), to float32 rounding."""
     arrays, space, action_dim = _real_transitions(env_name)
     g = torch.Generator().manual_seed(0)
     n = len(arrays["state"]) - 1
-    batch = ({k: torch.as_tensor(v[:-1]) for k, v in arrays.items()}, torch.rand(n, action_dim, generator=g) * 2 - 1,
+    batch = ({k: torch.as_tensor(v[:-1]) for k, v in arrays.items()},
+             torch.rand(n, action_dim, generator=g) * 2 - 1,
              torch.randn(n, generator=g), {k: torch.as_tensor(v[1:]) for k, v in arrays.items()},
              (torch.rand(n, generator=g) < 0.3).float())
     cfg = lffds.Config(env=env_name, extractor=extractor).resolved()
@@ -441,21 +470,26 @@ def test_one_update_with_the_sum_over_present_rows_is_the_masked_sums(extractor,
         results.append((sac.update(batch), sac.state_dict()))
     (mine, mine_state), (theirs, theirs_state) = results
     for k in ("critic_loss", "actor_loss", "alpha"):
-        torch.testing.assert_close(mine[k], theirs[k], rtol=1e-5, atol=0, msg=lambda m: f"{k}: {m}")
-    # Adam's first step moves each parameter by about lr whatever its gradient's size; the two agree to a thirtieth
-    # of that (measured: at most 7.2e-6 apart), so no parameter took another step
+        torch.testing.assert_close(mine[k], theirs[k], rtol=1e-5, atol=0,
+                                   msg=lambda m: f"{k}: {m}")
+    # Adam's first step moves each parameter by about lr whatever its gradient's size; the two
+    # agree to a thirtieth of that (measured: at most 7.2e-6 apart), so no parameter took another
+    # step
     for name, a in mine_state.items():
-        torch.testing.assert_close(a, theirs_state[name], rtol=1e-5, atol=cfg.lr / 30, msg=lambda m: f"{name}: {m}")
-    moved = sum(int(((a - b).abs() > cfg.lr / 2).sum()) for a, b in zip(mine_state.values(), initial.values()))
+        torch.testing.assert_close(a, theirs_state[name], rtol=1e-5, atol=cfg.lr / 30,
+                                   msg=lambda m: f"{name}: {m}")
+    moved = sum(int(((a - b).abs() > cfg.lr / 2).sum())
+                for a, b in zip(mine_state.values(), initial.values()))
     assert moved > 100_000  # the step moved far more parameters than that bound could hide
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_after_keep_freed_pages_an_update_reuses_the_pages_of_the_last():
-    """glibc's defaults give the pages of an update's large tensors back to the OS, so that each update faults in
-    thousands again (6.5 MB activations here); main() keeps them: most warm updates fault in none (the heap still
-    grows now and then while it settles: measured, by 100-3,400 pages in up to 5 of the updates after the first
-    three; without keep_freed_pages every update faults in 1,600-19,000)."""
+    """glibc's defaults give the pages of an update's large tensors back to the OS, so that each
+    update faults in thousands again (6.5 MB activations here); main() keeps them: most warm
+    updates fault in none (the heap still grows now and then while it settles: measured, by
+    100-3,400 pages in up to 5 of the updates after the first three; without keep_freed_pages every
+    update faults in 1,600-19,000)."""
     import resource
     lffds.keep_freed_pages()
     sac, _ = small_sac()
@@ -465,7 +499,8 @@ def test_after_keep_freed_pages_an_update_reuses_the_pages_of_the_last():
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         sac.update(batch)
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
-    assert np.median(faults[4:]) < 100, faults  # 16 warm updates: the settling ones cannot reach the median
+    # 16 warm updates: the settling ones cannot reach the median
+    assert np.median(faults[4:]) < 100, faults
 
 
 def test_soft_update_is_polyak_average():
@@ -491,7 +526,8 @@ def test_update_touches_each_network_with_its_own_loss():
     before = {k: v.clone() for k, v in sac.state_dict().items()}
     sac.update(random_batch())
     after = sac.state_dict()
-    changed = lambda prefix: any(not torch.equal(before[k], after[k]) for k in after if k.startswith(prefix))
+    changed = lambda prefix: any(not torch.equal(before[k], after[k])
+                                 for k in after if k.startswith(prefix))
     assert changed("actor.") and changed("critic.q") and changed("critic.extractor.")
     assert changed("critic_target.") and changed("log_alpha")
     # the critic's parameters never see the actor loss: the graph of q_new excludes them
@@ -516,7 +552,8 @@ def test_squashed_gaussian_log_prob_matches_change_of_variables():
 
 
 def sb3_maker():
-    spec = importlib.util.spec_from_file_location("make_sb3_reference", HERE / "tests" / "make_sb3_reference.py")
+    spec = importlib.util.spec_from_file_location("make_sb3_reference",
+                                                  HERE / "tests" / "make_sb3_reference.py")
     maker = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(maker)
     return maker
@@ -524,8 +561,9 @@ def sb3_maker():
 
 @pytest.fixture(params=["lffds", "ds", "flat"])
 def sb3_reference(request):
-    """SB3's own SAC.train() from our initial weights on real Parking batches (tests/make_sb3_reference.py wrote it
-    with stable-baselines3 installed by hand), and our SAC of the same seed, as a run starts it."""
+    """SB3's own SAC.train() from our initial weights on real Parking batches
+    (tests/make_sb3_reference.py wrote it with stable-baselines3 installed by hand), and our SAC of
+    the same seed, as a run starts it."""
     maker = sb3_maker()
     with np.load(maker.data_path(request.param), allow_pickle=False) as f:
         data = dict(f)
@@ -541,9 +579,10 @@ def sb3_parameters(data, tag):
 
 
 def test_one_update_is_sb3s_update(sb3_reference):
-    """From the same weights, on the same batch, with the same torch seed: SB3's losses and entropy coefficient, and
-    its new parameters to float32 rounding for all but a handful of elements (Adam's first step is lr sign(g): a
-    gradient within rounding of zero may flip on another CPU)."""
+    """From the same weights, on the same batch, with the same torch seed: SB3's losses and entropy
+    coefficient, and its new parameters to float32 rounding for all but a handful of elements
+    (Adam's first step is lr sign(g): a gradient within rounding of zero may flip on another CPU).
+    """
     maker, data, sac = sb3_reference
     initial = maker.trained_parameters(sac)
     torch.manual_seed(int(data["update_seeds"][0]))
@@ -554,21 +593,25 @@ def test_one_update_is_sb3s_update(sb3_reference):
     assert [p.shape for p in mine] == [p.shape for p in theirs]
     def differing(a, b):
         return sum(int((~torch.isclose(x, y, rtol=1e-5, atol=1e-7)).sum()) for x, y in zip(a, b))
-    assert differing(initial, theirs) > 100_000  # one update moves far more than the handful allowed below
+    # one update moves far more than the handful allowed below
+    assert differing(initial, theirs) > 100_000
     off = differing(mine, theirs)
-    assert off <= 10, f"{off} of {sum(p.numel() for p in mine):,} parameters differ from SB3's beyond rounding"
+    assert off <= 10, (f"{off} of {sum(p.numel() for p in mine):,} parameters differ from SB3's "
+                       "beyond rounding")
 
 
 def test_twenty_updates_stay_with_sb3(sb3_reference):
-    """Over 20 updates ours stays far closer to SB3 than SB3 stays to itself when only the noise differs."""
+    """Over 20 updates ours stays far closer to SB3 than SB3 stays to itself when only the noise
+    differs."""
     maker, data, sac = sb3_reference
     for k, seed in enumerate(data["update_seeds"]):
         torch.manual_seed(int(seed))
         losses = sac.update(maker.batch(data, k))
-    np.testing.assert_allclose([losses["critic_loss"].item(), losses["actor_loss"].item(), losses["alpha"].item()],
-                               data["losses"][-1], rtol=1e-3)
+    np.testing.assert_allclose([losses["critic_loss"].item(), losses["actor_loss"].item(),
+                                losses["alpha"].item()], data["losses"][-1], rtol=1e-3)
     apart = maker.distance(maker.trained_parameters(sac), sb3_parameters(data, "last"))
-    assert apart < 0.01 * float(data["sb3_vs_sb3_other_noise"]), (apart, float(data["sb3_vs_sb3_other_noise"]))
+    assert apart < 0.01 * float(data["sb3_vs_sb3_other_noise"]), (
+        apart, float(data["sb3_vs_sb3_other_noise"]))
 
 
 def test_ou_noise_stationary_variance():
@@ -630,24 +673,29 @@ def test_replay_buffer_fits_one_million_parking_transitions_in_2_1_gb():
 
 def test_evaluation_summary_follows_the_originals_definitions():
     episodes = []
-    for speeds, rewards, failure in (([10.0, 20.0, 90.0], [0.1, 0.2, -1.0], True), ([4.0, 6.0], [0.3, 0.4], False)):
+    for speeds, rewards, failure in (([10.0, 20.0, 90.0], [0.1, 0.2, -1.0], True),
+                                     ([4.0, 6.0], [0.3, 0.4], False)):
         e = lffds.Episode()
         for i, (v, r) in enumerate(zip(speeds, rewards)):
             e.add(r, {"speed": v, "failure": failure and i == len(speeds) - 1})
         episodes.append(e)
     row = lffds.summarise(7, episodes)
     assert row["return_mean"] == pytest.approx((-0.7 + 0.7) / 2) and row["failure_rate"] == 0.5
-    assert row["speed_mean"] == pytest.approx((15.0 + 4.0) / 2)  # every step but the last, as the original
+    # every step but the last, as the original
+    assert row["speed_mean"] == pytest.approx((15.0 + 4.0) / 2)
 
 
 def test_an_evaluation_episode_does_not_depend_on_the_episodes_beside_it():
-    # Matrix products take other code paths, rounding otherwise, for other batch sizes (here below 4 rows), and a
-    # closed loop grows last-bit differences: with a batch of the episodes still running, 3 of the 100k-step
-    # LFF-DS seed-0 agent's first 4 Parking episodes ended otherwise alone than in one wave (episode 0: 2.52 with
-    # a cone hit alone, 3.61 in the campaign's evaluation). Each episode must depend on its seed alone.
-    agent, _, _ = lffds.load_agent(HERE / "results" / "parking-100k" / "parking-lffds-s0" / "agent.pt")
+    # Matrix products take other code paths, rounding otherwise, for other batch sizes (here
+    # below 4 rows), and a closed loop grows last-bit differences: with a batch of the episodes
+    # still running, 3 of the 100k-step LFF-DS seed-0 agent's first 4 Parking episodes ended
+    # otherwise alone than in one wave (episode 0: 2.52 with a cone hit alone, 3.61 in the
+    # campaign's evaluation). Each episode must depend on its seed alone.
+    agent, _, _ = lffds.load_agent(HERE / "results" / "parking-100k" / "parking-lffds-s0"
+                                   / "agent.pt")
     together = lffds.evaluate(agent, [lffds.make_env("parking") for _ in range(4)], 4, 0, "cpu")
-    alone = [lffds.evaluate(agent, [lffds.make_env("parking")], 1, seed, "cpu") for seed in range(4)]
+    alone = [lffds.evaluate(agent, [lffds.make_env("parking")], 1, seed, "cpu")
+             for seed in range(4)]
     assert [row["returns"] for row in alone] == together["returns"].split()
     assert np.mean([row["failure_rate"] for row in alone]) == together["failure_rate"]
 
@@ -773,21 +821,25 @@ def test_train_resume_eval_end_to_end(tmp_path):
         assert image.n_frames > 1 and image.size[0] > 100
 
     # another extractor (or env) cannot resume this run; a fresh run does not overwrite it
-    refused(["--out", out, "--resume", "--extractor", "ds"], "--extractor (run: 'lffds', now: 'ds')")
+    refused(["--out", out, "--resume", "--extractor", "ds"],
+            "--extractor (run: 'lffds', now: 'ds')")
     refused([*MINI, "--out", out], "holds a run", "--resume")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_training_with_a_checkpoint_that_resumes(tmp_path, monkeypatch, signum):
-    out, handlers = tmp_path / "run", [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
+    out, handlers = (tmp_path / "run",
+                     [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)])
     sent = signal_during_step(monkeypatch, 70, signum)
     code, _, err = run_cli(*MINI, "--steps", "100", "--out", out, check=False)
     assert len(sent) == 2  # the second signal came while the checkpoint was written
     assert code == 130 and f"{signal.Signals(signum).name}: stopped at step 70;" in err
-    assert f"saved {out / 'checkpoint.pt'}; continue with: python lffds.py --resume --out {out}" in err
+    assert (f"saved {out / 'checkpoint.pt'}; continue with: python lffds.py --resume --out {out}"
+            in err)
     assert lffds.load_file(out / "checkpoint.pt")["step"] == 70
-    assert not list(out.glob("*.tmp")) and not (out / "agent.pt").exists() and not (out / "lock").exists()
+    assert (not list(out.glob("*.tmp")) and not (out / "agent.pt").exists()
+            and not (out / "lock").exists())
     assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
     run_cli("--resume", "--out", out)
     assert eval_steps(out) == [50, 100] and lffds.load_file(out / "agent.pt")["step"] == 100
@@ -816,7 +868,8 @@ def test_an_evaluation_cut_short_is_redone_on_resume(tmp_path, monkeypatch, at):
 def test_sigkill_leaves_a_run_that_resumes(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000",
-                             "--eval-every", "100000", "--checkpoint-every", "1", "--out", str(out)],
+                             "--eval-every", "100000", "--checkpoint-every", "1", "--out",
+                             str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     train, deadline = out / "train.csv", time.time() + 60
     try:  # killed as the first episode ends, while its checkpoint is written
@@ -837,14 +890,17 @@ def test_resume_alone_continues_with_the_saved_settings(tmp_path, finished_run, 
     shutil.copytree(finished_run, out)
     files = {p.name: p.read_bytes() for p in out.iterdir()}
     _, _, err = run_cli("--resume", "--out", out, "--batch-size", "8")  # a setting given again
-    assert "is finished: 100 steps" in err and {p.name: p.read_bytes() for p in out.iterdir()} == files
+    assert ("is finished: 100 steps" in err
+            and {p.name: p.read_bytes() for p in out.iterdir()} == files)
     refused(["--resume", "--out", out, "--lr", "1e-3", "--extractor", "lffds"],
-            f"--lr (run: {lffds.Config().lr!r}, now: 0.001)", "--extractor (run: 'ds', now: 'lffds')")
+            f"--lr (run: {lffds.Config().lr!r}, now: 0.001)",
+            "--extractor (run: 'ds', now: 'lffds')")
     refused(["--resume", "--out", out, "--steps", "60"], "steps=60", "at step 100")
     refused(["--resume", "--out", out / "agent.pt"], "checkpoint.pt: cannot be read")
 
     updates, real = [], lffds.SAC.update
-    monkeypatch.setattr(lffds.SAC, "update", lambda self, batch: updates.append(1) or real(self, batch))
+    monkeypatch.setattr(lffds.SAC, "update",
+                        lambda self, batch: updates.append(1) or real(self, batch))
     _, _, err = run_cli("--resume", "--out", out, "--steps", "150")
     # no buffer saved: steps 101-120 refill it with random actions, 121-150 update
     assert "20 steps of random actions refill it" in err and len(updates) == 30
@@ -892,9 +948,11 @@ def test_a_mid_episode_checkpoint_joins_no_two_episodes(tmp_path, monkeypatch):
     assert after["valid"][end - 1] and not after["valid"][end] and after["valid"][end + 1]
 
 
-def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path, finished_run, monkeypatch):
+def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path, finished_run,
+                                                                        monkeypatch):
     def git(*args):
-        return subprocess.run(["git", "-C", HERE, *args], capture_output=True, text=True, check=True).stdout.strip()
+        return subprocess.run(["git", "-C", HERE, *args], capture_output=True, text=True,
+                              check=True).stdout.strip()
 
     config = json.loads((finished_run / "config.json").read_text())
     try:
@@ -904,15 +962,18 @@ def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path
         commit = None
     assert config["commit"] == commit
     assert config["torch"] == torch.__version__ and config["hardware"].startswith("cpu: ")
-    assert set(config) == {*lffds.SETTINGS, "commit", "torch", "hardware"} and config["device"] in lffds.DEVICES
+    assert (set(config) == {*lffds.SETTINGS, "commit", "torch", "hardware"}
+            and config["device"] in lffds.DEVICES)
     run = tmp_path / "run"  # resumed by other code: the commit of the start is kept, with a note
     shutil.copytree(finished_run, run)
     (run / "config.json").write_text(json.dumps({**config, "commit": "0123abc"}))
     _, _, err = run_cli("--resume", "--out", run, "--steps", "150")
-    assert f"the run started at commit 0123abc and goes on at {config['commit']}; config.json keeps the first" in err
+    assert (f"the run started at commit 0123abc and goes on at {config['commit']}; config.json "
+            "keeps the first" in err)
     kept = {**config, "commit": "0123abc", "steps": 150, "out": str(run)}
     assert json.loads((run / "config.json").read_text()) == kept
-    assert "(n=1, 150)" in run_cli("--report", run, "--out", tmp_path / "report", "--n-boot", "100")[1]
+    assert "(n=1, 150)" in run_cli("--report", run, "--out", tmp_path / "report", "--n-boot",
+                                   "100")[1]
 
     def no_git(*args, **kwargs):
         raise FileNotFoundError("git")
@@ -927,7 +988,8 @@ def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
         folder.mkdir()
         (folder / name).write_text("kept")
         refused([*MINI, "--steps", "100", "--out", folder], f"{folder} holds a run ({name})")
-        assert [p.name for p in folder.iterdir()] == [name] and (folder / name).read_text() == "kept"
+        assert ([p.name for p in folder.iterdir()] == [name]
+                and (folder / name).read_text() == "kept")
 
 
 def hashes(folder):
@@ -935,14 +997,15 @@ def hashes(folder):
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in Path(folder).iterdir()}
 
 
-def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, finished_run, monkeypatch):
+def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, finished_run,
+                                                                    monkeypatch):
     run, fresh = tmp_path / "run", tmp_path / "fresh"
     shutil.copytree(finished_run, run)
     files = hashes(run)
     for pid, host in ((os.getppid(), socket.gethostname()), (os.getpid() + 1, "another-host")):
         (run / "lock").write_text(f"{pid} {host}\n")
-        refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'lock'}: the folder is in use by PID {pid} "
-                                                                f"on {host}")
+        refused(["--resume", "--out", run, "--steps", "150"],
+                f"{run / 'lock'}: the folder is in use by PID {pid} on {host}")
         refused([*MINI, "--steps", "100", "--out", run], f"in use by PID {pid}")
         assert hashes(run) == {**files, "lock": hashes(run)["lock"]}
     fresh.mkdir()
@@ -957,13 +1020,17 @@ def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, fi
     assert f"{run / 'lock'}: taking over the lock of PID {ended.pid}, which has ended" in err
     assert "is finished" in err and hashes(run) == files  # no lock is left behind
     identity = lffds._process_identity(os.getppid())
-    if identity:  # where /proc tells: the holder is the PID of the same boot and start time, not a PID reused since
+    # where /proc tells: the holder is the PID of the same boot and start time, not a PID
+    # reused since
+    if identity:
         (run / "lock").write_text(f"{os.getppid()} {socket.gethostname()} {identity}\n")
         refused(["--resume", "--out", run], f"in use by PID {os.getppid()}")
-        (run / "lock").write_text(f"{os.getppid()} {socket.gethostname()} {identity.split(':')[0]}:1\n")
+        (run / "lock").write_text(f"{os.getppid()} {socket.gethostname()} "
+                                  f"{identity.split(':')[0]}:1\n")
         _, _, err = run_cli("--resume", "--out", run)
         assert f"taking over the lock of PID {os.getppid()}" in err and hashes(run) == files
-    refused([*MINI, "--steps", "100", "--env-kw", "no_such_key=1", "--out", tmp_path / "a" / "b"], "no_such_key")
+    refused([*MINI, "--steps", "100", "--env-kw", "no_such_key=1", "--out", tmp_path / "a" / "b"],
+            "no_such_key")
     assert not (tmp_path / "a").exists()  # a refused new run leaves no folder
 
     replaced = []  # temporary files are named for their process
@@ -975,20 +1042,23 @@ def test_a_run_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, fi
 @pytest.mark.slow
 def test_a_second_process_on_a_training_run_is_refused(tmp_path):
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000", "--eval-every", "100000",
-                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000",
+                             "--eval-every", "100000", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     try:
         while time.time() < deadline and not (out / "train.csv").is_file():
             time.sleep(0.01)
-        for args in ([*MINI, "--steps", "100", "--seed", "1"], ["--resume"], ["--resume", "--steps", "200000"]):
+        for args in ([*MINI, "--steps", "100", "--seed", "1"], ["--resume"],
+                     ["--resume", "--steps", "200000"]):
             refused([*args, "--out", out], f"in use by PID {proc.pid} on {socket.gethostname()}")
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "SIGTERM: stopped at step" in err, err
     assert not (out / "lock").exists() and not list(out.glob("*.tmp"))
-    assert json.loads((out / "config.json").read_text())["seed"] == 0  # the refused seed-1 run wrote nothing
+    # the refused seed-1 run wrote nothing
+    assert json.loads((out / "config.json").read_text())["seed"] == 0
 
 
 class RunsCode:
@@ -1002,30 +1072,37 @@ class RunsCode:
 
 
 def test_a_file_of_another_lffds_version_is_refused_by_name(tmp_path):
-    """A whole file whose settings this version does not know: one line naming it, for --eval and --resume."""
+    """A whole file whose settings this version does not know: one line naming it, for --eval and
+    --resume."""
     state = {key: 0 for key in lffds.FILE_KEYS["lffds-checkpoint"]}
-    state.update(action_dim=2, last_eval=None, config={"env": "parking", "a_setting_of_another_version": 1})
+    state.update(action_dim=2, last_eval=None,
+                 config={"env": "parking", "a_setting_of_another_version": 1})
     lffds.save_atomic(state, str(tmp_path / "agent.pt"), "lffds-agent")
     refused(["--eval", tmp_path / "agent.pt"], "agent.pt: not the settings of this lffds version")
     lffds.save_atomic(state, str(tmp_path / "checkpoint.pt"), "lffds-checkpoint")
-    refused(["--resume", "--out", tmp_path], "checkpoint.pt: not the settings of this lffds version")
+    refused(["--resume", "--out", tmp_path],
+            "checkpoint.pt: not the settings of this lffds version")
 
 
-def test_a_checkpoint_of_another_run_is_refused_by_name_and_changes_nothing(tmp_path, finished_run):
+def test_a_checkpoint_of_another_run_is_refused_by_name_and_changes_nothing(tmp_path,
+                                                                            finished_run):
     run = tmp_path / "run"
     shutil.copytree(finished_run, run)
     state, original = lffds.load_file(run / "checkpoint.pt"), (run / "checkpoint.pt").read_bytes()
     # a Country Road checkpoint of another seed copied into this Parking folder
-    lffds.save_atomic({**state, "config": {**state["config"], "env": "countryroad", "seed": 3, "steps": 300}},
+    lffds.save_atomic({**state, "config": {**state["config"], "env": "countryroad", "seed": 3,
+                                           "steps": 300}},
                       str(run / "checkpoint.pt"), "lffds-checkpoint")
     foreign = hashes(run)
-    refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'} is not the checkpoint of the run "
-            f"in {run / 'config.json'}: env (checkpoint: 'countryroad', config.json: 'parking'), seed (checkpoint: 3, "
+    refused(["--resume", "--out", run, "--steps", "150"],
+            f"{run / 'checkpoint.pt'} is not the checkpoint of the run in {run / 'config.json'}: "
+            "env (checkpoint: 'countryroad', config.json: 'parking'), seed (checkpoint: 3, "
             "config.json: 0)")  # steps may differ: a resume with --steps changes it
     assert hashes(run) == foreign
     (run / "checkpoint.pt").write_bytes(original)
     text = (run / "config.json").read_text()
-    for changed, words in ((text.replace('"lr": 0.0003', '"lr": 1.0'), "lr (checkpoint: 0.0003, config.json: 1.0)"),
+    for changed, words in ((text.replace('"lr": 0.0003', '"lr": 1.0'),
+                            "lr (checkpoint: 0.0003, config.json: 1.0)"),
                            (text[:-20], f"{run / 'config.json'}: not a run's settings")):
         (run / "config.json").write_text(changed)
         files = hashes(run)
@@ -1043,15 +1120,19 @@ def test_a_file_of_foreign_contents_is_refused_by_name(tmp_path, finished_run):
     weights = dict(agent["model"])
     weights.pop(next(iter(weights)))
     whole = "not a whole lffds-agent file: config"
-    cases = {"list.pt": ([1, 2], whole), "no_config.pt": ({k: v for k, v in agent.items() if k != "config"}, whole),
-             "no_weight.pt": ({**agent, "model": weights}, "its weights do not fit its settings (Error(s) in loading")}
+    cases = {"list.pt": ([1, 2], whole),
+             "no_config.pt": ({k: v for k, v in agent.items() if k != "config"}, whole),
+             "no_weight.pt": ({**agent, "model": weights},
+                              "its weights do not fit its settings (Error(s) in loading")}
     for name, (state, words) in cases.items():
         lffds.save_atomic(state, str(tmp_path / name), "lffds-agent")
         refused(["--eval", tmp_path / name], f"{tmp_path / name}: {words}")
     files = hashes(run)
     for state, words in (({**checkpoint, "model": weights}, "its weights do not fit"),
-                         ({**checkpoint, "optimizers": {}}, "its optimiser, buffer or RNG state does not fit"),
-                         ({k: v for k, v in checkpoint.items() if k != "rng"}, "not a whole lffds-checkpoint file")):
+                         ({**checkpoint, "optimizers": {}},
+                          "its optimiser, buffer or RNG state does not fit"),
+                         ({k: v for k, v in checkpoint.items() if k != "rng"},
+                          "not a whole lffds-checkpoint file")):
         lffds.save_atomic(state, str(run / "checkpoint.pt"), "lffds-checkpoint")
         changed = hashes(run)
         refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'}: {words}")
@@ -1066,7 +1147,8 @@ def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
     torch.save(RunsCode(tmp_path / "ran"), code)
     torch.save({"weights": torch.zeros(2)}, foreign)
     code = code.getvalue()  # behind a header that is right for it
-    header = {"format": "lffds-agent", "bytes": len(code), "sha256": hashlib.sha256(code).hexdigest()}
+    header = {"format": "lffds-agent", "bytes": len(code),
+              "sha256": hashlib.sha256(code).hexdigest()}
     broken = "truncated or corrupted"
     cases = {"flipped.pt": (bytes(flipped), broken), "cut.pt": (good[:-4096], broken),
              "empty.pt": (b"", "not an lffds"), "foreign.pt": (foreign.getvalue(), "not an lffds"),
@@ -1083,7 +1165,8 @@ def test_every_file_is_verified_before_it_is_loaded(tmp_path, finished_run):
     run = tmp_path / "run"  # --resume: the checkpoint is checked, and must be one
     shutil.copytree(finished_run, run)
     shutil.copy(run / "agent.pt", run / "checkpoint.pt")
-    refused(["--resume", "--out", run], "checkpoint.pt: an lffds-agent file, expected lffds-checkpoint")
+    refused(["--resume", "--out", run],
+            "checkpoint.pt: an lffds-agent file, expected lffds-checkpoint")
     checkpoint = bytearray((finished_run / "checkpoint.pt").read_bytes())
     checkpoint[-1000] ^= 0x01
     (run / "checkpoint.pt").write_bytes(bytes(checkpoint))
@@ -1096,7 +1179,8 @@ def test_path_errors_are_one_line(tmp_path, finished_run):
     agent = finished_run / "agent.pt"
     refused([*MINI, "--out", tmp_path / "file"], "File exists", tmp_path / "file")
     refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], tmp_path / "no" / "x.gif")
-    refused(["--activations", agent, "--out", tmp_path / "no" / "a.png"], tmp_path / "no" / "a.png")
+    refused(["--activations", agent, "--out", tmp_path / "no" / "a.png"],
+            tmp_path / "no" / "a.png")
     refused(["--report", tmp_path / "none"], tmp_path / "none")
 
 
@@ -1148,38 +1232,45 @@ def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
             for seed in (5, 5, 6)]
     assert rows[0]["returns"] == rows[1]["returns"] != rows[2]["returns"]
     assert "2 episodes from seed 6" in capsys.readouterr().out
-    refused(["--eval", agent, "--env-kw", "no_such_keyword=1"], "no_such_keyword")  # reaches the env
+    # reaches the env
+    refused(["--eval", agent, "--env-kw", "no_such_keyword=1"], "no_such_keyword")
     refused(["--eval", agent, "--env", "highway"], "holds a parking agent", "--env highway")
     refused(["--eval", agent, "--eval-seed", "-1"], "eval_seed=-1")
     refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
 
 
-def test_an_exported_actor_evaluates_as_its_agent_and_is_a_fraction_of_its_size(finished_run, tmp_path):
+def test_an_exported_actor_evaluates_as_its_agent_and_is_a_fraction_of_its_size(finished_run,
+                                                                                tmp_path):
     agent, actor = finished_run / "agent.pt", tmp_path / "actor.pt"
     run_cli("--export-actor", agent, "--out", actor)
-    assert lffds.load_file(actor)["actor"].keys() == lffds.load_agent(agent)[0].actor.state_dict().keys()
+    assert (lffds.load_file(actor)["actor"].keys()
+            == lffds.load_agent(agent)[0].actor.state_dict().keys())
     assert actor.stat().st_size < 0.5 * agent.stat().st_size
     rows = [lffds.main(["--eval", str(path), "--eval-episodes", "3"]) for path in (agent, actor)]
     assert rows[0]["returns"] == rows[1]["returns"]
-    refused(["--export-actor", agent, "--out", actor], "out=", "no file is yet")  # never overwrites
+    # never overwrites
+    refused(["--export-actor", agent, "--out", actor], "out=", "no file is yet")
     refused(["--export-actor", actor, "--out", tmp_path / "again.pt"], "an lffds-actor file")
     run = tmp_path / "run"
     shutil.copytree(finished_run, run)
     shutil.copy(actor, run / "checkpoint.pt")
-    refused(["--resume", "--out", run, "--steps", "150"], "an lffds-actor file, expected lffds-checkpoint")
+    refused(["--resume", "--out", run, "--steps", "150"],
+            "an lffds-actor file, expected lffds-checkpoint")
 
 
 def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path, monkeypatch):
     monkeypatch.setattr(lffds, "evaluate", lambda *args, **kwargs: pytest.fail("evaluated"))
     agent = finished_run / "agent.pt"
-    refused(["--eval", agent, "--video", tmp_path / "x.mp4"], "x.mp4' is not accepted: expected a path ending in .gif")
-    refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"], f"a folder that exists and can be written "
-                                                                     f"({tmp_path / 'no'})")
+    refused(["--eval", agent, "--video", tmp_path / "x.mp4"],
+            "x.mp4' is not accepted: expected a path ending in .gif")
+    refused(["--eval", agent, "--video", tmp_path / "no" / "x.gif"],
+            f"a folder that exists and can be written ({tmp_path / 'no'})")
     (tmp_path / "dir.gif").mkdir()
     refused(["--eval", agent, "--video", tmp_path / "dir.gif"], "expected a file, not a folder")
     if os.path.isdir("/proc"):  # a folder that exists and passes os.access, but takes no new file
-        refused(["--eval", agent, "--video", "/proc/v.gif"], "video='/proc/v.gif' is not accepted: expected a file "
-                "in a folder that exists and can be written (/proc)")
+        refused(["--eval", agent, "--video", "/proc/v.gif"],
+                "video='/proc/v.gif' is not accepted: expected a file in a folder that exists and "
+                "can be written (/proc)")
 
 
 def test_activations_draws_every_agent_given(finished_run, tmp_path):
@@ -1188,19 +1279,24 @@ def test_activations_draws_every_agent_given(finished_run, tmp_path):
     assert "activations of DS (seed 0), DS (seed 0) #2" in stdout
 
 
-def test_activations_write_where_they_say_or_refuse_before_the_work(finished_run, tmp_path, monkeypatch):
+def test_activations_write_where_they_say_or_refuse_before_the_work(finished_run, tmp_path,
+                                                                    monkeypatch):
     """--out DIR (a folder) said it wrote DIR and wrote DIR.png."""
     agent = finished_run / "agent.pt"
     (tmp_path / "folder").mkdir()
     (tmp_path / "folder.png").mkdir()
     real_load_agent = lffds.load_agent
     monkeypatch.setattr(lffds, "load_agent", lambda *args, **kwargs: pytest.fail("loaded"))
-    for out, words in (("folder", "a path ending in .eps, .gif"), ("folder.png", "expected a file, not a folder"),
-                       ("no/fig.png", f"a file in a folder that exists and can be written ({tmp_path / 'no'})")):
-        refused(["--activations", agent, "--out", tmp_path / out], f"out='{tmp_path / out}' is not accepted", words)
+    for out, words in (("folder", "a path ending in .eps, .gif"),
+                       ("folder.png", "expected a file, not a folder"),
+                       ("no/fig.png",
+                        f"a file in a folder that exists and can be written ({tmp_path / 'no'})")):
+        refused(["--activations", agent, "--out", tmp_path / out],
+                f"out='{tmp_path / out}' is not accepted", words)
     monkeypatch.setattr(lffds, "load_agent", real_load_agent)
     _, stdout, _ = run_cli("--activations", agent, "--out", tmp_path / "fig7.pdf")
-    assert stdout.startswith(f"{tmp_path / 'fig7.pdf'}: ") and (tmp_path / "fig7.pdf").read_bytes()[:4] == b"%PDF"
+    assert (stdout.startswith(f"{tmp_path / 'fig7.pdf'}: ")
+            and (tmp_path / "fig7.pdf").read_bytes()[:4] == b"%PDF")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig7.pdf", "folder", "folder.png"]
 
 
@@ -1221,7 +1317,8 @@ def test_torn_and_blank_csv_rows_break_neither_resume_nor_report(tmp_path, stopp
 def test_options_of_another_command_and_two_commands_are_refused():
     for args, words in ((["--video", "x.gif"], "--video: not an option of training"),
                         (["--render"], "--render: not an option of training"),
-                        (["--n-boot", "10", "--steps", "5"], "--n-boot: not an option of training"),
+                        (["--n-boot", "10", "--steps", "5"],
+                         "--n-boot: not an option of training"),
                         (["--report", "runs", "--lr", "1e-3"], "--lr: not an option of --report"),
                         (["--eval", "a.pt", "--n-boot", "5"], "--n-boot: not an option of --eval"),
                         (["--eval", "a.pt", "--report", "runs"], "--eval and --report"),
@@ -1231,26 +1328,29 @@ def test_options_of_another_command_and_two_commands_are_refused():
 
 def test_bench_seconds_and_n_boot_are_refused_at_start(tmp_path):
     for seconds in ("0", "-1", "nan", "inf"):
-        refused(["--env", "parking", "--bench", "--bench-seconds", seconds], f"bench_seconds={float(seconds)!r}")
+        refused(["--env", "parking", "--bench", "--bench-seconds", seconds],
+                f"bench_seconds={float(seconds)!r}")
     root, _ = make_runs(tmp_path)
     for n in ("0", "-3"):
-        refused(["--report", root, "--out", tmp_path / "report", "--n-boot", n], f"n_boot={n} is not accepted")
+        refused(["--report", root, "--out", tmp_path / "report", "--n-boot", n],
+                f"n_boot={n} is not accepted")
     assert not (tmp_path / "report").exists()
 
 
 @pytest.mark.slow
 def test_bench_prints_the_figures_last():
-    _, stdout, _ = run_cli("--env", "parking", "--bench", "--bench-seconds", "1", "--batch-size", "32",
-                           "--threads", "1")
+    _, stdout, _ = run_cli("--env", "parking", "--bench", "--bench-seconds", "1", "--batch-size",
+                           "32", "--threads", "1")
     last = stdout.strip().splitlines()[-1]
     assert re.fullmatch(r"bench: env=parking updates_per_s=[0-9.]+ env_steps_per_s=[0-9]+ "
                         r"buffer_bytes_per_transition=2045", last), last
 
 
 def test_bench_highway_sets_highway_envs_own_loop_beside_the_adapter():
-    _, stdout, _ = run_cli("--env", "highway", "--bench", "--bench-seconds", "1", "--batch-size", "8", "--threads", "1")
-    assert re.search(r"highway-env's own loop with its Kinematics observation: [0-9.]+ steps/s .*the adapter x[0-9.]+",
-                     stdout), stdout
+    _, stdout, _ = run_cli("--env", "highway", "--bench", "--bench-seconds", "1", "--batch-size",
+                           "8", "--threads", "1")
+    assert re.search(r"highway-env's own loop with its Kinematics observation: [0-9.]+ steps/s "
+                     r".*the adapter x[0-9.]+", stdout), stdout
     assert stdout.strip().splitlines()[-1].startswith("bench: env=highway ")
 
 
@@ -1268,9 +1368,11 @@ def test_cli_rejects_bad_values_by_name(tmp_path):
     for args, words in ((["--steps", "0"], "steps=0"), (["--gamma", "1.5"], "gamma=1.5"),
                         (["--extractor", "gnn"], "invalid choice: 'gnn'"),
                         (["--b-cut", "nan"], "b_cut=nan"), (["--env-kw", "x_max"], "KEY=VALUE"),
-                        (["--b-cut", "1e39"], "b_cut=1e+39"), (["--eval-seed", "-1"], "eval_seed=-1"),
+                        (["--b-cut", "1e39"], "b_cut=1e+39"),
+                        (["--eval-seed", "-1"], "eval_seed=-1"),
                         (["--lr", "1e-50"], "lr=1e-50"), (["--b-cut", "1e-50"], "b_cut=1e-50"),
-                        (["--seed", str(2**63)], f"seed={2**63} is not accepted: expected an integer from 0 to 2^63")):
+                        (["--seed", str(2**63)],
+                         f"seed={2**63} is not accepted: expected an integer from 0 to 2^63")):
         code, _, err = run_cli(*args, "--out", tmp_path / "run", check=False)
         assert code == 2 and words in err, err
     assert not (tmp_path / "run").exists()
@@ -1281,9 +1383,11 @@ def test_cli_rejects_bad_values_by_name(tmp_path):
 
 @pytest.mark.slow
 def test_ctrl_c_while_the_libraries_load_exits_130_without_a_traceback():
-    proc = subprocess.Popen([sys.executable, "-X", "importtime", lffds.__file__, "--list-extractors"], cwd=HERE,
+    proc = subprocess.Popen([sys.executable, "-X", "importtime", lffds.__file__,
+                             "--list-extractors"], cwd=HERE,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    for line in proc.stderr:  # -X importtime: a line as each module has loaded; torch loads after gymnasium
+    # -X importtime: a line as each module has loaded; torch loads after gymnasium
+    for line in proc.stderr:
         if line.rstrip().endswith("| gymnasium"):
             break
     proc.send_signal(signal.SIGINT)
@@ -1295,7 +1399,8 @@ def test_ctrl_c_while_the_libraries_load_exits_130_without_a_traceback():
 def test_import_lffds_registers_both_env_ids():
     code = ("import gymnasium, lffds; print(*(gymnasium.make(i).unwrapped.__class__.__name__ "
             "for i in ('lffds/Parking-v0', 'lffds/CountryRoad-v0')))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True,
+                         check=True).stdout
     assert out.split() == ["ParkingEnv", "CountryRoadEnv"]
 
 
@@ -1314,12 +1419,14 @@ def test_help_lists_every_config_option_with_its_default():
 
 
 def test_a_lock_that_is_not_a_runs_says_what_it_is_and_how_to_clear_it(tmp_path, finished_run):
-    """A PID beyond the C int (an OverflowError), empty, garbage, PID 0 or a folder: one line each, naming the lock
-    and saying to remove it; nothing changes. A PID in range that runs nothing is taken over."""
+    """A PID beyond the C int (an OverflowError), empty, garbage, PID 0 or a folder: one line each,
+    naming the lock and saying to remove it; nothing changes. A PID in range that runs nothing is
+    taken over."""
     run, host = tmp_path / "run", socket.gethostname()
     shutil.copytree(finished_run, run)
     files = hashes(run)
-    for text, words in ((f"99999999999999999999 {host}\n", "not a lock of lffds ('99999999999999999999 "),
+    for text, words in ((f"99999999999999999999 {host}\n",
+                         "not a lock of lffds ('99999999999999999999 "),
                         ("", "an empty lock"), ("\x00garbage\xff", "not a lock of lffds"),
                         (f"0 {host}\n", f"not a lock of lffds ('0 {host}': expected a process ID"),
                         (f"-3 {host}\n", "not a lock of lffds")):
@@ -1333,46 +1440,62 @@ def test_a_lock_that_is_not_a_runs_says_what_it_is_and_how_to_clear_it(tmp_path,
     assert hashes(run) == files
     (run / "lock").write_text(f"{2**31 - 1} {host}\n")  # no such process
     _, _, err = run_cli("--resume", "--out", run)
-    assert f"taking over the lock of PID {2**31 - 1}, which has ended" in err and hashes(run) == files
+    assert (f"taking over the lock of PID {2**31 - 1}, which has ended" in err
+            and hashes(run) == files)
 
 
-def test_sizes_that_cannot_be_allocated_or_would_run_for_ever_are_refused_at_start_by_name(tmp_path, finished_run):
+def test_sizes_that_cannot_be_allocated_or_would_run_for_ever_are_refused_at_start_by_name(
+        tmp_path, finished_run):
     huge = str(10**23)
-    for args, name in ((["--hidden", "99999999999999999999999"], "hidden=(99999999999999999999999,)"),
-                       (["--hidden", "99999999999"], "hidden=(99999999999,)"), (["--hidden", "64", huge], "hidden="),
-                       (["--batch-size", huge], "batch_size="), (["--buffer-size", huge], "buffer_size="),
-                       (["--eval-episodes", huge], "eval_episodes="), (["--final-eval-episodes", huge],
-                                                                        "final_eval_episodes="),
-                       (["--threads", huge], "threads="), (["--threads", "2147483647"], "threads=")):
-        refused([*MINI, "--steps", "5", *args, "--out", tmp_path / "run"], f"{name}", "is not accepted: expected")
+    for args, name in ((["--hidden", "99999999999999999999999"],
+                        "hidden=(99999999999999999999999,)"),
+                       (["--hidden", "99999999999"], "hidden=(99999999999,)"),
+                       (["--hidden", "64", huge], "hidden="),
+                       (["--batch-size", huge], "batch_size="),
+                       (["--buffer-size", huge], "buffer_size="),
+                       (["--eval-episodes", huge], "eval_episodes="),
+                       (["--final-eval-episodes", huge], "final_eval_episodes="),
+                       (["--threads", huge], "threads="),
+                       (["--threads", "2147483647"], "threads=")):
+        refused([*MINI, "--steps", "5", *args, "--out", tmp_path / "run"], f"{name}",
+                "is not accepted: expected")
     assert not (tmp_path / "run").exists()
-    refused(["--env", "parking", "--bench", "--bench-seconds", "1e23"], "bench_seconds=1e+23 is not accepted")
-    refused(["--env", "parking", "--bench", "--batch-size", huge], f"batch_size={huge} is not accepted")
-    refused(["--eval", finished_run / "agent.pt", "--eval-episodes", huge], f"eval_episodes={huge} is not accepted")
-    refused(["--eval", finished_run / "agent.pt", "--threads", huge], f"threads={huge} is not accepted")
+    refused(["--env", "parking", "--bench", "--bench-seconds", "1e23"],
+            "bench_seconds=1e+23 is not accepted")
+    refused(["--env", "parking", "--bench", "--batch-size", huge],
+            f"batch_size={huge} is not accepted")
+    refused(["--eval", finished_run / "agent.pt", "--eval-episodes", huge],
+            f"eval_episodes={huge} is not accepted")
+    refused(["--eval", finished_run / "agent.pt", "--threads", huge],
+            f"threads={huge} is not accepted")
     root, _ = make_runs(tmp_path)
-    refused(["--report", root, "--out", tmp_path / "report", "--n-boot", huge], f"n_boot={huge} is not accepted")
+    refused(["--report", root, "--out", tmp_path / "report", "--n-boot", huge],
+            f"n_boot={huge} is not accepted")
 
 
 def test_eval_takes_the_device_option(finished_run):
     """--device on --eval failed with `load_agent() got multiple values for argument 'device'`."""
     agent = finished_run / "agent.pt"
-    rows = [run_cli("--eval", agent, "--eval-episodes", "1", "--device", device)[1] for device in ("cpu", "auto")]
+    rows = [run_cli("--eval", agent, "--eval-episodes", "1", "--device", device)[1]
+            for device in ("cpu", "auto")]
     assert rows[0] == rows[1] and "1 episodes from seed 0" in rows[0]
     if not torch.cuda.is_available():
-        refused(["--eval", agent, "--device", "cuda"], "device='cuda' is not accepted: torch sees no CUDA device")
+        refused(["--eval", agent, "--device", "cuda"],
+                "device='cuda' is not accepted: torch sees no CUDA device")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("start", ["folder", "training"])
 def test_sigint_every_few_ms_exits_130_with_no_traceback_and_no_lock_left(tmp_path, start):
-    """SIGINT every 2-5 ms from the moment the run folder appears (its setup, then the unwinding), or from the first
-    train.csv row (the stop, the checkpoint, the shutdown): exit 130, no traceback, no atexit noise, no lock left."""
+    """SIGINT every 2-5 ms from the moment the run folder appears (its setup, then the unwinding),
+    or from the first train.csv row (the stop, the checkpoint, the shutdown): exit 130, no
+    traceback, no atexit noise, no lock left."""
     rng = np.random.default_rng(0)
     for attempt in range(3):
         out = tmp_path / f"run{attempt}"
-        proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000", "--eval-every", "100000",
-                                 "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000",
+                                 "--eval-every", "100000", "--out", str(out)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 120
         while proc.poll() is None and time.time() < deadline and not (
                 out.is_dir() if start == "folder" else len(csv_lines(out / "train.csv")) > 1):
@@ -1381,10 +1504,12 @@ def test_sigint_every_few_ms_exits_130_with_no_traceback_and_no_lock_left(tmp_pa
             proc.send_signal(signal.SIGINT)
             time.sleep(rng.uniform(0.002, 0.005))
         err = proc.stderr.read()
-        assert proc.returncode == 130 and "Traceback" not in err and "Exception ignored" not in err, err
+        assert (proc.returncode == 130 and "Traceback" not in err
+                and "Exception ignored" not in err), err
         assert not (out / "lock").exists() and not list(tmp_path.glob("*/*.tmp")), err
         if start == "training":
-            assert "SIGINT: stopped at step" in err and lffds.load_file(out / "checkpoint.pt")["step"] > 0, err
+            assert ("SIGINT: stopped at step" in err
+                    and lffds.load_file(out / "checkpoint.pt")["step"] > 0), err
 
 
 def csv_lines(path):
@@ -1393,37 +1518,45 @@ def csv_lines(path):
     return []
 
 
-def test_files_of_wrong_types_or_non_finite_weights_are_refused_naming_them_and_write_nothing(tmp_path, finished_run):
-    """--export-actor of a step "abc" wrote the actor and then failed; of NaN weights it succeeded; a wrong-typed
-    action_dim or gamma named no file."""
+def test_files_of_wrong_types_or_non_finite_weights_are_refused_naming_them_and_write_nothing(
+        tmp_path, finished_run):
+    """--export-actor of a step "abc" wrote the actor and then failed; of NaN weights it succeeded;
+    a wrong-typed action_dim or gamma named no file."""
     agent, out = lffds.load_file(finished_run / "agent.pt"), tmp_path / "actor.pt"
-    nan_weights = {k: torch.full_like(v, math.nan) if v.is_floating_point() else v for k, v in agent["model"].items()}
-    for name, state, words in (("step.pt", {**agent, "step": "abc"}, "step='abc' is not accepted: expected an integer"),
-                               ("nan.pt", {**agent, "model": nan_weights}, "its weights are not all finite"),
-                               ("dim.pt", {**agent, "action_dim": "2"}, "action_dim='2' is not accepted"),
-                               ("dim3.pt", {**agent, "action_dim": 3}, "action_dim=3 does not fit parking"),
-                               ("gamma.pt", {**agent, "config": {**agent["config"], "gamma": "abc"}},
-                                "gamma='abc' is not accepted: expected a number"),
-                               ("hidden.pt", {**agent, "config": {**agent["config"], "hidden": [16, "x"]}},
-                                "hidden=(16, 'x') is not accepted: expected a list of integers")):
+    nan_weights = {k: torch.full_like(v, math.nan) if v.is_floating_point() else v
+                   for k, v in agent["model"].items()}
+    for name, state, words in (
+            ("step.pt", {**agent, "step": "abc"},
+             "step='abc' is not accepted: expected an integer"),
+            ("nan.pt", {**agent, "model": nan_weights}, "its weights are not all finite"),
+            ("dim.pt", {**agent, "action_dim": "2"}, "action_dim='2' is not accepted"),
+            ("dim3.pt", {**agent, "action_dim": 3}, "action_dim=3 does not fit parking"),
+            ("gamma.pt", {**agent, "config": {**agent["config"], "gamma": "abc"}},
+             "gamma='abc' is not accepted: expected a number"),
+            ("hidden.pt", {**agent, "config": {**agent["config"], "hidden": [16, "x"]}},
+             "hidden=(16, 'x') is not accepted: expected a list of integers")):
         lffds.save_atomic(state, str(tmp_path / name), "lffds-agent")
-        for command in (["--export-actor", tmp_path / name, "--out", out], ["--eval", tmp_path / name]):
+        for command in (["--export-actor", tmp_path / name, "--out", out],
+                        ["--eval", tmp_path / name]):
             refused(command, f"{tmp_path / name}: {words}")
         assert not out.exists()
     run = tmp_path / "run"
     shutil.copytree(finished_run, run)
     checkpoint = lffds.load_file(run / "checkpoint.pt")
-    lffds.save_atomic({**checkpoint, "config": {**checkpoint["config"], "gamma": "abc"}}, str(run / "checkpoint.pt"),
-                      "lffds-checkpoint")
+    lffds.save_atomic({**checkpoint, "config": {**checkpoint["config"], "gamma": "abc"}},
+                      str(run / "checkpoint.pt"), "lffds-checkpoint")
     files = hashes(run)
-    refused(["--resume", "--out", run, "--steps", "150"], f"{run / 'checkpoint.pt'}: gamma='abc' is not accepted")
+    refused(["--resume", "--out", run, "--steps", "150"],
+            f"{run / 'checkpoint.pt'}: gamma='abc' is not accepted")
     assert hashes(run) == files
 
 
 def test_resume_refuses_a_csv_that_is_not_ours_naming_it_before_it_writes(tmp_path, finished_run):
-    """--resume with a garbage evals.csv or train.csv named no file and rewrote config.json first."""
+    """--resume with a garbage evals.csv or train.csv named no file and rewrote config.json first.
+    """
     for name, text in (("evals.csv", ",".join(lffds.EVAL_HEADER) + "\nabc,1,2,3,4,,,,,,5\n"),
-                       ("train.csv", "step,episode,return,length,failure\n151,1,0.5,151,0\n300.7,2,0.1,149,1\n"),
+                       ("train.csv", "step,episode,return,length,failure\n151,1,0.5,151,0\n"
+                                     "300.7,2,0.1,149,1\n"),
                        ("train.csv", b"\xff\xfe\x00\x01 not text\n")):
         run = tmp_path / f"run-{len(list(tmp_path.iterdir()))}"
         shutil.copytree(finished_run, run)
@@ -1434,37 +1567,45 @@ def test_resume_refuses_a_csv_that_is_not_ours_naming_it_before_it_writes(tmp_pa
 
 
 def test_an_evaluation_row_holds_its_step_exactly_and_1e06_still_reads(tmp_path):
-    """Steps were written as %.6g: 1,234,567 as 1.23457e+06, and a resume after 1,000,000 steps failed on 1e+06."""
-    trainer = lffds.Trainer(lffds.Config(env="parking", extractor="ds", hidden=(16,), buffer_size=500, steps=2_000_000,
-                                         eval_episodes=1, device="cpu", out=str(tmp_path / "run")))
+    """Steps were written as %.6g: 1,234,567 as 1.23457e+06, and a resume after 1,000,000 steps
+    failed on 1e+06."""
+    trainer = lffds.Trainer(lffds.Config(env="parking", extractor="ds", hidden=(16,),
+                                         buffer_size=500, steps=2_000_000, eval_episodes=1,
+                                         device="cpu", out=str(tmp_path / "run")))
     trainer.learner.step = 1_234_567
     trainer.evaluate()
     assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1234567"]
     with open(tmp_path / "run" / "evals.csv", "a") as f:
         f.write("1e+06," + ",".join(["1"] * 10) + "\n")
-    trainer.files.start(trainer.cfg, 0, 1_000_000, {})  # as --resume at an evaluation of step 1,000,000
+    # as --resume at an evaluation of step 1,000,000
+    trainer.files.start(trainer.cfg, 0, 1_000_000, {})
     assert [r["step"] for r in read_csv(tmp_path / "run" / "evals.csv")] == ["1e+06"]
 
 
 def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
     refused([*MINI, "--steps", "5", "--env-kw", "render_mode=human", "--out", tmp_path / "run"],
-            "env_kw='render_mode=human' is not accepted: expected an env setting (--video or --render choose")
-    refused(["--eval", finished_run / "agent.pt", "--env-kw", "render_mode=rgb_array"], "env_kw='render_mode=")
+            "env_kw='render_mode=human' is not accepted: expected an env setting (--video or "
+            "--render choose")
+    refused(["--eval", finished_run / "agent.pt", "--env-kw", "render_mode=rgb_array"],
+            "env_kw='render_mode=")
 
 
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_train_csv(tmp_path):
-    """`campaign.sh status` with an empty CAMPAIGN called the committed runs "not started", and a run with evals.csv
-    but no train.csv printed a tail: error."""
+    """`campaign.sh status` with an empty CAMPAIGN called the committed runs "not started", and a
+    run with evals.csv but no train.csv printed a tail: error."""
     script = HERE / "results" / "campaign.sh"
-    status = lambda: subprocess.run(["bash", str(script), "status"], env={**os.environ, "CAMPAIGN": str(tmp_path)},
+    status = lambda: subprocess.run(["bash", str(script), "status"],
+                                    env={**os.environ, "CAMPAIGN": str(tmp_path)},
                                     capture_output=True, text=True, timeout=60)
-    done = lambda run: (HERE / "results" / f"{run.split('-')[0]}-100k" / run / "agent.pt").is_file()
+    done = lambda run: (HERE / "results" / f"{run.split('-')[0]}-100k" / run
+                        / "agent.pt").is_file()
     proc = status()
     states = dict(line.split(None, 1) for line in proc.stdout.splitlines())
     assert proc.returncode == 0 and not proc.stderr and any(map(done, states)), proc.stderr
-    assert all((state == "done") == done(run) and state in ("done", "not started") for run, state in states.items())
+    assert all((state == "done") == done(run) and state in ("done", "not started")
+               for run, state in states.items())
     partial = next((run for run in states if not done(run)), None)
     if partial:  # one the campaign has not finished yet
         (tmp_path / partial).mkdir()
@@ -1474,6 +1615,42 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
         assert dict(line.split(None, 1) for line in proc.stdout.splitlines())[partial] == (
             "at step 0 (last episode end); last evaluation (step,return): 10000,2.5")
 
+
+
+# Finished campaign runs whose agent.pt is being made again, with the reason; an entry must go once
+# the agent is committed (the test below fails while one stays).
+AGENT_BEING_REMADE = {
+    # never committed (`.gitignore` had *.pt); run again from 36c2038, its rows equal the committed
+    # ones so far
+    "results/countryroad-100k/countryroad-ds-s0",
+}
+
+
+def test_every_finished_campaign_run_has_its_agent_committed():
+    """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step has
+    its agent.pt tracked by git (`campaign.sh start` trains a run without one again), and
+    .gitignore lets a run's agent.pt and the shipped actors through, but no checkpoint."""
+    try:
+        tracked = subprocess.run(["git", "-C", str(HERE), "ls-files", "-z", "--", "results"],
+                                 capture_output=True, check=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("not a git checkout")
+    tracked = set(tracked.stdout.decode().split("\0"))
+    finished = []
+    for config in sorted(HERE.glob("results/*-100k/*/config.json")):
+        rows = read_csv(config.parent / "evals.csv")
+        if rows and float(rows[-1]["step"]) >= json.loads(config.read_text())["steps"]:
+            finished.append(config.parent.relative_to(HERE).as_posix())
+    missing = {run for run in finished if f"{run}/agent.pt" not in tracked}
+    assert len(finished) >= 16  # Parking's and Country Road's LFF-DS and DS runs at least
+    assert missing == AGENT_BEING_REMADE, (
+        f"finished campaign runs without a committed agent.pt: {sorted(missing)}; "
+        f"AGENT_BEING_REMADE: {sorted(AGENT_BEING_REMADE)}")
+    probe = ["results/a-100k/run/agent.pt", "results/a-100k/a-lffds-actor.pt", "runs/a/agent.pt",
+             "results/a-100k/run/checkpoint.pt"]
+    ignored = subprocess.run(["git", "-C", str(HERE), "check-ignore", "--no-index", *probe],
+                             capture_output=True, text=True, timeout=60).stdout.split()
+    assert ignored == probe[2:]
 
 # =============================================================================================
 # the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS
@@ -1540,20 +1717,24 @@ def test_extractor_shape_finite_and_gradients(name, env_name):
 
 def test_features_dims_follow_table_iii():
     # rho / FC output width plus state' (the state itself on the cone envs, FC(64) on highway).
-    expected = {"parking": (128 + 2, 256 + 2), "countryroad": (128 + 4, 256 + 4), "highway": (256 + 64, 256 + 64)}
+    expected = {"parking": (128 + 2, 256 + 2), "countryroad": (128 + 4, 256 + 4),
+                "highway": (256 + 64, 256 + 64)}
     for env_name, (ds_dim, baseline_dim) in expected.items():
-        assert deep_sets("positional", env_name).features_dim == deep_sets("siren", env_name).features_dim == ds_dim
-        assert extractor("flat", env_name).features_dim == extractor("cnn", env_name).features_dim == baseline_dim
+        assert (deep_sets("positional", env_name).features_dim
+                == deep_sets("siren", env_name).features_dim == ds_dim)
+        assert (extractor("flat", env_name).features_dim
+                == extractor("cnn", env_name).features_dim == baseline_dim)
 
 
 @pytest.mark.parametrize("env_name", ["parking", "countryroad"])
 def test_row_order_matters_to_flat_only(env_name):
-    """The cone envs emit rows in the original's array order; nearest first (or any order of the present
-    rows) leaves Deep Sets, LFF-DS and CNN unchanged, and only Flat sees the difference."""
+    """The cone envs emit rows in the original's array order; nearest first (or any order of the
+    present rows) leaves Deep Sets, LFF-DS and CNN unchanged, and only Flat sees the difference."""
     env = lffds.make_env(env_name)
     obs, _ = env.reset(seed=3)
     k = int(obs["objects"][:, 0].sum())
-    order = np.argsort(np.hypot(obs["objects"][:k, 1], obs["objects"][:k, 2]), kind="stable")  # nearest first
+    order = np.argsort(np.hypot(obs["objects"][:k, 1], obs["objects"][:k, 2]),
+                       kind="stable")  # nearest first
     assert not np.array_equal(order, np.arange(k))
     nearest = obs["objects"].copy()
     nearest[:k] = obs["objects"][order]
@@ -1589,9 +1770,11 @@ def one_object(env_name, x, y, features):
 
 
 @pytest.mark.parametrize("env_name, x, y, channel, row, col, shape", [
-    ("parking", 10.5, -3.5, 1, 26, 40, (60, 60)),       # row floor(-3.5 + 30), col floor(10.5 + 30)
+    # row floor(-3.5 + 30), col floor(10.5 + 30)
+    ("parking", 10.5, -3.5, 1, 26, 40, (60, 60)),
     ("parking", -29.5, 29.5, 0, 59, 0, (60, 60)),
-    ("countryroad", 59.5, -34.5, 0, 0, 74, (70, 75)),   # row floor(-34.5 + 35), col floor(59.5 + 15)
+    # row floor(-34.5 + 35), col floor(59.5 + 15)
+    ("countryroad", 59.5, -34.5, 0, 0, 74, (70, 75)),
     ("countryroad", 0.2, 0.7, 1, 35, 15, (70, 75)),
 ])
 def test_cnn_grid_places_cone(env_name, x, y, channel, row, col, shape):
@@ -1608,7 +1791,8 @@ def test_cnn_grid_highway_cell_channels_and_nearest_wins():
     sx, sy = ENV_FACTS["highway"].scale
     # Two vehicles in the cell x in [40, 43) m, y in [-5, -2) m: row floor(16 / 3) = 5, col 40.
     # Both row orders: the grid must keep the nearer one by distance, whatever the row order.
-    near = torch.tensor([1.0, 40.5 / sx, -4.0 / sy, -0.5, 0.25, 0.1])  # presence, dx, dy, dv_x, dv_y, heading
+    # presence, dx, dy, dv_x, dv_y, heading
+    near = torch.tensor([1.0, 40.5 / sx, -4.0 / sy, -0.5, 0.25, 0.1])
     far = torch.tensor([1.0, 42.5 / sx, -4.0 / sy, 0.5, -0.25, -0.1])
     objects = torch.zeros(2, 99, 6)
     objects[0, :2], objects[1, :2] = torch.stack([near, far]), torch.stack([far, near])
@@ -1650,10 +1834,12 @@ def test_cnn_grid_cell_override_and_limit():
         make_extractor("cnn", space("parking"), "racetrack")
 
 
-@pytest.mark.parametrize("in_features, out_features, b_cut", [(4, 64, 30.0), (4, 128, 3.0), (3, 20, 10.0)])
+@pytest.mark.parametrize("in_features, out_features, b_cut",
+                         [(4, 64, 30.0), (4, 128, 3.0), (3, 20, 10.0)])
 def test_positional_encoding_closed_form_and_fixed(in_features, out_features, b_cut):
     enc = PositionalEncoding(in_features, out_features, b_cut)
-    assert count_parameters(enc) == 0 and len(list(enc.parameters())) == 0 and "freqs" in dict(enc.named_buffers())
+    assert (count_parameters(enc) == 0 and len(list(enc.parameters())) == 0
+            and "freqs" in dict(enc.named_buffers()))
     x = torch.rand(7, in_features, dtype=torch.float64) * 2 - 1
     out = enc.double()(x)
     assert out.shape == (7, out_features)
@@ -1663,7 +1849,8 @@ def test_positional_encoding_closed_form_and_fixed(in_features, out_features, b_
     for f in freqs:
         expected += [torch.sin(f * math.pi * x[:, i]) for i in range(in_features)]
         expected += [torch.cos(f * math.pi * x[:, i]) for i in range(in_features)]
-    torch.testing.assert_close(out, torch.stack(expected[:out_features], dim=-1), rtol=0, atol=1e-5)
+    torch.testing.assert_close(out, torch.stack(expected[:out_features], dim=-1), rtol=0,
+                               atol=1e-5)
 
 
 def test_siren_init_ranges():
@@ -1672,7 +1859,8 @@ def test_siren_init_ranges():
     w = first.linear.weight
     assert w.abs().max() <= 1 / 4 and w.abs().max() > 0.9 / 4
     bound = math.sqrt(6 / 64) / 30.0
-    assert hidden.linear.weight.abs().max() <= bound and hidden.linear.weight.abs().max() > 0.9 * bound
+    assert (hidden.linear.weight.abs().max() <= bound
+            and hidden.linear.weight.abs().max() > 0.9 * bound)
     x = torch.rand(5, 4)
     torch.testing.assert_close(first(x), torch.sin(30.0 * (x @ w.T + first.linear.bias)))
     phi = make_phi("siren", 4, (64, 32, 128), 30.0)
@@ -1908,30 +2096,38 @@ def test_report_tables_match_independent_iqm(tmp_path):
 
 
 def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
-    """The report's P(X > Y) of each pair the paper compares, against a count over every pair of final returns."""
+    """The report's P(X > Y) of each pair the paper compares, against a count over every pair of
+    final returns."""
     root, park = make_runs(tmp_path)
-    write_run(root / "parking", "flat_0", "parking", "flat", 0, {300_000: 6.0})  # one run: above some, below some
+    # one run: above some, below some
+    write_run(root / "parking", "flat_0", "parking", "flat", 0, {300_000: 6.0})
     rows = table(report(root, tmp_path / "out", n_boot=2000), "Probability of improvement", key=1)
-    assert list(rows) == ["LFF-DS > DS", "LFF-DS > Flat", "DS > Flat"]  # Parking only: Country Road has LFF-DS alone
-    for pair, (x, y) in {"LFF-DS > DS": (park["lffds"], park["ds"]), "LFF-DS > Flat": (park["lffds"], [6.0]),
+    # Parking only: Country Road has LFF-DS alone
+    assert list(rows) == ["LFF-DS > DS", "LFF-DS > Flat", "DS > Flat"]
+    for pair, (x, y) in {"LFF-DS > DS": (park["lffds"], park["ds"]),
+                         "LFF-DS > Flat": (park["lffds"], [6.0]),
                          "DS > Flat": (park["ds"], [6.0])}.items():
         point, low, high, where = parse(rows[pair]["P(X > Y) [95 % CI]"])
-        count = sum(1.0 if a > b else 0.5 if a == b else 0.0 for a in x for b in y) / (len(x) * len(y))
+        count = (sum(1.0 if a > b else 0.5 if a == b else 0.0 for a in x for b in y)
+                 / (len(x) * len(y)))
         assert point == pytest.approx(count, abs=0.006) and low <= point <= high
         assert where.startswith(f"n={len(x)} vs {len(y)}")
         assert rows[pair]["interval above 0.5"] == ("yes" if low > 0.5 else "no")
-    assert rows["LFF-DS > DS"]["interval above 0.5"] == "yes"  # every LFF-DS run ends above every DS run
+    # every LFF-DS run ends above every DS run
+    assert rows["LFF-DS > DS"]["interval above 0.5"] == "yes"
     assert 6.0 in park["ds"]  # DS > Flat holds a tie, which counts one half
 
 
 def test_probability_of_improvement_is_rliables():
-    """P(X > Y) and its 95 % interval against rliable's own on made-up scores (tests/make_rliable_reference.py):
-    the point to rounding, the interval's ends equal (they are atoms of the statistic's lattice, multiples of
-    1 / (2 n_x n_y), where both 50,000-resample bootstraps land alike)."""
+    """P(X > Y) and its 95 % interval against rliable's own on made-up scores
+    (tests/make_rliable_reference.py): the point to rounding, the interval's ends equal (they are
+    atoms of the statistic's lattice, multiples of 1 / (2 n_x n_y), where both 50,000-resample
+    bootstraps land alike)."""
     data = json.loads((HERE / "tests" / "data" / "rliable_poi.json").read_text())
     assert len(data["cases"]) >= 6
     for name, case in data["cases"].items():
-        point, low, high = lffds.improvement_ci(case["x"], case["y"], n_boot=data["reps"], ci=data["confidence"])
+        point, low, high = lffds.improvement_ci(case["x"], case["y"], n_boot=data["reps"],
+                                                ci=data["confidence"])
         assert point == pytest.approx(case["point"], abs=1e-12), name
         assert (low, high) == pytest.approx(tuple(case["interval"]), abs=1e-9), name
 
@@ -1973,7 +2169,8 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
     root = tmp_path / "runs"
     good = write_run(root, "good", "parking", "ds", 0, {100_000: 5.0, 200_000: 6.0})
     number = write_run(root, "number", "parking", "ds", 1, {100_000: 5.0})
-    (number / "evals.csv").write_text((number / "evals.csv").read_text().replace(",2,5.0,", ",2,five,"))
+    (number / "evals.csv").write_text(
+        (number / "evals.csv").read_text().replace(",2,5.0,", ",2,five,"))
     cut = write_run(root, "cut", "parking", "ds", 2, {100_000: 5.0})
     (cut / "config.json").write_text((cut / "config.json").read_text()[:-10])
     foreign = root / "foreign"
@@ -1981,32 +2178,41 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
     (foreign / "config.json").write_text(json.dumps({"name": "another tool's run"}))
     incomplete = write_run(root, "incomplete", "parking", "ds", 3, {100_000: 5.0})
     (incomplete / "evals.csv").unlink()
-    longer = write_run(root, "longer", "parking", "ds", 0, {100_000: 7.0}, steps=600_000)  # good's seed, other steps
+    # good's seed, other steps
+    longer = write_run(root, "longer", "parking", "ds", 0, {100_000: 7.0}, steps=600_000)
     text = report(root, tmp_path / "out", n_boot=200)
-    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")  # good and longer
+    # good and longer
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")
     err = capsys.readouterr().err
-    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: expected a finite number",
-                  f"{cut / 'config.json'}: not a run's settings", f"{foreign / 'config.json'}: env=None",
+    for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: "
+                  "expected a finite number",
+                  f"{cut / 'config.json'}: not a run's settings",
+                  f"{foreign / 'config.json'}: env=None",
                   f"{incomplete / 'evals.csv'}: missing"):
         assert f"warning: {words}" in err and err.count(words) == 1, (words, err)
     assert len(err.strip().splitlines()) == 4 and str(good) not in err and str(longer) not in err
 
 
-def test_report_leaves_a_run_with_a_bad_step_or_a_non_finite_number_out_of_every_table(tmp_path, capsys):
-    """A step of inf or 1e30 raised OverflowError, 300.7 was read as 300; nan in one run's last return_mean gave
-    Table II n=1 beside Table IV's n=2, 1e999 dropped Table II: now a warning names the file and the run is left out of
-    every table alike."""
+def test_report_leaves_a_run_with_a_bad_step_or_a_non_finite_number_out_of_every_table(tmp_path,
+                                                                                       capsys):
+    """A step of inf or 1e30 raised OverflowError, 300.7 was read as 300; nan in one run's last
+    return_mean gave Table II n=1 beside Table IV's n=2, 1e999 dropped Table II: now a warning
+    names the file and the run is left out of every table alike."""
     root = tmp_path / "runs"
-    runs = [write_run(root, f"s{seed}", "parking", "ds", seed, {100_000: 5.0 + seed, 200_000: 6.0 + seed},
+    runs = [write_run(root, f"s{seed}", "parking", "ds", seed,
+                      {100_000: 5.0 + seed, 200_000: 6.0 + seed},
                       pose=lambda i: (0.1, 0.05, 2.0, 0.95)) for seed in range(3)]
     evals = runs[2] / "evals.csv"
     good = evals.read_text()
-    for old, new, words in (("200000,2,8.0,", "200000,2,nan,", "return_mean='nan' in the row of step 200000"),
+    for old, new, words in (("200000,2,8.0,", "200000,2,nan,",
+                             "return_mean='nan' in the row of step 200000"),
                             ("200000,2,8.0,", "200000,2,1e999,", "return_mean='1e999'"),
                             ("7.0 9.0", "7.0 inf", "returns='7.0 inf'"),
-                            ("200000,2,8.0,", "inf,2,8.0,", "step='inf' in a row: expected a whole number"),
+                            ("200000,2,8.0,", "inf,2,8.0,",
+                             "step='inf' in a row: expected a whole number"),
                             ("200000,2,8.0,", "300.7,2,8.0,", "step='300.7'"),
-                            ("200000,2,8.0,", "1e30,2,8.0,", "step='1e30': expected at most the run's steps=300000")):
+                            ("200000,2,8.0,", "1e30,2,8.0,",
+                             "step='1e30': expected at most the run's steps=300000")):
         evals.write_text(good.replace(old, new))
         text = report(root, tmp_path / "out", n_boot=100)
         assert f"warning: {evals}: {words}" in capsys.readouterr().err
@@ -2016,12 +2222,14 @@ def test_report_leaves_a_run_with_a_bad_step_or_a_non_finite_number_out_of_every
 
 def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
     root = tmp_path / "runs"
-    first = write_run(root / "a", "parking-ds-s0", "parking", "ds", 0, {100_000: 5.0, 200_000: 6.0})
+    first = write_run(root / "a", "parking-ds-s0", "parking", "ds", 0,
+                      {100_000: 5.0, 200_000: 6.0})
     write_run(root / "b", "parking-ds-s0", "parking", "ds", 0, {100_000: 5.0})  # a stale copy
     write_run(root / "b", "parking-ds-s1", "parking", "ds", 1, {100_000: 7.0, 200_000: 8.0})
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=2, 200k")
-    assert "2 runs of parking/ds seed 0 (b_cut None) with the same settings: " in capsys.readouterr().err
+    assert ("2 runs of parking/ds seed 0 (b_cut None) with the same settings: "
+            in capsys.readouterr().err)
     assert [run["path"] for run in load_runs(root)][0] == first.resolve()
 
 
@@ -2034,7 +2242,8 @@ def test_activation_grid_closed_form_phi(tmp_path):
     with torch.no_grad():
         phi.weight.zero_()
         phi.bias.zero_()
-        phi.weight[0, 0], phi.weight[1, 1], phi.weight[2, 1], phi.weight[3, 2] = 1.0, 1.0, -1.0, 0.1
+        phi.weight[0, 0], phi.weight[1, 1], phi.weight[2, 1], phi.weight[3, 2] = (
+            1.0, 1.0, -1.0, 0.1)
         phi.bias[4:20] = -10.0
         phi.bias[20:] = 100.0
 
@@ -2090,8 +2299,10 @@ def test_env_spaces_and_object_table(any_env):
         presence = obs["objects"][:, 0]
         k = int(presence.sum())
         assert set(np.unique(presence)) <= {0.0, 1.0} and k > 0
-        assert np.all(presence[:k] == 1.0) and np.all(obs["objects"][k:] == 0.0)  # present rows first
-        obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, CONTRACT_ENVS[name]))
+        # present rows first
+        assert np.all(presence[:k] == 1.0) and np.all(obs["objects"][k:] == 0.0)
+        obs, reward, terminated, truncated, info = env.step(
+            rng.uniform(-1, 1, CONTRACT_ENVS[name]))
         assert np.isfinite(reward) and isinstance(info["failure"], bool)
         if terminated or truncated:
             obs, _ = env.reset()
@@ -2101,8 +2312,8 @@ def test_env_refuses_bad_actions_and_clips_out_of_range(any_env):
     name, env = any_env
     dim = CONTRACT_ENVS[name]
     env.reset(seed=0)
-    for bad in ([0.0] * (dim + 1), [[0.0] * dim], [0.0] * (dim - 1), [math.nan] + [0.0] * (dim - 1),
-                [0.0] * (dim - 1) + [math.inf]):
+    for bad in ([0.0] * (dim + 1), [[0.0] * dim], [0.0] * (dim - 1),
+                [math.nan] + [0.0] * (dim - 1), [0.0] * (dim - 1) + [math.inf]):
         with pytest.raises(ValueError, match="action"):
             env.step(bad)
     wide, edge = lffds.make_env(name), lffds.make_env(name)
@@ -2151,8 +2362,10 @@ def test_env_passes_gymnasium_checker_without_warnings(any_env):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env, skip_render_check=True)
-    # Highway keeps Box(-inf, inf) (HighwayEnv's docstring): only the checker's infinite-bound notes remain.
-    assert [str(w.message) for w in caught if name != "highway" or "infinity" not in str(w.message)] == []
+    # Highway keeps Box(-inf, inf) (HighwayEnv's docstring): only the checker's infinite-bound
+    # notes remain.
+    assert [str(w.message) for w in caught
+            if name != "highway" or "infinity" not in str(w.message)] == []
 
 
 # =============================================================================================
@@ -2180,8 +2393,9 @@ def highway_alone(env):
 
 
 def highway_kinematics(env, see_behind=False):
-    """The plain form of the observation: highway-env's own Kinematics with the original's configuration, then the
-    original wrapper's zeroing of the rows at |x| >= 1 (LFF-DS c112213, Wrappers/), as (state, objects)."""
+    """The plain form of the observation: highway-env's own Kinematics with the original's
+    configuration, then the original wrapper's zeroing of the rows at |x| >= 1 (LFF-DS c112213,
+    Wrappers/), as (state, objects)."""
     from highway_env.envs.common.observation import KinematicObservation
 
     config = {key: value for key, value in HIGHWAY_CONFIG["observation"].items() if key != "type"}
@@ -2207,15 +2421,19 @@ def test_highway_spaces_and_layout():
     k = int(presence.sum())
     assert k > 0 and np.all(presence[:k] == 1.0) and np.all(obs["objects"][k:] == 0.0)
     ego = env.vehicle
-    # The first observation shows the speed the ego drives at, 15 m/s, not highway-env's 25 m/s start (README).
-    np.testing.assert_allclose(obs["state"], [1.0, ego.position[1] / 20, 15 * math.cos(ego.heading) / 30,
-                                              15 * math.sin(ego.heading) / 15, ego.heading], rtol=1e-6, atol=1e-7)
+    # The first observation shows the speed the ego drives at, 15 m/s, not highway-env's 25 m/s
+    # start (README).
+    np.testing.assert_allclose(obs["state"], [1.0, ego.position[1] / 20,
+                                              15 * math.cos(ego.heading) / 30,
+                                              15 * math.sin(ego.heading) / 15, ego.heading],
+                               rtol=1e-6, atol=1e-7)
     assert obs["state"][2] == 0.5
 
 
 def test_highway_observation_is_highway_envs_kinematics():
-    """The oracle: on seeded episodes of random actions, ours equals highway-env's own Kinematics with the
-    original's configuration after the original's zeroing of the far rows (LFF-DS c112213, Wrappers/), to float32 precision."""
+    """The oracle: on seeded episodes of random actions, ours equals highway-env's own Kinematics
+    with the original's configuration after the original's zeroing of the far rows (LFF-DS c112213,
+    Wrappers/), to float32 precision."""
     env, checked, seen_far = make_highway_env(), 0, 0
     for seed in (0, 1, 2):
         obs, _ = env.reset(seed=seed)
@@ -2226,7 +2444,8 @@ def test_highway_observation_is_highway_envs_kinematics():
             np.testing.assert_allclose(obs["objects"], objects, rtol=2**-23, atol=2**-24)
             assert obs["objects"].shape == objects.shape == (99, 6)
             ego = env.vehicle
-            seen_far += sum(abs(v.position[0] - ego.position[0]) >= 80 for v in env.sim.road.vehicles)
+            seen_far += sum(abs(v.position[0] - ego.position[0]) >= 80
+                            for v in env.sim.road.vehicles)
             checked += 1
             obs, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2) * [1.0, 0.3])
             if terminated or truncated:
@@ -2251,14 +2470,19 @@ def test_highway_objects_amid_traffic_and_see_behind(see_behind):
     rows = obs["objects"][obs["objects"][:, 0] == 1.0, 1:].astype(np.float64)
     ex, ey = ego.position
     evx, evy = ego.velocity
-    expected = [(v.position[0] - ex, v.position[1] - ey, v.velocity[0] - evx, v.velocity[1] - evy, v.heading)
+    expected = [(v.position[0] - ex, v.position[1] - ey, v.velocity[0] - evx,
+                 v.velocity[1] - evy, v.heading)
                 for v in env.sim.road.vehicles if v is not ego and abs(v.position[0] - ex) < 80
                 and (see_behind or v.position[0] - ex > -2 * ego.LENGTH)]
-    expected = sorted(expected, key=lambda row: abs(row[0]))  # absolute lane distance, nearest first
-    expected = np.column_stack([np.clip(np.array(expected)[:, :4] / RANGES, -1, 1), np.array(expected)[:, 4]])
+    # absolute lane distance, nearest first
+    expected = sorted(expected, key=lambda row: abs(row[0]))
+    expected = np.column_stack([np.clip(np.array(expected)[:, :4] / RANGES, -1, 1),
+                                np.array(expected)[:, 4]])
     np.testing.assert_allclose(rows, expected, rtol=1e-6, atol=1e-7)
-    assert (rows[:, 0] < 0).any() and (rows[:, 0] > 0).any() and np.all(np.diff(np.abs(rows[:, 0])) >= 0)
-    assert see_behind == (rows[:, 0].min() < -10 / 80)  # unseen without see_behind: over two car lengths behind
+    assert ((rows[:, 0] < 0).any() and (rows[:, 0] > 0).any()
+            and np.all(np.diff(np.abs(rows[:, 0])) >= 0))
+    # unseen without see_behind: over two car lengths behind
+    assert see_behind == (rows[:, 0].min() < -10 / 80)
 
 
 def test_highway_clipping_range_cut_order_and_overflow():
@@ -2270,17 +2494,20 @@ def test_highway_clipping_range_cut_order_and_overflow():
     ego.heading = 0.1  # rad
     ex, ey = ego.position
     # (10, 8) is nearer than (11, 0) by lane distance, farther by Euclidean distance.
-    for dx, dy, speed, heading in [(11.0, 0.0, 15.0, 0.0), (10.0, 8.0, 15.0, -0.2), (79.5, 24.0, 60.0, 0.0),
-                                   (-79.5, 0.0, 15.0, 0.0), (80.0, 0.0, 15.0, 0.0), (-81.0, 0.0, 15.0, 0.0),
+    for dx, dy, speed, heading in [(11.0, 0.0, 15.0, 0.0), (10.0, 8.0, 15.0, -0.2),
+                                   (79.5, 24.0, 60.0, 0.0), (-79.5, 0.0, 15.0, 0.0),
+                                   (80.0, 0.0, 15.0, 0.0), (-81.0, 0.0, 15.0, 0.0),
                                    (-300.0, 0.0, 15.0, 0.0)]:
         highway_place(env, ex + dx, ey + dy, speed=speed, heading=heading)
     obs = env._observe()
     evx, evy = 15 * math.cos(0.1), 15 * math.sin(0.1)  # m/s
     np.testing.assert_allclose(obs["state"], [1.0, ey / 20, evx / 30, evy / 15, 0.1], rtol=1e-6)
     np.testing.assert_allclose(obs["objects"][:5], [
-        [1, 10 / 80, 8 / 20, (15 * math.cos(-0.2) - evx) / 30, (15 * math.sin(-0.2) - evy) / 15, -0.2],
+        [1, 10 / 80, 8 / 20, (15 * math.cos(-0.2) - evx) / 30, (15 * math.sin(-0.2) - evy) / 15,
+         -0.2],
         [1, 11 / 80, 0, (15 - evx) / 30, -evy / 15, 0],
-        [1, 79.5 / 80, 1, 1, -evy / 15, 0],  # dy 24 m, dv_x 45 m/s clipped to 1; a tie keeps the simulator's order
+        # dy 24 m, dv_x 45 m/s clipped to 1; a tie keeps the simulator's order
+        [1, 79.5 / 80, 1, 1, -evy / 15, 0],
         [1, -79.5 / 80, 0, (15 - evx) / 30, -evy / 15, 0],
         [0, 0, 0, 0, 0, 0]], rtol=1e-6, atol=1e-7)  # |dx| of 80 m and beyond: no row
     for i in range(96):
@@ -2288,7 +2515,8 @@ def test_highway_clipping_range_cut_order_and_overflow():
     with pytest.warns(UserWarning, match="keeping the nearest"):
         objects = env._observe()["objects"]
     # 100 seen, the last by lane distance cut: the one at -79.5 m, after its tie at +79.5 m
-    assert objects[:, 0].sum() == 99 and objects[-1, 1] == pytest.approx(79.5 / 80) and np.all(objects[:, 1] > 0)
+    assert (objects[:, 0].sum() == 99 and objects[-1, 1] == pytest.approx(79.5 / 80)
+            and np.all(objects[:, 1] > 0))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         env._observe()
@@ -2302,7 +2530,8 @@ def highway_rectangle(center, heading, length, width):
 
 
 def highway_rectangles_overlap(a, b):
-    """Separating axes: two rectangles overlap (touching included) unless an edge normal of either separates them."""
+    """Separating axes: two rectangles overlap (touching included) unless an edge normal of either
+    separates them."""
     for corners in (a, b):
         for (x1, y1), (x2, y2) in ((corners[0], corners[1]), (corners[0], corners[2])):
             normal = (y1 - y2, x2 - x1)
@@ -2313,23 +2542,29 @@ def highway_rectangles_overlap(a, b):
 
 
 def highway_dangerously_close(env):
-    """The original wrapper's definition (LFF-DS c112213, Wrappers/), read plainly: the 7 m x 2.4 m zone about the ego overlaps a road vehicle's
-    rectangle, vehicles beyond (diagonals / 2 + ego speed x 0.1 s) skipped."""
+    """The original wrapper's definition (LFF-DS c112213, Wrappers/), read plainly: the 7 m x 2.4 m
+    zone about the ego overlaps a road vehicle's rectangle, vehicles beyond (diagonals / 2 + ego
+    speed x 0.1 s) skipped."""
     ego = env.vehicle
     zone = highway_rectangle(ego.position, ego.heading, 7.0, 2.4)
-    return any(math.dist(v.position, ego.position) <= (ego.diagonal + v.diagonal) / 2 + ego.speed * 0.1
-               and highway_rectangles_overlap(zone, highway_rectangle(v.position, v.heading, v.LENGTH, v.WIDTH))
+    return any(math.dist(v.position, ego.position)
+               <= (ego.diagonal + v.diagonal) / 2 + ego.speed * 0.1
+               and highway_rectangles_overlap(
+                   zone, highway_rectangle(v.position, v.heading, v.LENGTH, v.WIDTH))
                for v in env.sim.road.vehicles if v is not ego)
 
 
 @pytest.mark.parametrize("speed, dx, dy, heading, close", [
-    (15.0, 6.9, 0.0, 0.0, False), (15.0, 5.9, 0.0, 0.0, True), (15.0, 5.0, 0.0, 0.0, True),  # same lane
-    (0.0, 6.9, 0.0, 0.0, False), (0.0, 5.9, 0.0, 0.0, False), (0.0, 5.0, 0.0, 0.0, True),  # at rest: the pre-check
+    # same lane
+    (15.0, 6.9, 0.0, 0.0, False), (15.0, 5.9, 0.0, 0.0, True), (15.0, 5.0, 0.0, 0.0, True),
+    # at rest: the pre-check
+    (0.0, 6.9, 0.0, 0.0, False), (0.0, 5.9, 0.0, 0.0, False), (0.0, 5.0, 0.0, 0.0, True),
     (15.0, 0.0, 4.0, 0.0, False),  # side by side in adjacent lanes: 1.2 m + 1 m < 4 m
     (15.0, 0.0, 4.0, math.pi / 2, True),  # the zone turns with the ego's heading
 ])
 def test_highway_dangerously_close_worked_figures(speed, dx, dy, heading, close):
-    """Worked figures of the original wrapper's definition, built from highway-env's own Vehicle on the real road."""
+    """Worked figures of the original wrapper's definition, built from highway-env's own Vehicle on
+    the real road."""
     env = make_highway_env()
     env.reset(seed=0)
     highway_alone(env)
@@ -2346,7 +2581,8 @@ def test_highway_close_counts_road_vehicles_only():
     env.reset(seed=0)
     highway_alone(env)
     ego = env.vehicle
-    obstacle = Obstacle(env.sim.road, ego.position + [4.0, 0.0])  # 2 m long: its rear 0.5 m inside the zone
+    # 2 m long: its rear 0.5 m inside the zone
+    obstacle = Obstacle(env.sim.road, ego.position + [4.0, 0.0])
     env.sim.road.objects.append(obstacle)
     assert env._is_close() is False
     env.sim.road.vehicles.append(obstacle)  # the same rectangle as a road vehicle is close
@@ -2360,16 +2596,18 @@ def test_highway_close_penalty_once_a_step(reward):
     highway_alone(env)
     ego = env.vehicle
     ego.heading = 0.0
-    for dx in (5.9, -5.9):  # one ahead, one behind, both as fast as the ego: close after the step too
+    # one ahead, one behind, both as fast as the ego: close after the step too
+    for dx in (5.9, -5.9):
         highway_place(env, ego.position[0] + dx, ego.position[1], speed=15.0)
     _, r, terminated, _, info = env.step([0.0, 0.0])
     assert info["close"] and not terminated and ego.speed == 15.0
-    assert r == (0.4 * 15 / 30 if reward == "eq6" else pytest.approx(0.2 * (15 - 5) / 25 - 0.2, abs=1e-12))
+    assert r == (0.4 * 15 / 30 if reward == "eq6"
+                 else pytest.approx(0.2 * (15 - 5) / 25 - 0.2, abs=1e-12))
 
 
 def test_highway_original_reward_is_highway_envs_minus_the_close_penalty():
-    """Seeded episodes, the ego tailgating: the reward is highway-env's own minus 0.2 exactly on the close steps that
-    do not fail, the close steps read by highway_dangerously_close."""
+    """Seeded episodes, the ego tailgating: the reward is highway-env's own minus 0.2 exactly on
+    the close steps that do not fail, the close steps read by highway_dangerously_close."""
     def tailgate(obs):  # accelerate towards 6 m behind the vehicle ahead in the ego's lane
         rows = obs["objects"][obs["objects"][:, 0] == 1.0]
         ahead = rows[(np.abs(rows[:, 2] * 20) < 2.0) & (rows[:, 1] > 0)]
@@ -2391,7 +2629,8 @@ def test_highway_original_reward_is_highway_envs_minus_the_close_penalty():
             closes.append((close, terminated))
             if terminated or truncated:
                 break
-    assert closes.count((True, False)) >= 15 and closes.count((False, False)) > 100 and closes[-1] == (True, True)
+    assert (closes.count((True, False)) >= 15 and closes.count((False, False)) > 100
+            and closes[-1] == (True, True))
 
 
 def test_highway_reward_is_eq6_of_forward_speed():
@@ -2415,7 +2654,8 @@ def test_highway_reward_negative_when_reversing():
     env.vehicle.speed = -6.0
     _, reward, terminated, _, info = env.step([0.0, 0.0])
     assert not terminated
-    assert reward == pytest.approx(0.4 * -6.0 / 30, abs=1e-12) and info["speed"] == pytest.approx(-6.0)
+    assert (reward == pytest.approx(0.4 * -6.0 / 30, abs=1e-12)
+            and info["speed"] == pytest.approx(-6.0))
 
 
 def highway_original_reward(env):
@@ -2431,7 +2671,8 @@ def test_highway_original_reward_is_highway_envs_with_the_original_settings():
     rng = np.random.default_rng(0)
     for _ in range(8):
         _, reward, terminated, _, info = env.step(rng.uniform(-1, 1, 2) * [1.0, 0.3])
-        assert not info["close"] and reward == pytest.approx(highway_original_reward(env), abs=1e-12)
+        assert (not info["close"]
+                and reward == pytest.approx(highway_original_reward(env), abs=1e-12))
         assert 0.0 <= reward <= 0.2 or terminated
         if terminated:
             break
@@ -2470,7 +2711,8 @@ def test_highway_leaving_the_road_terminates(reward):
 
 def test_highway_action_mapping():
     env = make_highway_env()
-    expected = {(1.0, 0.0): (3.0, 0.0), (-1.0, 0.0): (-6.0, 0.0), (0.5, -0.5): (1.5, -math.pi / 40),
+    expected = {(1.0, 0.0): (3.0, 0.0), (-1.0, 0.0): (-6.0, 0.0),
+                (0.5, -0.5): (1.5, -math.pi / 40),
                 (0.0, 1.0): (0.0, math.pi / 20), (5.0, -7.0): (3.0, -math.pi / 20)}
     for action, (accel, steer) in expected.items():
         env.reset(seed=0)
@@ -2504,39 +2746,50 @@ def test_highway_bad_actions_and_config():
 
 
 def test_highway_refuses_values_it_cannot_run_by_name(tmp_path):
-    for key, value in (("vehicles_count", -5), ("duration", 1e9), ("lanes_count", 0), ("policy_frequency", 0),
+    for key, value in (("vehicles_count", -5), ("duration", 1e9), ("lanes_count", 0),
+                       ("policy_frequency", 0),
                        ("vehicles_count", "many"), ("duration", True), ("vehicles_count", 2.5),
                        ("policy_frequency", 20), ("initial_lane_id", 4), ("vehicles_density", 0)):
         with pytest.raises(ValueError, match=f"^{key}={value!r}: expected "):
             HighwayEnv(**{key: value})
-    refused(["--env", "highway", "--extractor", "ds", "--env-kw", "policy_frequency=0", "--out", tmp_path / "run"],
+    refused(["--env", "highway", "--extractor", "ds", "--env-kw", "policy_frequency=0", "--out",
+             tmp_path / "run"],
             "policy_frequency=0: expected an integer from 1 to 1000")
     assert not (tmp_path / "run").exists()  # refused before the run folder is written
     HighwayEnv(policy_frequency=5, simulation_frequency=5, duration=20, initial_lane_id=3)
 
 
-def test_highway_vehicle_types_come_from_highway_envs_own_and_a_file_imports_no_module(tmp_path, monkeypatch):
-    """highway-env imports other_vehicles_type by name: an actor file (or --env-kw) naming any module ran its code;
-    now only highway-env's own IDM vehicle classes are accepted, anything else refused before the simulator is made."""
+def test_highway_vehicle_types_come_from_highway_envs_own_and_a_file_imports_no_module(
+        tmp_path, monkeypatch):
+    """highway-env imports other_vehicles_type by name: an actor file (or --env-kw) naming any
+    module ran its code; now only highway-env's own IDM vehicle classes are accepted, anything else
+    refused before the simulator is made."""
     marker = tmp_path / "imported"
-    (tmp_path / "lffds_probe_module.py").write_text(f"open({str(marker)!r}, 'w').close()\nclass X: pass\n")
+    (tmp_path / "lffds_probe_module.py").write_text(f"open({str(marker)!r}, 'w').close()\n"
+                                                    "class X: pass\n")
     monkeypatch.syspath_prepend(str(tmp_path))  # importable, not imported
     assert importlib.util.find_spec("lffds_probe_module") is not None
     cfg = lffds.Config(env="highway", env_kw=("other_vehicles_type=lffds_probe_module.X",))
     actor = tmp_path / "actor.pt"
-    lffds.save_atomic({"config": lffds.config_dict(cfg), "step": 0, "action_dim": 2, "actor": {}}, str(actor),
-                      "lffds-actor")
-    refused(["--eval", actor], "other_vehicles_type='lffds_probe_module.X' is not accepted: expected one of "
+    lffds.save_atomic({"config": lffds.config_dict(cfg), "step": 0, "action_dim": 2, "actor": {}},
+                      str(actor), "lffds-actor")
+    refused(["--eval", actor],
+            "other_vehicles_type='lffds_probe_module.X' is not accepted: expected one of "
             "highway_env.vehicle.behavior.IDMVehicle, highway_env.vehicle.behavior.LinearVehicle")
     for value in ("lffds_probe_module.X", "nomod.X", "5", "this.X"):
-        refused(["--env", "highway", "--env-kw", f"other_vehicles_type={value}", "--out", tmp_path / "run"],
-                "other_vehicles_type=", "is not accepted: expected one of highway_env.vehicle.behavior.")
-    assert "lffds_probe_module" not in sys.modules and not marker.exists() and not (tmp_path / "run").exists()
+        refused(["--env", "highway", "--env-kw", f"other_vehicles_type={value}", "--out",
+                 tmp_path / "run"],
+                "other_vehicles_type=",
+                "is not accepted: expected one of highway_env.vehicle.behavior.")
+    assert ("lffds_probe_module" not in sys.modules and not marker.exists()
+            and not (tmp_path / "run").exists())
     refused(["--env", "highway", "--env-kw", "action=abc", "--out", tmp_path / "run"],
             "action='abc' is not accepted: expected a JSON object of ContinuousAction settings")
-    env = HighwayEnv(other_vehicles_type="highway_env.vehicle.behavior.AggressiveVehicle", vehicles_count=5)
+    env = HighwayEnv(other_vehicles_type="highway_env.vehicle.behavior.AggressiveVehicle",
+                     vehicles_count=5)
     env.reset(seed=0)
-    assert {type(v).__name__ for v in env.sim.road.vehicles if v is not env.vehicle} == {"AggressiveVehicle"}
+    assert ({type(v).__name__ for v in env.sim.road.vehicles if v is not env.vehicle}
+            == {"AggressiveVehicle"})
 
 
 def test_highway_step_before_reset_raises_as_the_cone_envs_do():
@@ -2548,7 +2801,8 @@ def test_highway_step_before_reset_raises_as_the_cone_envs_do():
 def test_highway_truncates_at_duration():
     env = make_highway_env(duration=1, vehicles_count=5)  # 1 s at 10 Hz: 10 steps
     env.reset(seed=0)
-    assert env.observation_space["objects"].shape == (99, 6)  # the original's rows, whatever vehicles_count
+    # the original's rows, whatever vehicles_count
+    assert env.observation_space["objects"].shape == (99, 6)
     ends = [env.step([0.0, 0.0])[2:4] for _ in range(10)]
     assert ends == [(False, False)] * 9 + [(False, True)]
 
@@ -2566,18 +2820,21 @@ def test_highway_render_rgb_array():
 
 
 def highway_own_sim(env):
-    """highway-env's own `highway-v0`, made with the configuration the adapter makes its simulator with."""
+    """highway-env's own `highway-v0`, made with the configuration the adapter makes its simulator
+    with."""
     from highway_env.envs.highway_env import HighwayEnv as HighwaySim
 
     return HighwaySim(config=dict(env.config, observation=lffds.HIGHWAY_NULL_OBSERVATION))
 
 
 def highway_side_by_side(env, own, seed, policy, steps, polygon_tests, scene=lambda road: None):
-    """Resets the adapter and highway-env's own sim with the seed (its ego at 15 m/s, as HighwayEnv sets it), lets
-    `scene(road)` add the same objects to both roads, then steps both with the policy's actions, mapped for highway-env
-    as HighwayEnv maps them, until the episode ends or `steps`. After every step: every road vehicle's position, heading
-    and speed equal to 1e-9, its lane, target lane (MOBIL's decision), crash and hit flags exactly, the objects' flags
-    too, and the same polygon tests (`_is_colliding` past its pre-check) in the same order. Yields the step."""
+    """Resets the adapter and highway-env's own sim with the seed (its ego at 15 m/s, as HighwayEnv
+    sets it), lets `scene(road)` add the same objects to both roads, then steps both with the
+    policy's actions, mapped for highway-env as HighwayEnv maps them, until the episode ends or
+    `steps`. After every step: every road vehicle's position, heading and speed equal to 1e-9, its
+    lane, target lane (MOBIL's decision), crash and hit flags exactly, the objects' flags too, and
+    the same polygon tests (`_is_colliding` past its pre-check) in the same order. Yields the step.
+    """
     env.reset(seed=seed)
     own.reset(seed=seed)
     own.vehicle.speed = HighwayEnv.INITIAL_SPEED
@@ -2595,9 +2852,11 @@ def highway_side_by_side(env, own, seed, policy, steps, polygon_tests, scene=lam
             np.array([accel * HighwayEnv.POSITIVE_ACCEL_SCALE if accel > 0 else accel, steer]))
         assert (terminated, truncated) == (own_terminated, own_truncated)
         roads = env.sim.road, own.road
-        np.testing.assert_allclose(*[[(*v.position, v.heading, v.speed) for v in road.vehicles] for road in roads],
+        np.testing.assert_allclose(*[[(*v.position, v.heading, v.speed) for v in road.vehicles]
+                                     for road in roads],
                                    rtol=0, atol=1e-9)
-        ours_flags, own_flags = ([(v.lane_index, getattr(v, "target_lane_index", None), v.crashed, v.hit)
+        ours_flags, own_flags = ([(v.lane_index, getattr(v, "target_lane_index", None), v.crashed,
+                                   v.hit)
                                   for v in road.vehicles + road.objects] for road in roads)
         assert ours_flags == own_flags
         assert len(ours) == len(polygon_tests)
@@ -2610,7 +2869,8 @@ def highway_side_by_side(env, own, seed, policy, steps, polygon_tests, scene=lam
 
 @pytest.fixture
 def polygon_tests(monkeypatch):
-    """The polygon pairs `RoadObject._is_colliding` tests past its centre-distance pre-check, as (10, 2) m arrays."""
+    """The polygon pairs `RoadObject._is_colliding` tests past its centre-distance pre-check, as
+    (10, 2) m arrays."""
     from highway_env import utils
     from highway_env.vehicle import objects
 
@@ -2620,15 +2880,17 @@ def polygon_tests(monkeypatch):
         tests.append(np.concatenate([a, b]))
         return utils.are_polygons_intersecting(a, b, displacement_a, displacement_b)
 
-    monkeypatch.setattr(objects, "utils", types.SimpleNamespace(are_polygons_intersecting=recorded))
+    monkeypatch.setattr(objects, "utils",
+                        types.SimpleNamespace(are_polygons_intersecting=recorded))
     return tests
 
 
 def test_highway_simulation_is_highway_envs_own_step_for_step(polygon_tests):
-    """The oracle of the fast simulator: 8 seeded episodes of the adapter and highway-env's own highway-v0 side by
-    side, equal after every step (highway_side_by_side): 4 at full throttle into the traffic ahead, up to the crash,
-    and 4 of 25 steps of random actions. Lane changes, IDM braking beyond its comfortable -5 m/s^2 and crashes, of
-    the ego and among the traffic, all occur."""
+    """The oracle of the fast simulator: 8 seeded episodes of the adapter and highway-env's own
+    highway-v0 side by side, equal after every step (highway_side_by_side): 4 at full throttle into
+    the traffic ahead, up to the crash, and 4 of 25 steps of random actions. Lane changes, IDM
+    braking beyond its comfortable -5 m/s^2 and crashes, of the ego and among the traffic, all
+    occur."""
     from highway_env.vehicle.behavior import IDMVehicle
 
     env = make_highway_env()
@@ -2637,14 +2899,18 @@ def test_highway_simulation_is_highway_envs_own_step_for_step(polygon_tests):
     steps = lane_changes = hard_brakes = polygons = ego_crashes = traffic_crashes = 0
     for seed in range(8):
         throttle = seed < 4
-        policy = (lambda rng: np.array([1.0, 0.0])) if throttle else (lambda rng: rng.uniform(-1, 1, 2))
+        policy = ((lambda rng: np.array([1.0, 0.0])) if throttle
+                  else (lambda rng: rng.uniform(-1, 1, 2)))
         lanes = None
-        for _ in highway_side_by_side(env, own, seed, policy, 50 if throttle else 25, polygon_tests):
+        for _ in highway_side_by_side(env, own, seed, policy, 50 if throttle else 25,
+                                      polygon_tests):
             traffic = own.road.vehicles[1:]
             if lanes is not None:
                 lane_changes += sum(v.lane_index != lane for v, lane in zip(traffic, lanes))
             lanes = [v.lane_index for v in traffic]
-            hard_brakes += sum(not v.crashed and v.action["acceleration"] < IDMVehicle.COMFORT_ACC_MIN for v in traffic)
+            hard_brakes += sum(not v.crashed
+                               and v.action["acceleration"] < IDMVehicle.COMFORT_ACC_MIN
+                               for v in traffic)
             polygons += len(polygon_tests)
             steps += 1
         ego_crashes += own.vehicle.crashed
@@ -2654,29 +2920,33 @@ def test_highway_simulation_is_highway_envs_own_step_for_step(polygon_tests):
 
 
 def test_highway_simulation_with_road_objects_is_highway_envs_own(polygon_tests):
-    """In both roads an Obstacle 60 m ahead of the ego, amid the traffic, a Landmark on it and one 12 m ahead (not
-    solid: hit, never crashed; never a neighbour): still highway-env's own, step for step, until the ego crashes; a
-    vehicle runs into the obstacle, vehicles run over both Landmarks."""
+    """In both roads an Obstacle 60 m ahead of the ego, amid the traffic, a Landmark on it and one
+    12 m ahead (not solid: hit, never crashed; never a neighbour): still highway-env's own, step
+    for step, until the ego crashes; a vehicle runs into the obstacle, vehicles run over both
+    Landmarks."""
     from highway_env.vehicle.objects import Landmark, Obstacle
 
     def scene(road):
         ego = road.vehicles[0]
-        road.objects += [Landmark(road, ego.position + [60.0, 0.0]), Obstacle(road, ego.position + [60.0, 0.0]),
+        road.objects += [Landmark(road, ego.position + [60.0, 0.0]),
+                         Obstacle(road, ego.position + [60.0, 0.0]),
                          Landmark(road, ego.position + [12.0, 0.0])]
 
     env = make_highway_env()
     own = highway_own_sim(env)
-    list(highway_side_by_side(env, own, 3, lambda rng: np.array([1.0, 0.0]), 40, polygon_tests, scene))
+    list(highway_side_by_side(env, own, 3, lambda rng: np.array([1.0, 0.0]), 40, polygon_tests,
+                              scene))
     landmark, obstacle, landmark_12_m = own.road.objects
     assert own.vehicle.crashed and obstacle.crashed and landmark.hit and landmark_12_m.hit
     assert not (landmark.crashed or landmark_12_m.crashed)
 
 
 def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
-    """FastRoad.neighbour_vehicles within `tabled`, against highway-env's own Road.neighbour_vehicles, for every
-    vehicle and the Obstacle, on every lane and its own: vehicles at equal lane coordinates (the loop keeps the last
-    ahead, the first behind), at the querying vehicle's own (ahead of it), on the edges of the 1 m margin, an
-    Obstacle and a Landmark (never a neighbour)."""
+    """FastRoad.neighbour_vehicles within `tabled`, against highway-env's own
+    Road.neighbour_vehicles, for every vehicle and the Obstacle, on every lane and its own:
+    vehicles at equal lane coordinates (the loop keeps the last ahead, the first behind), at the
+    querying vehicle's own (ahead of it), on the edges of the 1 m margin, an Obstacle and a
+    Landmark (never a neighbour)."""
     from highway_env.road.road import Road
     from highway_env.vehicle.objects import Landmark, Obstacle
 
@@ -2687,12 +2957,14 @@ def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
     x, y = ego.position
     a, b, c = (highway_place(env, x + 15.0, y + dy) for dy in (0.5, -0.5, 0.0))
     d, _ = (highway_place(env, x - 15.0, y + dy) for dy in (0.0, 0.7))
-    f, _ = (highway_place(env, x, y + dy) for dy in (3.0, -3.5))  # the margin: on within |lateral| <= 3 m
+    # the margin: on within |lateral| <= 3 m
+    f, _ = (highway_place(env, x, y + dy) for dy in (3.0, -3.5))
     j = highway_place(env, x + 10.0, y)
     highway_place(env, x + 4.0, y + 3.0 + 1e-9)  # off the ego's lane, on the next
     highway_place(env, x - 4.0, y + 4.0)
     # on the lane from 5 m before its start to 5 m after its end
-    far = [highway_place(env, end_x, y) for end_x in (9995.0, 10003.0, 10004.0, 10005.0, 0.0, -5.0)]
+    far = [highway_place(env, end_x, y)
+           for end_x in (9995.0, 10003.0, 10004.0, 10005.0, 0.0, -5.0)]
     obstacle = Obstacle(road, [x + 25.0, y])
     road.objects += [obstacle, Landmark(road, [x + 20.0, y])]
     lanes = [None] + road.network.all_side_lanes(ego.lane_index)
@@ -2702,31 +2974,37 @@ def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():
     assert fast == [Road.neighbour_vehicles(road, v, lane) for v, lane in queries]
     with road.tabled():
         assert road.neighbour_vehicles(ego) == (f, d) and road.neighbour_vehicles(j) == (c, ego)
-        assert road.neighbour_vehicles(c) == (b, j) and road.neighbour_vehicles(obstacle) == (far[0], a)
+        assert (road.neighbour_vehicles(c) == (b, j)
+                and road.neighbour_vehicles(obstacle) == (far[0], a))
 
 
 def test_highway_closest_lane_is_highway_envs_on_ties_ends_and_headings():
-    """FastNetwork.get_closest_lane_index against highway-env's own RoadNetwork.get_closest_lane_index on highway-v0's
-    lanes: on and a rounding away from the midlines between lanes (a tie: the first lane), beyond either end, with
-    and without headings; just above a midline, a heading of 3 rad rounds the two distances into a tie."""
+    """FastNetwork.get_closest_lane_index against highway-env's own
+    RoadNetwork.get_closest_lane_index on highway-v0's lanes: on and a rounding away from the
+    midlines between lanes (a tie: the first lane), beyond either end, with and without headings;
+    just above a midline, a heading of 3 rad rounds the two distances into a tie."""
     from highway_env.road.road import RoadNetwork
 
     env = make_highway_env()
     env.reset(seed=0)
     network = env.sim.road.network
-    ys = [y for mid in (2.0, 6.0, 10.0) for y in (np.nextafter(mid, 0.0), mid, np.nextafter(mid, 20.0))]
-    points = [(np.array([x, y]), heading) for x in (-7.0, 0.0, 500.0, 10003.0) for y in ys + [-2.5, 14.5]
+    ys = [y for mid in (2.0, 6.0, 10.0)
+          for y in (np.nextafter(mid, 0.0), mid, np.nextafter(mid, 20.0))]
+    points = [(np.array([x, y]), heading) for x in (-7.0, 0.0, 500.0, 10003.0)
+              for y in ys + [-2.5, 14.5]
               for heading in (None, 0.0, 0.3, -1.0, 3.0, 7.0)]
     fast = [network.get_closest_lane_index(position, heading) for position, heading in points]
-    assert fast == [RoadNetwork.get_closest_lane_index(network, position, heading) for position, heading in points]
+    assert fast == [RoadNetwork.get_closest_lane_index(network, position, heading)
+                    for position, heading in points]
     above = np.array([500.0, np.nextafter(2.0, 20.0)])
-    assert network.get_closest_lane_index(above) == ("0", "1", 1) and network.get_closest_lane_index(above, 3.0) == \
-        ("0", "1", 0)
+    assert (network.get_closest_lane_index(above) == ("0", "1", 1)
+            and network.get_closest_lane_index(above, 3.0) == ("0", "1", 0))
 
 
 def test_highway_fast_paths_step_aside_off_highway_v0s_lanes():
-    """On lanes not along world x, the fast road and network give highway-env's own neighbours and closest lanes,
-    and with connected lanes on, its neighbours across the end of a road segment: their loops, not the fast paths."""
+    """On lanes not along world x, the fast road and network give highway-env's own neighbours and
+    closest lanes, and with connected lanes on, its neighbours across the end of a road segment:
+    their loops, not the fast paths."""
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
@@ -2741,19 +3019,24 @@ def test_highway_fast_paths_step_aside_off_highway_v0s_lanes():
         road.vehicles.append(IDMVehicle.create_random(road, spacing=0.3))
     assert [network.get_closest_lane_index(v.position, v.heading) for v in road.vehicles] == \
         [RoadNetwork.get_closest_lane_index(network, v.position, v.heading) for v in road.vehicles]
-    queries = [(v, lane) for v in road.vehicles for lane in network.all_side_lanes(road.vehicles[0].lane_index)]
+    queries = [(v, lane) for v in road.vehicles
+               for lane in network.all_side_lanes(road.vehicles[0].lane_index)]
     expected = [Road.neighbour_vehicles(road, v, lane) for v, lane in queries]
     assert sum(front is not None and rear is not None for front, rear in expected) > 20
     with road.tabled():
         assert [road.neighbour_vehicles(v, lane) for v, lane in queries] == expected
 
-    network = RoadNetwork.straight_road_network(2, length=100.0, nodes_str=("0", "1"))  # then a second segment
-    RoadNetwork.straight_road_network(2, start=100.0, length=100.0, nodes_str=("1", "2"), net=network)
+    network = RoadNetwork.straight_road_network(2, length=100.0,
+                                                nodes_str=("0", "1"))  # then a second segment
+    RoadNetwork.straight_road_network(2, start=100.0, length=100.0, nodes_str=("1", "2"),
+                                      net=network)
     network.__class__ = fast_network
     road = fast_road(network=network, neighbour_vehicles_connected_lanes=True)
-    road.vehicles += [Vehicle(road, [95.0, 0.0]), Vehicle(road, [110.0, 0.0]), Vehicle(road, [102.0, 4.0])]
+    road.vehicles += [Vehicle(road, [95.0, 0.0]), Vehicle(road, [110.0, 0.0]),
+                      Vehicle(road, [102.0, 4.0])]
     expected = [Road.neighbour_vehicles(road, v) for v in road.vehicles]
-    assert expected[0] == (road.vehicles[1], None)  # 10 m into the next segment, beyond the first's 5 m
+    # 10 m into the next segment, beyond the first's 5 m
+    assert expected[0] == (road.vehicles[1], None)
     with road.tabled():
         assert [road.neighbour_vehicles(v) for v in road.vehicles] == expected
 
@@ -2807,7 +3090,8 @@ CSV_TOL = dict(rel=1e-10, abs=1e-11)
 
 def test_car_replays_the_paper_era_reference_manoeuvres():
     groups = _reference_rows()
-    assert set(groups) == {"forward_full", "reverse_full", "reverse_full_lock", "forward_then_brake",
+    assert set(groups) == {"forward_full", "reverse_full", "reverse_full_lock",
+                           "forward_then_brake",
                            "slalom", "steer_sweep_reverse", "dead_zone_coast", "episode_seed0",
                            "episode_seed1_hit"}
     compared = 0
@@ -2817,7 +3101,8 @@ def test_car_replays_the_paper_era_reference_manoeuvres():
         car = _fresh_car()
         for r in rows[1:]:
             steer_cmd, accel_cmd = float(r["steer_cmd"]), float(r["accel_cmd"])
-            assert steer_cmd * math.pi / 6 == pytest.approx(float(r["steer_target_rad"]), **CSV_TOL)
+            assert steer_cmd * math.pi / 6 == pytest.approx(float(r["steer_target_rad"]),
+                                                            **CSV_TOL)
             car.step(steer_cmd, accel_cmd)
             for key, value in (("x_m", car.x), ("y_m", car.y), ("yaw_rad", car.yaw),
                                ("speed_mps", car.speed), ("steer_rad", car.steer),
@@ -2838,25 +3123,29 @@ def test_env_replays_the_paper_era_reference_episodes(name, seed):
     for i, r in enumerate(rows):
         if i > 0:
             assert not done
+            # float64, as the CSV's run
             obs, reward, terminated, truncated, info = env.step(
-                np.array([float(r["steer_cmd"]), float(r["accel_cmd"])]))  # float64, as the CSV's run
+                np.array([float(r["steer_cmd"]), float(r["accel_cmd"])]))
             assert reward == pytest.approx(float(r["reward"]), **CSV_TOL), (name, r["t_s"])
-            assert (terminated, truncated) == (r["terminated"] == "1", r["truncated"] == "1"), r["t_s"]
+            assert (terminated, truncated) == (r["terminated"] == "1",
+                                               r["truncated"] == "1"), r["t_s"]
             assert info["failure"] is terminated
             assert car.steer_avg == pytest.approx(float(r["steer_avg_rad"]), **CSV_TOL)
             done = terminated or truncated
-        for key, value in (("x_m", car.x), ("y_m", car.y), ("yaw_rad", car.yaw), ("speed_mps", car.speed),
-                           ("steer_rad", car.steer)):
+        for key, value in (("x_m", car.x), ("y_m", car.y), ("yaw_rad", car.yaw),
+                           ("speed_mps", car.speed), ("steer_rad", car.steer)):
             assert value == pytest.approx(float(r[key]), **CSV_TOL), (name, r["t_s"], key)
         expected_state = [float(r["obs_speed"]), float(r["obs_steer"])]
-        np.testing.assert_allclose(obs["state"], expected_state, rtol=6e-8, atol=1e-30)  # float32 of it
+        # float32 of it
+        np.testing.assert_allclose(obs["state"], expected_state, rtol=6e-8, atol=1e-30)
         assert int(obs["objects"][:, 0].sum()) == int(r["n_cones_seen"]), (name, r["t_s"])
     assert done
     assert env.bay_start == {0: -7.0, 1: -11.0}[seed]
 
 
 def test_figures_of_the_note():
-    # Full-lock radius at the reference point: R = L / (cos(beta) tan(delta)), beta = atan(tan(delta) / 2).
+    # Full-lock radius at the reference point: R = L / (cos(beta) tan(delta)),
+    # beta = atan(tan(delta) / 2).
     delta = math.pi / 6
     radius = 2.4 / (math.cos(math.atan(math.tan(delta) / 2)) * math.tan(delta))
     assert radius == pytest.approx(4.3267, abs=1e-4)
@@ -2966,12 +3255,14 @@ def test_steering_is_rate_limited_to_pi_6_and_the_pose_uses_the_mean_angle():
         means.append(car.steer_avg)
     assert angles == pytest.approx([k * rate for k in (1, 2, 3, 4, 5, 5, 5)], rel=1e-12)
     assert angles[4] == math.pi / 6 and angles[6] == math.pi / 6  # full lock at 0.5 s, exactly
-    assert means == pytest.approx([(k - 0.5) * rate for k in (1, 2, 3, 4, 5)] + [5 * rate] * 2, rel=1e-12)
+    assert means == pytest.approx([(k - 0.5) * rate for k in (1, 2, 3, 4, 5)] + [5 * rate] * 2,
+                                  rel=1e-12)
     car.step(-0.5, 0.0)  # target -pi/12: rate limited, the wheel turns the whole step
     assert (car.steer, car.steer_avg) == pytest.approx((4 * rate, 4.5 * rate), rel=1e-12)
     car = _fresh_car()
     car.step(0.1, 0.0)  # target pi/60, reached after half a step, then held: mean 3/4 of it
-    assert (car.steer, car.steer_avg) == pytest.approx((math.pi / 60, 0.75 * math.pi / 60), rel=1e-12)
+    assert (car.steer, car.steer_avg) == pytest.approx((math.pi / 60, 0.75 * math.pi / 60),
+                                                       rel=1e-12)
     small = _fresh_car(steer_max=0.3, steer_rate=1.0)
     for _ in range(5):
         small.step(1.0, 0.0)
@@ -2986,7 +3277,8 @@ def test_cones_follow_the_original_array_order():
         cones = parking.build_cones(g)
         n_before, n_after = int((g + 25) / 2 + 1), int((17 - g) / 2 + 1)
         assert len(cones) == 26 + n_before + 1 + 5 + 1 + n_after == 56
-        expected = ([(x, -2.5) for x in range(-25, 26, 2)] + [(x, 2.5) for x in np.arange(-25, g + 1, 2)]
+        expected = ([(x, -2.5) for x in range(-25, 26, 2)]
+                    + [(x, 2.5) for x in np.arange(-25, g + 1, 2)]
                     + [(g, 3.5)] + [(g + 2 * k, 4.5) for k in range(5)] + [(g + 8, 3.5)]
                     + [(x, 2.5) for x in np.arange(g + 8, 26, 2)])
         assert cones.tolist() == [list(map(float, p)) for p in expected]
@@ -2994,11 +3286,13 @@ def test_cones_follow_the_original_array_order():
     env.reset(seed=0)
     cones = env.cones
     assert env.bay_start == -7.0  # the note's example indices for G = -7
-    assert np.all(cones[0:26, 1] == -2.5) and cones[0].tolist() == [-25, -2.5] and cones[25].tolist() == [25, -2.5]
+    assert (np.all(cones[0:26, 1] == -2.5) and cones[0].tolist() == [-25, -2.5]
+            and cones[25].tolist() == [25, -2.5])
     assert np.all(cones[26:36, 1] == 2.5) and cones[35].tolist() == [-7, 2.5]
     assert cones[36].tolist() == [-7, 3.5] and cones[42].tolist() == [1, 3.5]
     assert cones[37:42].tolist() == [[-7, 4.5], [-5, 4.5], [-3, 4.5], [-1, 4.5], [1, 4.5]]
-    assert cones[43].tolist() == [1, 2.5] and cones[55].tolist() == [25, 2.5] and np.all(cones[43:, 1] == 2.5)
+    assert (cones[43].tolist() == [1, 2.5] and cones[55].tolist() == [25, 2.5]
+            and np.all(cones[43:, 1] == 2.5))
 
 
 def test_start_draws_g_then_x_yaw_y_like_the_original():
@@ -3011,13 +3305,15 @@ def test_start_draws_g_then_x_yaw_y_like_the_original():
         u1, u2, u3 = rng.random(3)
         car = env.car
         assert env.bay_start == g == 2 * (int(np.random.default_rng(seed).integers(5, 10))) - 25
-        assert (car.x, car.yaw, car.y) == pytest.approx((8 + u1, (u2 - 0.5) * math.radians(20), u3 - 0.5),
+        assert (car.x, car.yaw, car.y) == pytest.approx((8 + u1, (u2 - 0.5) * math.radians(20),
+                                                         u3 - 0.5),
                                                         rel=1e-15, abs=1e-16)
         # The note's check: the paper-era y is the yaw / 20 deg of the former x, y, yaw order.
         old = np.random.default_rng(seed)
         old.integers(5)
         old.uniform(8, 9), old.uniform(-0.5, 0.5)
-        assert car.y == pytest.approx(old.uniform(-math.radians(10), math.radians(10)) / math.radians(20), abs=1e-15)
+        assert car.y == pytest.approx(old.uniform(-math.radians(10), math.radians(10))
+                                      / math.radians(20), abs=1e-15)
         assert env.target == pytest.approx((g + 4, 2.5 + 1.48 / 2, 0.0))
         assert car.speed == 0.0 and car.steer == 0.0
         bays.add(g)
@@ -3173,7 +3469,8 @@ def test_objects_are_the_seen_cones_in_array_order_then_zero_rows():
                 break
         car = env.car
         assert obs in env.observation_space
-        assert obs["state"] == pytest.approx([car.speed / 10.0, car.steer], rel=1e-6)  # steer in rad
+        # steer in rad
+        assert obs["state"] == pytest.approx([car.speed / 10.0, car.steer], rel=1e-6)
         objects = obs["objects"]
         assert objects.shape == (100, 5) and objects.dtype == np.float32
         assert set(np.unique(objects[:, 0])) <= {0.0, 1.0}
@@ -3200,14 +3497,16 @@ def test_the_sensor_box_is_strict():
 def test_state_bounds_and_the_texts_normalised_state():
     env = parking.ParkingEnv()
     space = env.observation_space["state"]
-    assert space.high.tolist() == pytest.approx([1.9, math.pi / 6]) and np.all(space.low == -space.high)
+    assert (space.high.tolist() == pytest.approx([1.9, math.pi / 6])
+            and np.all(space.low == -space.high))
     text = parking.ParkingEnv(normalise_state=True)
     assert text.observation_space["state"].high.tolist() == [1.0, 1.0]
     text.reset(seed=3)
     for _ in range(8):
         obs, *_ = text.step(np.array([1.0, 1.0]))
     car = text.car
-    assert obs["state"] == pytest.approx([car.speed / 18.745212, car.steer / (math.pi / 6)], rel=1e-6)
+    assert obs["state"] == pytest.approx([car.speed / 18.745212, car.steer / (math.pi / 6)],
+                                         rel=1e-6)
     assert obs in text.observation_space
 
 
@@ -3234,7 +3533,8 @@ def test_registration_keywords_and_their_validation():
     assert isinstance(env.unwrapped, parking.ParkingEnv) and env.unwrapped.x_max == 40.0
     env.reset(seed=0)
     car = env.unwrapped.car
-    assert all(isinstance(getattr(car, name), float) for name in ("x", "y", "yaw", "steer", "speed"))
+    assert all(isinstance(getattr(car, name), float)
+               for name in ("x", "y", "yaw", "steer", "speed"))
     env.close()
     with pytest.raises(TypeError, match="x_maxx"):
         parking.ParkingEnv(x_maxx=20.0)
@@ -3246,22 +3546,27 @@ def test_registration_keywords_and_their_validation():
     with pytest.raises(ValueError, match="render_mode"):
         parking.ParkingEnv(render_mode="ascii")
     doc = parking.ParkingEnv.__doc__
-    assert re.findall(r"## (.+)", doc) == ["Description", "Action Space", "Observation Space", "Rewards",
-                                           "Starting State", "Episode End", "Arguments"]
+    assert re.findall(r"## (.+)", doc) == ["Description", "Action Space", "Observation Space",
+                                           "Rewards", "Starting State", "Episode End", "Arguments"]
     for name in inspect.signature(parking.ParkingEnv.__init__).parameters:
         if name != "self":
             assert name in doc, f"keyword {name} is not documented"
 
 
-def test_a_reward_weight_whose_return_overflows_float32_is_refused_at_start(tmp_path, finished_run):
-    """c=1e308 wrote inf returns and nan std into evals.csv and trained on: refused before the env is made."""
-    with pytest.raises(ValueError, match=r"^c=1e\+308: expected at most 2.25e\+36, so that a return of up to c x 151 "):
+def test_a_reward_weight_whose_return_overflows_float32_is_refused_at_start(tmp_path,
+                                                                            finished_run):
+    """c=1e308 wrote inf returns and nan std into evals.csv and trained on: refused before the env
+    is made."""
+    with pytest.raises(ValueError, match=r"^c=1e\+308: expected at most 2.25e\+36, so that a "
+                                         r"return of up to c x 151 "):
         parking.ParkingEnv(c=1e308)
     with pytest.raises(ValueError, match="c x 1001 steps"):
         parking.ParkingEnv(c=1e36, max_time=100.0, dt=0.1)
     assert parking.ParkingEnv(c=2e36).c == 2e36
-    refused([*MINI, "--steps", "5", "--env-kw", "c=1e308", "--out", tmp_path / "run"], "c=1e+308: expected at most")
-    refused(["--eval", finished_run / "agent.pt", "--env-kw", "c=1e308"], "c=1e+308: expected at most")
+    refused([*MINI, "--steps", "5", "--env-kw", "c=1e308", "--out", tmp_path / "run"],
+            "c=1e+308: expected at most")
+    refused(["--eval", finished_run / "agent.pt", "--env-kw", "c=1e308"],
+            "c=1e+308: expected at most")
     assert not (tmp_path / "run").exists()
 
 
@@ -3280,7 +3585,8 @@ def test_bad_actions_raise_and_out_of_range_is_clipped():
     for _ in range(5):
         a = clipped.step(np.array([5.0, -7.0]))[0]
         b = limit.step(np.array([1.0, -1.0], np.float32))[0]
-    assert a["objects"].tobytes() == b["objects"].tobytes() and a["state"].tobytes() == b["state"].tobytes()
+    assert (a["objects"].tobytes() == b["objects"].tobytes()
+            and a["state"].tobytes() == b["state"].tobytes())
 
 
 def test_rgb_array_render_shows_the_scene():
@@ -3325,12 +3631,14 @@ def _road_reference_runs():
     runs = {}
     with open(SIMPLE_CSV) as f:
         for row in csv.DictReader(f):
-            runs.setdefault(row["maneuver"], []).append({k: (v if k == "maneuver" else float(v)) for k, v in row.items()})
+            runs.setdefault(row["maneuver"], []).append({k: (v if k == "maneuver" else float(v))
+                                                         for k, v in row.items()})
     return runs
 
 
 def _road_stadium(straight, radius, spacing=1.0):
-    """A closed stadium (counter-clockwise) whose first straight runs along +x from the origin, (n, 2) m."""
+    """A closed stadium (counter-clockwise) whose first straight runs along +x from the origin, (n,
+    2) m."""
     points = []
     for u in np.arange(0.0, 2 * straight + 2 * math.pi * radius, spacing):
         if u < straight:
@@ -3382,7 +3690,8 @@ def test_road_replays_simple_reference_through_env_step(monkeypatch):
     through env.step: pose, velocities, yaw rate, steering and the state observation (with its
     one-sub-step lag) to 1e-6 relative."""
     runs = _road_reference_runs()
-    assert sorted(runs) == sorted(["launch", "throttle_coast_brake", "circle_half_lock", "step_steer",
+    assert sorted(runs) == sorted(["launch", "throttle_coast_brake", "circle_half_lock",
+                                   "step_steer",
                                    "power_in_turn", "steer_sweep", "brake_in_turn", "zero_action"])
     for name, rows in runs.items():
         env, observation = _road_env(_road_straight(), monkeypatch)
@@ -3395,9 +3704,10 @@ def test_road_replays_simple_reference_through_env_step(monkeypatch):
             assert pedals == pytest.approx(want, rel=1e-6, abs=1e-9), (name, row["t_s"])
             observation = env.step(action)[0]
             car = env.car
-            got = [car.x, car.y, car.yaw, *_road_body_velocity(car), car.yaw_rate, car.steer, *observation["state"]]
-            want = [row[k] for k in ("x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps", "steer_rad",
-                                     "obs_vx", "obs_vy", "obs_yaw_rate", "obs_steer")]
+            got = [car.x, car.y, car.yaw, *_road_body_velocity(car), car.yaw_rate, car.steer,
+                   *observation["state"]]
+            want = [row[k] for k in ("x_m", "y_m", "yaw_rad", "vx_mps", "vy_mps", "yaw_rate_radps",
+                                     "steer_rad", "obs_vx", "obs_vy", "obs_yaw_rate", "obs_steer")]
             assert got == pytest.approx(want, rel=1e-6, abs=1e-9), (name, row["t_s"])
         assert car.speed == pytest.approx(rows[-1]["vx_mps"], rel=1e-6, abs=1e-9)
 
@@ -3409,7 +3719,8 @@ def test_road_top_speed_normaliser_and_terminal_speed():
     lo, hi = 30.0, 40.4546
     for _ in range(60):
         v = (lo + hi) / 2
-        lo, hi = (v, hi) if 60e3 / v > 0.90625 * v * v + 2 * 0.01 * ROAD_F_Z * math.tanh(5 * v) else (lo, v)
+        lo, hi = ((v, hi) if 60e3 / v > 0.90625 * v * v + 2 * 0.01 * ROAD_F_Z * math.tanh(5 * v)
+                  else (lo, v))
     assert round(v, 2) == 39.83  # the note's figure
     car = countryroad.SimpleModel()
     for _ in range(1200):  # 120 s of full throttle
@@ -3424,7 +3735,8 @@ def test_road_launch_brake_and_creep_figures_of_the_note():
     for _ in range(20):
         car.step(*full)
         speeds.append(car.speed)
-    assert speeds[9] == pytest.approx(1.671, abs=5e-4) and speeds[19] == pytest.approx(3.330, abs=5e-4)
+    assert (speeds[9] == pytest.approx(1.671, abs=5e-4)
+            and speeds[19] == pytest.approx(3.330, abs=5e-4))
     # throttle 8 s, coast 2 s, then full brake: 21.2 m/s, at rest by 12.2 s, 22.2 m later
     for _ in range(60):
         car.step(*full)
@@ -3436,7 +3748,8 @@ def test_road_launch_brake_and_creep_figures_of_the_note():
         car.step(*countryroad.interpret([0.0, -1.0, 1.0]))
         speeds.append(car.speed)
     assert speeds[20] > 0.05 and speeds[21] < 1e-3  # 2.1 s still moving, 2.2 s stopped
-    assert min(speeds) >= 0.0 and car.x - x_brake == pytest.approx(22.2, abs=0.05)  # never reverses
+    # never reverses
+    assert min(speeds) >= 0.0 and car.x - x_brake == pytest.approx(22.2, abs=0.05)
     # the zero action presses both pedals half-way: the car creeps, above the idle threshold
     car = countryroad.SimpleModel()
     for _ in range(100):
@@ -3450,7 +3763,8 @@ def test_road_car_at_rest_stays_at_rest():
         car.reset(3.0, -2.0, 1.0)
         for _ in range(100):
             car.step(*countryroad.interpret(action))
-        assert (car.x, car.y, car.yaw, car.vx_world, car.vy_world, car.yaw_rate, car.steer) == (3.0, -2.0, 1.0, 0, 0, 0, 0)
+        assert ((car.x, car.y, car.yaw, car.vx_world, car.vy_world, car.yaw_rate, car.steer)
+                == (3.0, -2.0, 1.0, 0, 0, 0, 0))
 
 
 def test_road_random_driving_stays_finite_and_inside_the_observation_bounds():
@@ -3464,26 +3778,34 @@ def test_road_random_driving_stays_finite_and_inside_the_observation_bounds():
         if k % 5 == 0:
             pedals = countryroad.interpret(rng.uniform(-1.0, 1.0, 3).tolist())
         car.step(*pedals)
-        state = [car.x, car.y, car.yaw, car.vx_world, car.vy_world, car.yaw_rate, car.seen_vx, car.seen_vy]
+        state = [car.x, car.y, car.yaw, car.vx_world, car.vy_world, car.yaw_rate, car.seen_vx,
+                 car.seen_vy]
         assert all(map(math.isfinite, state)), k
-        worst_v, worst_w = max(worst_v, abs(car.seen_vx), abs(car.seen_vy)), max(worst_w, abs(car.yaw_rate))
-    assert worst_v < countryroad.VELOCITY_BOUND * countryroad.TOP_SPEED and worst_w < countryroad.YAW_RATE_BOUND
+        worst_v, worst_w = (max(worst_v, abs(car.seen_vx), abs(car.seen_vy)),
+                            max(worst_w, abs(car.yaw_rate)))
+    assert (worst_v < countryroad.VELOCITY_BOUND * countryroad.TOP_SPEED
+            and worst_w < countryroad.YAW_RATE_BOUND)
     assert worst_w > 1.0  # it did slide and spin
 
 
 def test_road_combined_force_curve_g():
     g = countryroad.grip
-    assert g(0.7 * ROAD_F_Z) == pytest.approx(0.7 * ROAD_F_Z, rel=1e-12)  # continuous with the identity
+    # continuous with the identity
+    assert g(0.7 * ROAD_F_Z) == pytest.approx(0.7 * ROAD_F_Z, rel=1e-12)
     h = 1e-3 * ROAD_F_Z
-    assert (g(0.7 * ROAD_F_Z + h) - g(0.7 * ROAD_F_Z - h)) / (2 * h) == pytest.approx(1.0, rel=1e-9)  # slope 1
+    assert ((g(0.7 * ROAD_F_Z + h) - g(0.7 * ROAD_F_Z - h)) / (2 * h)
+            == pytest.approx(1.0, rel=1e-9))  # slope 1
     n = np.linspace(0.7, 5.0, 4301) * ROAD_F_Z
     values = np.array([g(x) for x in n])
-    assert values.max() == pytest.approx(1.1 * ROAD_F_Z, rel=1e-12) and n[values.argmax()] == pytest.approx(1.5 * ROAD_F_Z)
+    assert (values.max() == pytest.approx(1.1 * ROAD_F_Z, rel=1e-12)
+            and n[values.argmax()] == pytest.approx(1.5 * ROAD_F_Z))
     floor = n >= (1.5 + math.sqrt(1.2)) * ROAD_F_Z  # 2.595 F_z
     assert np.all(values[floor] == 0.35 * ROAD_F_Z) and np.all(values[~floor] > 0.35 * ROAD_F_Z)
     # below 0.7 F_z a tyre passes its demand; lateral demand alone saturates at 0.875 F_z
-    assert countryroad.tyre(0.3 * ROAD_F_Z, 20.0, 0.0, 5.0) == pytest.approx((0.3 * ROAD_F_Z - 0.01 * ROAD_F_Z, 0.0), rel=1e-9)
-    fx, fy = countryroad.tyre(0.0, 0.0, 20.0, 6.0)  # rolling resistance 0 at U = 0, alpha past 0.35 rad
+    assert countryroad.tyre(0.3 * ROAD_F_Z, 20.0, 0.0, 5.0) == pytest.approx(
+        (0.3 * ROAD_F_Z - 0.01 * ROAD_F_Z, 0.0), rel=1e-9)
+    # rolling resistance 0 at U = 0, alpha past 0.35 rad
+    fx, fy = countryroad.tyre(0.0, 0.0, 20.0, 6.0)
     assert fx == 0.0 and fy == pytest.approx(-(1.1 - 0.6 ** 2 / 1.6) * ROAD_F_Z, rel=1e-6)
 
 
@@ -3495,7 +3817,8 @@ def test_road_steering_rate_and_pedal_mapping():
         car.step(math.pi / 6, 0.0, 0.0)
     assert car.steer == math.pi / 6
     interpret = countryroad.interpret
-    assert interpret([3.0, 0.0, 0.0]) == (math.pi / 6, 0.5, 0.5)  # the zero action: both pedals half-way
+    # the zero action: both pedals half-way
+    assert interpret([3.0, 0.0, 0.0]) == (math.pi / 6, 0.5, 0.5)
     assert interpret([-1.0, 0.9, -0.9]) == (-math.pi / 6, 1.0, 0.0)  # dead zones beyond +-0.9
     assert interpret([0.5, 0.45, -0.45]) == pytest.approx((math.pi / 12, 0.75, 0.25), rel=1e-12)
 
@@ -3509,16 +3832,19 @@ def _road_crossing(loop):
     a, b = loop, np.roll(loop, -1, 0)
 
     def orient(p, q, r):
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
 
     ai, bi, aj, bj = a[:, None], b[:, None], a[None], b[None]
-    cross = (orient(ai, bi, aj) * orient(ai, bi, bj) < 0) & (orient(aj, bj, ai) * orient(aj, bj, bi) < 0)
+    cross = ((orient(ai, bi, aj) * orient(ai, bi, bj) < 0)
+             & (orient(aj, bj, ai) * orient(aj, bj, bi) < 0))
     i, j = np.indices(cross.shape)
     return bool(np.any(cross & (abs(i - j) > 1) & (abs(i - j) < len(loop) - 1)))
 
 
 def _road_distance_side(points, track):
-    """Distance (m) of each point to the centre line and its side (+1 left of the driving direction)."""
+    """Distance (m) of each point to the centre line and its side (+1 left of the driving
+    direction)."""
     p = points[:, None] - track.centre[None]
     t = np.clip((p * track.tangent[None]).sum(-1), 0.0, track.seg_length[None])
     q = p - t[..., None] * track.tangent[None]
@@ -3544,15 +3870,18 @@ def test_road_tracks_run_counter_clockwise_with_type_2_cones_on_the_left():
         along = np.minimum(along, track.length - along)
         assert d[along > math.pi * 4.0 + 2.0].min() > 8.0 - 1.0, seed
         dist, side = _road_distance_side(track.cones, track)
-        assert np.all(side[track.cone_type == 2] > 0) and np.all(side[track.cone_type == 1] < 0), seed
+        assert (np.all(side[track.cone_type == 2] > 0)
+                and np.all(side[track.cone_type == 1] < 0)), seed
         assert np.all(track.cone_type[:-1] <= track.cone_type[1:])  # right edge first, then left
-        assert 3.3 < dist.min() and dist.max() < 3.7 and np.mean(np.abs(dist - 3.5) < 0.02) > 0.9, seed
+        assert (3.3 < dist.min() and dist.max() < 3.7
+                and np.mean(np.abs(dist - 3.5) < 0.02) > 0.9), seed
         for kind in (1, 2):  # consecutive cones 5 m apart; the loop's last gap what is left
             gaps = np.linalg.norm(np.diff(track.cones[track.cone_type == kind], axis=0), axis=1)
             assert np.allclose(gaps, 5.0, rtol=1e-9), seed
         lengths.append(track.length)
         counts.append(len(track.cones))
-    assert 380 < min(lengths) and max(lengths) < 610 and 470 < np.median(lengths) < 520  # note: 388-601, 500
+    # note: 388-601, 500
+    assert 380 < min(lengths) and max(lengths) < 610 and 470 < np.median(lengths) < 520
     assert 150 <= min(counts) and max(counts) <= 245  # note: 155-241
 
 
@@ -3562,9 +3891,12 @@ def test_road_cone_rows_skip_the_folds_of_corners_tighter_than_35_m():
     corners, points = [(59.0, 1.0), (59.0, 59.0), (1.0, 59.0), (1.0, 1.0)], []
     for k, (cx, cy) in enumerate(corners):  # counter-clockwise: a quarter circle, then a straight
         a = (k - 1) * math.pi / 2
-        points += [(cx + math.cos(a + t), cy + math.sin(a + t)) for t in np.arange(0.0, math.pi / 2, 0.25)]
-        end, heading = np.array([cx + math.cos(a + math.pi / 2), cy + math.sin(a + math.pi / 2)]), a + math.pi
-        points += [tuple(end + s * np.array([math.cos(heading), math.sin(heading)])) for s in np.arange(0.0, 58.0)]
+        points += [(cx + math.cos(a + t), cy + math.sin(a + t))
+                   for t in np.arange(0.0, math.pi / 2, 0.25)]
+        end, heading = (np.array([cx + math.cos(a + math.pi / 2),
+                                  cy + math.sin(a + math.pi / 2)]), a + math.pi)
+        points += [tuple(end + s * np.array([math.cos(heading), math.sin(heading)]))
+                   for s in np.arange(0.0, 58.0)]
     track = countryroad.Track(np.array(points))
     dist, side = _road_distance_side(track.cones, track)
     assert 3.4 < dist.min() and dist.max() < 3.5 + 1e-9
@@ -3577,9 +3909,11 @@ def test_road_track_start_and_generator_steps():
         env.reset(seed=seed)
         track, car = env.track, env.car
         assert (car.x, car.y) == tuple(track.centre[0]) and car.speed == 0.0 and car.steer == 0.0
-        # facing along the closing segment, into the start: the original's -(centerline[1] - centerline[0])
+        # facing along the closing segment, into the start: the original's
+        # -(centerline[1] - centerline[0])
         assert car.yaw == math.atan2(*(track.centre[0] - track.centre[-1])[::-1])
-        assert abs(math.remainder(car.yaw - math.atan2(*track.tangent[0][::-1]), 2 * math.pi)) < 0.5
+        assert abs(math.remainder(car.yaw - math.atan2(*track.tangent[0][::-1]),
+                                  2 * math.pi)) < 0.5
     # push_apart moves a pair closer than 15 m by the whole deficit each: 30 - d apart
     pair = countryroad.push_apart(np.array([[0.0, 0.0], [10.0, 0.0]]))
     assert pair[:, 1].tolist() == [0.0, 0.0] and pair[1, 0] - pair[0, 0] == pytest.approx(20.0)
@@ -3598,7 +3932,8 @@ def test_road_track_start_and_generator_steps():
     theta = np.linspace(0, 2 * np.pi, 300, endpoint=False) + 0.01
     assert not countryroad.band_overlaps(np.stack([50 * np.cos(theta), 50 * np.sin(theta)], 1))
     assert countryroad.band_overlaps(np.stack([50 * np.sin(theta), 25 * np.sin(2 * theta)], 1))
-    for gap, overlaps in ((6.0, True), (9.0, False)):  # two straights gap m apart, U-turns of radius gap / 2
+    # two straights gap m apart, U-turns of radius gap / 2
+    for gap, overlaps in ((6.0, True), (9.0, False)):
         assert countryroad.band_overlaps(_road_stadium(100.0, gap / 2, 0.5)) == overlaps
     # the same seed, the same track
     a, b = (countryroad.make_track(np.random.default_rng(7)) for _ in range(2))
@@ -3614,7 +3949,8 @@ def test_road_objects_are_the_cones_in_the_strict_box_in_array_order():
     env.reset(seed=4)
     rng = np.random.default_rng(0)
     for step in range(60):
-        observation, _, terminated, truncated, _ = env.step(rng.uniform([-0.3, 0.5, -1.0], [0.3, 1.0, -0.9]))
+        observation, _, terminated, truncated, _ = env.step(
+            rng.uniform([-0.3, 0.5, -1.0], [0.3, 1.0, -0.9]))
         if terminated or truncated:
             break
         assert env.observation_space.contains(observation)
@@ -3625,16 +3961,20 @@ def test_road_objects_are_the_cones_in_the_strict_box_in_array_order():
         seen = np.flatnonzero(env.cone_alive & (ex > -15) & (ex < 60) & (ey > -35) & (ey < 35))
         k = len(seen)
         assert 10 <= k <= 100 and np.all(objects[:k, 0] == 1.0) and np.all(objects[k:] == 0.0)
-        assert np.allclose(objects[:k, 1], ex[seen] / 60, atol=1e-6) and np.allclose(objects[:k, 2], ey[seen] / 60, atol=1e-6)
-        assert np.array_equal(objects[:k, 3], (track.cone_type[seen] == 1).astype(np.float32))  # right edge
-        assert np.array_equal(objects[:k, 4], (track.cone_type[seen] == 2).astype(np.float32))  # left edge
+        assert (np.allclose(objects[:k, 1], ex[seen] / 60, atol=1e-6)
+                and np.allclose(objects[:k, 2], ey[seen] / 60, atol=1e-6))
+        # right edge
+        assert np.array_equal(objects[:k, 3], (track.cone_type[seen] == 1).astype(np.float32))
+        # left edge
+        assert np.array_equal(objects[:k, 4], (track.cone_type[seen] == 2).astype(np.float32))
     assert step >= 20  # checked on at least 20 steps
 
 
 def test_road_box_edges_are_strict_and_columns_follow_left_first(monkeypatch):
     for left_first in (False, True):
         env, _ = _road_env(_road_straight(), monkeypatch, left_first=left_first)
-        env.car.reset(500.0, 0.0, 0.0)  # on the straight, far from every cone the test does not move
+        # on the straight, far from every cone the test does not move
+        env.car.reset(500.0, 0.0, 0.0)
         inside = [(59.999, 0.0), (-14.999, 10.0), (30.0, 34.999), (30.0, -34.999)]
         outside = [(60.0, 0.0), (-15.0, 10.0), (30.0, 35.0), (30.0, -35.0)]
         far = np.flatnonzero(np.abs(env.track.cones[:, 0] - 500.0) > 200)
@@ -3673,8 +4013,10 @@ def test_road_yaw_rate_scale_divides_the_yaw_rate_and_its_bound():
     assert state[2] == pytest.approx(scaled.car.yaw_rate / 2.0, rel=1e-6) and abs(state[2]) > 0.1
     assert raw.observation_space["state"].high[2] == pytest.approx(2 * math.pi)
     assert scaled.observation_space["state"].high[2] == pytest.approx(math.pi)
-    assert raw.observation_space["objects"].high[0].tolist() == pytest.approx([1.0, 1.0, 35 / 60, 1.0, 1.0])
-    assert raw.observation_space["objects"].low[0].tolist() == pytest.approx([0.0, -0.25, -35 / 60, 0.0, 0.0])
+    assert (raw.observation_space["objects"].high[0].tolist()
+            == pytest.approx([1.0, 1.0, 35 / 60, 1.0, 1.0]))
+    assert (raw.observation_space["objects"].low[0].tolist()
+            == pytest.approx([0.0, -0.25, -35 / 60, 0.0, 0.0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -3689,23 +4031,28 @@ def test_road_reward_is_001_of_the_speed_along_the_track(monkeypatch):
         assert not (terminated or truncated) and info["speed"] == env.car.vx_world  # along +x
         assert reward == pytest.approx(0.01 * env.car.vx_world, rel=1e-12)
     assert set(info) == {"failure", "speed", "cones_hit", "progress"} and info["failure"] is False
-    assert info["progress"] == pytest.approx(env.car.x, rel=1e-9)  # the arc from the start, the origin
+    # the arc from the start, the origin
+    assert info["progress"] == pytest.approx(env.car.x, rel=1e-9)
     env.car.reset(300.0, 0.0, math.pi / 2, speed=3.0)  # across the road: no speed along it
     _, reward, _, _, info = env.step([0.0, -1.0, -1.0])
     assert abs(info["speed"]) < 1e-12 and abs(reward) < 1e-12
 
 
 def test_road_the_track_direction_is_the_chord_over_the_next_half_metre(monkeypatch):
-    radius = 5.0  # m, a circle (counter-clockwise): the chord turns 0.25 m / radius from the tangent
+    # m, a circle (counter-clockwise): the chord turns 0.25 m / radius from the tangent
+    radius = 5.0
     theta = np.arange(0.0, 2 * math.pi, 0.05 / radius)
-    env, _ = _road_env(countryroad.Track(np.stack([radius * np.cos(theta), radius * np.sin(theta)], 1)), monkeypatch)
+    env, _ = _road_env(countryroad.Track(np.stack([radius * np.cos(theta),
+                                                   radius * np.sin(theta)], 1)), monkeypatch)
     env.car.reset(radius * math.cos(1.0), radius * math.sin(1.0), 1.0 + math.pi / 2, speed=3.0)
     _, reward, terminated, _, info = env.step(ROAD_RELEASED)
     car = env.car
-    phi = math.atan2(car.y, car.x)  # the closest point's angle; the chord's direction is phi + pi/2 + 0.25 / radius
+    # the closest point's angle; the chord's direction is phi + pi/2 + 0.25 / radius
+    phi = math.atan2(car.y, car.x)
     direction = phi + math.pi / 2 + 0.25 / radius
     v_f = car.vx_world * math.cos(direction) + car.vy_world * math.sin(direction)
-    assert not terminated and info["speed"] == pytest.approx(v_f, rel=1e-4) and reward == pytest.approx(0.01 * v_f, rel=1e-4)
+    assert (not terminated and info["speed"] == pytest.approx(v_f, rel=1e-4)
+            and reward == pytest.approx(0.01 * v_f, rel=1e-4))
     assert info["speed"] < 0.999 * math.hypot(car.vx_world, car.vy_world)  # not the tangent
 
 
@@ -3713,12 +4060,14 @@ def test_road_a_hit_cone_costs_02_once_and_leaves_the_observation(monkeypatch):
     env, _ = _road_env(_road_straight(), monkeypatch)
     env.car.reset(500.0, 0.0, 0.0)
     far = np.flatnonzero(np.abs(env.track.cones[:, 0] - 500.0) > 200)
-    hit = [(1.905 + 0.29, 0.0), (1.905 + 0.2, 0.74 + 0.2), (-1.0, -0.74 - 0.29)]  # within 0.3 m of the box
+    # within 0.3 m of the box
+    hit = [(1.905 + 0.29, 0.0), (1.905 + 0.2, 0.74 + 0.2), (-1.0, -0.74 - 0.29)]
     miss = [(1.905 + 0.31, 0.0), (1.905 + 0.22, 0.74 + 0.22), (-1.0, -0.74 - 0.31)]
     for k, (ex, ey) in zip(far, hit + miss):
         _road_place_cone(env, k, ex, ey)
     observation, reward, terminated, _, info = env.step(ROAD_RELEASED)
-    assert reward == pytest.approx(-0.2 * 3, abs=1e-12) and info["cones_hit"] == 3 and not terminated
+    assert (reward == pytest.approx(-0.2 * 3, abs=1e-12) and info["cones_hit"] == 3
+            and not terminated)
     assert not env.cone_alive[far[:3]].any() and env.cone_alive[far[3:6]].all()
     xy = {(round(x * 60, 2), round(y * 60, 2)) for x, y in observation["objects"][:, 1:3].tolist()}
     assert not {(round(x, 2), round(y, 2)) for x, y in hit} & xy
@@ -3744,7 +4093,8 @@ def test_road_leaving_the_road_gives_exactly_minus_one_and_terminates(monkeypatc
         rewards.append(reward)
         if terminated or truncated:
             break
-    assert terminated and not truncated and rewards[-1] == -1.0 and min(rewards[:-1]) > -1.0 and info["failure"]
+    assert (terminated and not truncated and rewards[-1] == -1.0 and min(rewards[:-1]) > -1.0
+            and info["failure"])
 
 
 def test_road_released_pedals_truncate_on_the_51st_idle_step_with_return_0():
@@ -3795,14 +4145,16 @@ def test_road_zero_action_lasts_600_steps_with_return_089(monkeypatch):
 def test_road_bad_actions_raise_and_out_of_range_is_clipped():
     env = CountryRoadEnv()
     env.reset(seed=0)
-    for bad in ([0.0, 1.0], np.zeros((1, 3)), [0.0, float("nan"), 0.0], [float("inf"), 0.0, 0.0], ["a", 0, 0]):
+    for bad in ([0.0, 1.0], np.zeros((1, 3)), [0.0, float("nan"), 0.0], [float("inf"), 0.0, 0.0],
+                ["a", 0, 0]):
         with pytest.raises(ValueError, match="action"):
             env.step(bad)
     a, b, c = CountryRoadEnv(), CountryRoadEnv(), CountryRoadEnv()
     for env in (a, b, c):
         env.reset(seed=5)
     for _ in range(20):  # beyond [-1, 1] clips; +-0.9 is already the dead zone's full pedal
-        first, second, third = a.step([7.0, 3.0, -9.0]), b.step([1.0, 1.0, -1.0]), c.step([1.0, 0.9, -0.9])
+        first, second, third = (a.step([7.0, 3.0, -9.0]), b.step([1.0, 1.0, -1.0]),
+                                c.step([1.0, 0.9, -0.9]))
         assert np.array_equal(first[0]["state"], second[0]["state"]) and first[1] == second[1]
         assert np.array_equal(third[0]["state"], second[0]["state"])
 
@@ -3810,8 +4162,9 @@ def test_road_bad_actions_raise_and_out_of_range_is_clipped():
 def test_road_keywords_and_reset_options_are_validated():
     with pytest.raises(TypeError, match="road_widht"):
         CountryRoadEnv(road_widht=6.0)
-    for name, value in (("dt", 0.0), ("dt", float("nan")), ("time_limit", True), ("idle_time", "5"),
-                        ("idle_speed", -0.1), ("n_objects", 0), ("n_objects", 2.5), ("yaw_rate_scale", 0.0),
+    for name, value in (("dt", 0.0), ("dt", float("nan")), ("time_limit", True),
+                        ("idle_time", "5"), ("idle_speed", -0.1), ("n_objects", 0),
+                        ("n_objects", 2.5), ("yaw_rate_scale", 0.0),
                         ("left_first", "yes"), ("render_mode", "ascii")):
         with pytest.raises(ValueError, match=name):
             CountryRoadEnv(**{name: value})
@@ -3832,13 +4185,15 @@ def test_road_registration_and_the_car():
     env.step([0.3, 1.0, -1.0])
     car = env.unwrapped.car
     assert isinstance(car, countryroad.SimpleModel)
-    for name in ("x", "y", "yaw", "steer", "speed", "yaw_rate", "vx_world", "vy_world", "seen_vx", "seen_vy"):
+    for name in ("x", "y", "yaw", "steer", "speed", "yaw_rate", "vx_world", "vy_world", "seen_vx",
+                 "seen_vy"):
         assert isinstance(getattr(car, name), float), name
     assert car.speed == pytest.approx(_road_body_velocity(car)[0]) and car.speed > 0
     doc = CountryRoadEnv.__doc__
-    sections = ["Description", "Action Space", "Observation Space", "Rewards", "Starting State", "Episode End",
-                "Arguments"]
-    assert [line.strip()[3:] for line in doc.splitlines() if line.strip().startswith("## ")] == sections
+    sections = ["Description", "Action Space", "Observation Space", "Rewards", "Starting State",
+                "Episode End", "Arguments"]
+    assert [line.strip()[3:] for line in doc.splitlines()
+            if line.strip().startswith("## ")] == sections
 
 
 def test_road_render_rgb_array_and_human():
@@ -3849,8 +4204,10 @@ def test_road_render_rgb_array_and_human():
     frame = env.render()
     assert frame.shape == (600, 600, 3) and frame.dtype == np.uint8
     colours = {tuple(c) for c in frame.reshape(-1, 3)[::5]}
-    assert {(95, 95, 100), (70, 125, 60), (40, 90, 255), (255, 210, 0)} <= colours  # road, grass, both cone types
-    assert (200, 30, 30) in {tuple(c) for c in frame[295:305, 295:305].reshape(-1, 3)}  # the car, in the middle
+    # road, grass, both cone types
+    assert {(95, 95, 100), (70, 125, 60), (40, 90, 255), (255, 210, 0)} <= colours
+    # the car, in the middle
+    assert (200, 30, 30) in {tuple(c) for c in frame[295:305, 295:305].reshape(-1, 3)}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert CountryRoadEnv().render() is None

@@ -1,31 +1,39 @@
 #!/usr/bin/env bash
-# The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then on Country Road;
-# then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway; each run 100k steps, checkpointed
-# (with its replay buffer) every 10k and evaluated every 10k (Highway: 20k).
+# The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then
+# on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
+# each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
+# (Highway: 20k).
 #
-#   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one thread each
+#   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one
+#                                      # thread each
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
-#   bash results/campaign.sh collect   # copy the runs' small files into results/*-100k/ (then commit them)
+#   bash results/campaign.sh collect   # copy the runs' small files into results/*-100k/ (then
+#                                      # commit them)
 #
-# Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as a git worktree
-# outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change the running code; the run
-# folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its log.txt. A run found with a checkpoint is
-# resumed, one without is started from step 0 (a new machine starts over), one with agent.pt is done, and so is one
-# whose agent.pt is committed under results/ (`start` copies its small files into $CAMPAIGN). Ctrl-C or
-# SIGTERM to this script's process group stops the runs with a checkpoint each; `start` again continues them.
+# Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
+# a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
+# the running code; the run folders live in $CAMPAIGN (default $HOME/lffds-campaign), each with its
+# log.txt. A run found with a checkpoint is resumed, one without is started from step 0 (a new
+# machine starts over), one with agent.pt is done, and so is one whose agent.pt is committed under
+# results/ (`start` copies its small files into $CAMPAIGN). Ctrl-C or SIGTERM to this script's
+# process group stops the runs with a checkpoint each; `start` again continues them.
 set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
-SMALL=(config.json evals.csv train.csv)  # what results/ keeps of a run, with agent.pt once it is done
-BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here -->"  # in results/<task>-100k/README.md
-# The groups of runs, their commits and evaluation intervals. Parking's LFF-DS and DS started at 8033e5c; Country
-# Road's run from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of 100 rows, so that each evaluation episode
-# depends on its seed alone; training is the same at both). Flat and Positional+DS (Tables II and V) run from 93df418,
-# whose Deep Sets sum runs phi on the present rows alone, alternating tasks seed by seed; Highway's LFF-DS and DS from
-# 3128db9, whose simulator is highway-env's at 2.5x its speed, evaluated every 20k steps (200 episodes; 500 at 100k).
-# The Tables' runs and Highway's alternate: one of each queue, then the next.
-RUNS=()  # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
+# what results/ keeps of a run, with agent.pt once it is done
+SMALL=(config.json evals.csv train.csv)
+# in results/<task>-100k/README.md
+BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here -->"
+# The groups of runs, their commits and evaluation intervals. Parking's LFF-DS and DS started at
+# 8033e5c; Country Road's run from 36c2038, which has 4ba6b9d's evaluation (a fixed batch of 100
+# rows, so that each evaluation episode depends on its seed alone; training is the same at both).
+# Flat and Positional+DS (Tables II and V) run from 93df418, whose Deep Sets sum runs phi on the
+# present rows alone, alternating tasks seed by seed; Highway's LFF-DS and DS from 3128db9, whose
+# simulator is highway-env's at 2.5x its speed, evaluated every 20k steps (200 episodes; 500 at
+# 100k). The Tables' runs and Highway's alternate: one of each queue, then the next.
+# task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
+RUNS=()
 declare -A COMMIT=() EVERY=()  # each run's commit and evaluation interval
 add() { RUNS+=("$1"); COMMIT[$1]=$2; EVERY[$1]=$3; }
 for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
@@ -33,7 +41,9 @@ for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; d
 done; done; done
 tables=() highway=()
 for seed in 0 1 2 3; do
-  for env in parking countryroad; do for ex in flat positional; do tables+=("$env-$ex-s$seed"); done; done
+  for env in parking countryroad; do for ex in flat positional; do
+    tables+=("$env-$ex-s$seed")
+  done; done
   for ex in lffds ds; do highway+=("highway-$ex-s$seed"); done
 done
 for k in "${!tables[@]}"; do
@@ -41,12 +51,16 @@ for k in "${!tables[@]}"; do
   if [ "$k" -lt ${#highway[@]} ]; then add "${highway[k]}" 3128db9 20000; fi
 done
 
-state() {  # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not started
+# done (here, or its agent.pt committed under results/, as start counts it) | at step N | not
+# started
+state() {
   local dir=$CAMPAIGN/$1
   if [ -f "$dir/agent.pt" ] || [ -f "$REPO/results/${1%%-*}-100k/$1/agent.pt" ]; then echo done
   elif [ -f "$dir/evals.csv" ]; then
     local step= ev
-    if [ -f "$dir/train.csv" ]; then step=$(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1); fi
+    if [ -f "$dir/train.csv" ]; then
+      step=$(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1)
+    fi
     ev=$(tail -n +2 "$dir/evals.csv" | tail -1 | cut -d, -f1,3)
     echo "at step ${step:-0} (last episode end); last evaluation (step,return): ${ev:-none}"
   else echo "not started"; fi
@@ -55,7 +69,9 @@ state() {  # done (here, or its agent.pt committed under results/, as start coun
 main() {  # parsed whole before it runs: editing this file cannot change a campaign in progress
 case ${1:-} in
 start)
-  [ $# -eq 1 ] || { echo "campaign.sh start takes no argument: each task's commit is COMMIT in $0" >&2; exit 2; }
+  [ $# -eq 1 ] || {
+    echo "campaign.sh start takes no argument: each task's commit is COMMIT in $0" >&2; exit 2
+  }
   mkdir -p "$CAMPAIGN"
   for run in "${RUNS[@]}"; do  # a run finished and committed on another machine is done here too
     kept=$REPO/results/${run%%-*}-100k/$run
@@ -63,47 +79,63 @@ start)
       mkdir -p "$CAMPAIGN/$run"; (cd "$kept" && cp "${SMALL[@]}" agent.pt "$CAMPAIGN/$run/"); fi
   done
   for commit in $(printf '%s\n' "${COMMIT[@]}" | sort -u); do
-    [ -d "$CAMPAIGN/code-$commit" ] || git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
+    [ -d "$CAMPAIGN/code-$commit" ] ||
+      git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
-  for run in "${RUNS[@]}"; do [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[$run]} ${EVERY[$run]}"; done |
+  for run in "${RUNS[@]}"; do
+    [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[$run]} ${EVERY[$run]}"
+  done |
   xargs -P 2 -L 1 sh -c '
     run=$0; every=$2; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
     set -- $(echo "$run" | tr - " ")
     if [ -f "$dir/checkpoint.pt" ]; then
       exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
     fi
-    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps '"$STEPS"' --eval-every "$every" \
-      --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" >> "$dir/log.txt" 2>&1'
+    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps '"$STEPS"' \
+      --eval-every "$every" --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" \
+      >> "$dir/log.txt" 2>&1'
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-26s %s\n' "$run" "$(state "$run")"; done ;;
-collect)  # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between its marks
+# the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
+# its marks
+collect)
   for task in parking countryroad highway; do
-    compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue  # no run of this task has started
+    # no run of this task has started
+    compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue
     readme=$REPO/results/$task-100k/README.md
     mkdir -p "$(dirname "$readme")"
-    old=$(cat "$readme" 2>/dev/null || true)  # the rates of runs finished on another machine (no log.txt here)
+    # the rates of runs finished on another machine (no log.txt here)
+    old=$(cat "$readme" 2>/dev/null || true)
     block=$({
-      echo "$BEGIN"; echo; echo "The runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`):"; echo
-      echo "| run | state | commit | hardware | rate of its last progress line |"; echo "|---|---|---|---|---|"
+      echo "$BEGIN"; echo
+      echo "The runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`):"; echo
+      echo "| run | state | commit | hardware | rate of its last progress line |"
+      echo "|---|---|---|---|---|"
       for run in "${RUNS[@]}"; do
         [ "${run%%-*}" = "$task" ] || continue
         src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
         if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |"; continue; fi
         mkdir -p "$dst"
-        # a run started again on a new machine leaves a further-evaluated committed copy as it is until it is as far
-        if [ ! -f "$dst/evals.csv" ] || [ "$(wc -l < "$src/evals.csv")" -ge "$(wc -l < "$dst/evals.csv")" ]; then
+        # a run started again on a new machine leaves a further-evaluated committed copy as it is
+        # until it is as far
+        if [ ! -f "$dst/evals.csv" ] ||
+             [ "$(wc -l < "$src/evals.csv")" -ge "$(wc -l < "$dst/evals.csv")" ]; then
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
         fi
         if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
-        info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print((c.get("commit") or "?")[:7],
-          "|", c.get("hardware") or "?")' "$src/config.json")
-        if [ -f "$src/log.txt" ]; then rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" | tail -1 || true)
-        else rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true); fi
+        info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print(
+          (c.get("commit") or "?")[:7], "|", c.get("hardware") or "?")' "$src/config.json")
+        if [ -f "$src/log.txt" ]; then
+          rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" | tail -1 || true)
+        else
+          rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true)
+        fi
         echo "| $run | $(state "$run") | $info | ${rate:-} |"
       done
       echo; echo "$END"; })
-    # the block between the marks is replaced, the rest of README.md kept; a new README.md is the block alone
+    # the block between the marks is replaced, the rest of README.md kept; a new README.md is the
+    # block alone
     python3 -c 'import sys
 path, task, begin, end, block = sys.argv[1:]
 try:
@@ -113,10 +145,11 @@ except FileNotFoundError:
 if begin not in text or end not in text:
     sys.exit(f"{path}: no {begin!r} ... {end!r} to put the states between")
 head, rest = text.split(begin, 1)
-open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' "$readme" "$task" "$BEGIN" "$END" "$block"
+open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
+      "$readme" "$task" "$BEGIN" "$END" "$block"
   done ;;
 *)
-  sed -n '2,14p' "$0"; exit 2 ;;
+  sed -n '2,19p' "$0"; exit 2 ;;
 esac
 }
 main "$@"

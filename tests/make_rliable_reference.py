@@ -1,15 +1,18 @@
-"""Writes tests/data/rliable_poi.json: rliable's probability of improvement P(X > Y) (Agarwal et al. 2021) and its
-stratified-bootstrap 95 % interval on made-up scores, the figures lffds's report must reproduce.
+"""Writes tests/data/rliable_poi.json: rliable's probability of improvement P(X > Y) (Agarwal et
+al. 2021) and its stratified-bootstrap 95 % interval on made-up scores, the figures lffds's report
+must reproduce.
 
 rliable is not a dependency of lffds; to remake the data (from the repository root, a few seconds):
 
-    pip install rliable "pandas<3"         # by hand; never in requirements.txt (arch 7.2 fails to import beside pandas 3)
+    pip install rliable "pandas<3"         # by hand; never in requirements.txt (arch 7.2 fails to
+import beside pandas 3)
     python tests/make_rliable_reference.py
 
-Each case: the runs' final scores of agents X and Y on one task (ties, unequal run counts, equal samples, one agent
-above the other in every run), rliable's `metrics.probability_of_improvement` of them, and the percentile interval of
-`library.get_interval_estimates` with X's and Y's runs resampled independently (`StratifiedIndependentBootstrap`),
-REPS resamples from `numpy.random.RandomState(0)`.
+Each case: the runs' final scores of agents X and Y on one task (ties, unequal run counts, equal
+samples, one agent above the other in every run), rliable's `metrics.probability_of_improvement` of
+them, and the percentile interval of `library.get_interval_estimates` with X's and Y's runs
+resampled independently (`StratifiedIndependentBootstrap`), REPS resamples from
+`numpy.random.RandomState(0)`.
 """
 import json
 from pathlib import Path

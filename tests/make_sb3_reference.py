@@ -1,17 +1,20 @@
-"""Writes tests/data/sb3_sac_<extractor>.npz: what Stable-Baselines3's own SAC.train() does from our initial weights.
+"""Writes tests/data/sb3_sac_<extractor>.npz: what Stable-Baselines3's own SAC.train() does from
+our initial weights.
 
-The paper's tables were produced by SB3's SAC (1.7; its train() is, line for line, that of SB3 2.x), so ours must
-update as SB3's does, number for number. This script hosts our extractor as SB3's features extractor, copies our
-initial weights into SB3's actor, critic and target critic, and runs SB3's `SAC.train(gradient_steps=1)` on batches
-of real Parking transitions, with the same torch seed before each update as the test gives ours
-(test_lffds.py, "SAC as Stable-Baselines3's"). SB3 is not a dependency of lffds; to remake the data:
+The paper's tables were produced by SB3's SAC (1.7; its train() is, line for line, that of SB3
+2.x), so ours must update as SB3's does, number for number. This script hosts our extractor as
+SB3's features extractor, copies our initial weights into SB3's actor, critic and target critic,
+and runs SB3's `SAC.train(gradient_steps=1)` on batches of real Parking transitions, with the same
+torch seed before each update as the test gives ours (test_lffds.py, "SAC as Stable-Baselines3's").
+SB3 is not a dependency of lffds; to remake the data:
 
     pip install stable-baselines3          # by hand; never in requirements.txt
     python tests/make_sb3_reference.py     # from the repository root, ~1 min
 
-The file holds the transitions, the batches' indices and seeds, the SHA-256 of our initial weights (the test makes
-them again from the seed and checks it), and SB3's losses, entropy coefficient and parameters after the first and
-after the last of UPDATES updates, and how far SB3 moves from itself over UPDATES updates when only the noise differs.
+The file holds the transitions, the batches' indices and seeds, the SHA-256 of our initial weights
+(the test makes them again from the seed and checks it), and SB3's losses, entropy coefficient and
+parameters after the first and after the last of UPDATES updates, and how far SB3 moves from itself
+over UPDATES updates when only the noise differs.
 """
 import hashlib
 import sys
@@ -40,7 +43,8 @@ def config(extractor):
 
 
 def initial_sac(extractor):
-    """Our SAC as a run of this config starts it (Trainer: torch.manual_seed(seed), then make_sac)."""
+    """Our SAC as a run of this config starts it (Trainer: torch.manual_seed(seed), then
+    make_sac)."""
     cfg = config(extractor)
     env = lffds.make_env(cfg.env)
     torch.manual_seed(cfg.seed)
@@ -55,12 +59,14 @@ def weights_sha256(sac):
 
 
 def trained_parameters(sac):
-    """The trained parameters, actor then critic, in SB3's order (the same as ours): the file's `params_*` order."""
+    """The trained parameters, actor then critic, in SB3's order (the same as ours): the file's
+    `params_*` order."""
     return [p.detach().clone() for p in (*sac.actor.parameters(), *sac.critic.parameters())]
 
 
 def transitions(n, seed=SEED):
-    """n transitions of uniform random driving on Parking, as numpy arrays (episodes restart on their end)."""
+    """n transitions of uniform random driving on Parking, as numpy arrays (episodes restart on
+    their end)."""
     env, rng = lffds.make_env(ENV), np.random.default_rng(seed)
     keys = ("objects", "state")
     arrays = {k: [] for k in ("obs.objects", "obs.state", "action", "reward", "next.objects", "next.state",
@@ -80,7 +86,8 @@ def transitions(n, seed=SEED):
 
 
 def batch(data, k):
-    """Update k's batch as ReplayBuffer.sample makes it: (obs, action, reward, next_obs, terminated) tensors."""
+    """Update k's batch as ReplayBuffer.sample makes it: (obs, action, reward, next_obs,
+    terminated) tensors."""
     idx = data["batches"][k]
     obs = {k: data["obs." + k][idx] for k in ("objects", "state")}
     next_obs = {k: data["next." + k][idx] for k in ("objects", "state")}
