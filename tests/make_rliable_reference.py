@@ -37,16 +37,17 @@ def main():
     import rliable
     from rliable import library, metrics
 
-    out = {"rliable_version": rliable.__version__ if hasattr(rliable, "__version__") else "1.2.0", "reps": REPS,
-           "confidence": 0.95, "cases": {}}
+    version = rliable.__version__ if hasattr(rliable, "__version__") else "1.2.0"
+    out = {"rliable_version": version, "reps": REPS, "confidence": 0.95, "cases": {}}
     for name, (x, y) in CASES.items():
         scores = (np.array(x)[:, None], np.array(y)[:, None])  # (runs, one task)
         points, intervals = library.get_interval_estimates(
-            {name: scores}, metrics.probability_of_improvement, reps=REPS, confidence_interval_size=0.95,
-            random_state=np.random.RandomState(0))
+            {name: scores}, metrics.probability_of_improvement, reps=REPS,
+            confidence_interval_size=0.95, random_state=np.random.RandomState(0))
         out["cases"][name] = {"x": x, "y": y, "point": float(points[name]),
                               "interval": [float(v) for v in np.ravel(intervals[name])]}
-        print(f"{name}: P(X > Y) = {float(points[name]):.4f}, 95 % interval {np.ravel(intervals[name])}")
+        print(f"{name}: P(X > Y) = {float(points[name]):.4f}, "
+              f"95 % interval {np.ravel(intervals[name])}")
     path = ROOT / "tests" / "data" / "rliable_poi.json"
     path.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
     print(f"wrote {path.relative_to(ROOT)}")

@@ -28,10 +28,12 @@ sys.path.insert(0, str(ROOT))
 import lffds  # noqa: E402
 
 CASES = ("lffds", "ds", "flat")
-ENV, SEED = "parking", 0  # Config's defaults otherwise: Parking's networks, lr, gamma, tau, batch size
+# Config's defaults otherwise: Parking's networks, lr, gamma, tau, batch size
+ENV, SEED = "parking", 0
 POOL, UPDATES = 512, 20  # transitions of random driving; updates, each on a batch drawn from them
 UPDATE_SEEDS = 1000 + np.arange(UPDATES)  # torch seed before update k, for ours and SB3's alike
-OTHER_NOISE_SEEDS = 5000 + np.arange(UPDATES)  # SB3 again with other noise: the distance "SB3 from itself"
+# SB3 again with other noise: the distance "SB3 from itself"
+OTHER_NOISE_SEEDS = 5000 + np.arange(UPDATES)
 
 
 def data_path(extractor):
@@ -69,8 +71,8 @@ def transitions(n, seed=SEED):
     their end)."""
     env, rng = lffds.make_env(ENV), np.random.default_rng(seed)
     keys = ("objects", "state")
-    arrays = {k: [] for k in ("obs.objects", "obs.state", "action", "reward", "next.objects", "next.state",
-                              "terminated")}
+    arrays = {k: [] for k in ("obs.objects", "obs.state", "action", "reward", "next.objects",
+                              "next.state", "terminated")}
     obs, _ = env.reset(seed=seed)
     for _ in range(n):
         action = rng.uniform(-1.0, 1.0, 2).astype(np.float32)
@@ -91,8 +93,9 @@ def batch(data, k):
     idx = data["batches"][k]
     obs = {k: data["obs." + k][idx] for k in ("objects", "state")}
     next_obs = {k: data["next." + k][idx] for k in ("objects", "state")}
-    return tuple(lffds.to_torch(x, "cpu") for x in (obs, data["action"][idx], data["reward"][idx], next_obs,
-                                                     data["terminated"][idx]))
+    return tuple(lffds.to_torch(x, "cpu")
+                 for x in (obs, data["action"][idx], data["reward"][idx], next_obs,
+                           data["terminated"][idx]))
 
 
 def sb3_model(sac, env, extractor):
@@ -112,14 +115,16 @@ def sb3_model(sac, env, extractor):
 
     cfg = config(extractor)
     model = SB3SAC("MultiInputPolicy", env, learning_rate=cfg.lr, buffer_size=1, learning_starts=0,
-                   batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma, ent_coef=f"auto_{cfg.init_alpha}",
-                   target_entropy="auto", device="cpu",
-                   policy_kwargs=dict(features_extractor_class=Hosted, features_extractor_kwargs=dict(name=extractor),
+                   batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
+                   ent_coef=f"auto_{cfg.init_alpha}", target_entropy="auto", device="cpu",
+                   policy_kwargs=dict(features_extractor_class=Hosted,
+                                      features_extractor_kwargs=dict(name=extractor),
                                       net_arch=list(cfg.hidden), share_features_extractor=False,
                                       optimizer_kwargs=dict(fused=True)))
     model.set_logger(configure(None, []))
     with torch.no_grad():
-        for ours, theirs in ((sac.actor, model.actor), (sac.critic, model.critic), (sac.critic, model.critic_target)):
+        for ours, theirs in ((sac.actor, model.actor), (sac.critic, model.critic),
+                             (sac.critic, model.critic_target)):
             pairs = list(zip(ours.parameters(), theirs.parameters(), strict=True))
             for a, b in pairs:
                 assert a.shape == b.shape, (a.shape, b.shape)
@@ -135,8 +140,9 @@ def sb3_updates(model, data, seeds):
     losses = []
     for k, seed in enumerate(seeds):
         obs, action, reward, next_obs, terminated = batch(data, k)
-        samples = DictReplayBufferSamples(observations=obs, actions=action, next_observations=next_obs,
-                                          dones=terminated[:, None], rewards=reward[:, None])
+        samples = DictReplayBufferSamples(observations=obs, actions=action,
+                                          next_observations=next_obs, dones=terminated[:, None],
+                                          rewards=reward[:, None])
         model.replay_buffer.sample = lambda *args, **kwargs: samples
         torch.manual_seed(int(seed))
         model.train(gradient_steps=1, batch_size=len(action))
@@ -156,7 +162,8 @@ def distance(a, b):
 def main():
     torch.set_num_threads(1)  # the test runs with one thread too: the same summation order
     pool = transitions(POOL)
-    pool["batches"] = np.random.default_rng(SEED).integers(0, POOL, size=(UPDATES, lffds.Config.batch_size))
+    pool["batches"] = np.random.default_rng(SEED).integers(0, POOL,
+                                                           size=(UPDATES, lffds.Config.batch_size))
     for extractor in CASES:
         sac, env = initial_sac(extractor)
         model = sb3_model(sac, env, extractor)
@@ -167,7 +174,8 @@ def main():
         other = sb3_model(initial_sac(extractor)[0], env, extractor)
         sb3_updates(other, pool, OTHER_NOISE_SEEDS)
         spread = distance(after_last, parameters_of(other))
-        out = {**pool, "update_seeds": UPDATE_SEEDS, "initial_sha256": np.array(weights_sha256(sac)),
+        out = {**pool, "update_seeds": UPDATE_SEEDS,
+               "initial_sha256": np.array(weights_sha256(sac)),
                "losses": np.concatenate([first, rest]), "sb3_vs_sb3_other_noise": np.array(spread),
                "sb3_version": np.array(__import__("stable_baselines3").__version__),
                "torch_version": np.array(torch.__version__)}
@@ -175,7 +183,8 @@ def main():
             for i, p in enumerate(params):
                 out[f"params_{tag}_{i}"] = p.numpy()
         np.savez_compressed(data_path(extractor), **out)
-        print(f"{data_path(extractor).relative_to(ROOT)}: {data_path(extractor).stat().st_size / 1e6:.1f} MB, "
+        path = data_path(extractor)
+        print(f"{path.relative_to(ROOT)}: {path.stat().st_size / 1e6:.1f} MB, "
               f"SB3 from itself under other noise after {UPDATES} updates: {spread:.4g}")
 
 
