@@ -2491,6 +2491,11 @@ def highway_env_rate(seed, seconds):
 
 REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road",
                "parking": "Parking"}  # Table II's columns
+# the tasks whose failure rate and mean speed the report follows over training (Fig. 5), and what
+# their failure is
+DRIVING_ENVS = {"countryroad": "Country Road", "highway": "Highway"}
+DRIVING_ENVS_FAILURE = {"countryroad": "failure rate",
+                        "highway": "failure rate (a collision or off the road)"}
 REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS",
                  "siren": "SIREN+DS", "lffds": "LFF-DS"}  # the tables' rows, in order
 # a new one, by its name, last
@@ -2755,9 +2760,10 @@ def _curve_table(groups, metric, decimals):
 
 def report(paths, out_dir, n_boot=50_000, seed=0):
     """Tables II, IV, V and the data of Fig. 4-6 of the runs under `paths` in out_dir/report.md
-    (returned) with the figures fig4_return.png, fig5_countryroad.png (Country Road runs),
-    fig6_bcut.png (one extractor at several b_cut). Cells: IQM over runs [95 % CI] (n runs,
-    evaluation step(s)); n_boot and seed set every cell's bootstrap."""
+    (returned) with the figures fig4_return.png, fig5_countryroad.png and fig5_highway.png
+    (failure rate and mean speed of Country Road's and Highway's runs), fig6_bcut.png (one
+    extractor at several b_cut). Cells: IQM over runs [95 % CI] (n runs, evaluation step(s));
+    n_boot and seed set every cell's bootstrap."""
     _check("n_boot", n_boot, isinstance(n_boot, int) and 0 < n_boot <= 10**7,
            "a positive integer, at most 10^7")
     runs = load_runs(paths)
@@ -2772,7 +2778,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
         g["final"] = {m: _cell([(r["evals"]["step"][-1], r["evals"][m][-1]) for r in g["runs"]],
                                n_boot, seed)
                       for m in metrics}  # each run's last evaluation
-        metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] == "countryroad")
+        metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] in DRIVING_ENVS)
         g["curve"] = {m: _curve(g["runs"], m, n_boot, seed) for m in metrics}
     colours = {label: f"C{i % 10}" for i, label in
                enumerate(dict.fromkeys(g["label"]
@@ -2804,17 +2810,18 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     _plot_curve_panels(panels, colours, out_dir / "fig4_return.png")
     figures = ["fig4_return.png"]
 
-    road = [g for g in groups if g["env"] == "countryroad"]
-    if road:
+    for env, name in DRIVING_ENVS.items():  # Fig. 5 is Country Road's; Highway's is alike
+        road = [g for g in groups if g["env"] == env]
+        if not road:
+            continue
         panels = []
-        for metric, title, d in (("failure_rate", "failure rate", 3),
+        for metric, title, d in (("failure_rate", DRIVING_ENVS_FAILURE[env], 3),
                                  ("speed_mean", "mean velocity [m/s]", 2)):
-            text += ["", f"## Fig. 5 data: {title} over training, Country Road", "",
+            text += ["", f"## Fig. 5 data: {title} over training, {name}", "",
                      _curve_table(road, metric, d)]
-            panels.append(("Country Road", title,
-                           [(g["label"], g["curve"][metric]) for g in road]))
-        _plot_curve_panels(panels, colours, out_dir / "fig5_countryroad.png")
-        figures.append("fig5_countryroad.png")
+            panels.append((name, title, [(g["label"], g["curve"][metric]) for g in road]))
+        _plot_curve_panels(panels, colours, out_dir / f"fig5_{env}.png")
+        figures.append(f"fig5_{env}.png")
 
     sweeps = [g for g in groups if g["split"] and g["b_cut"] is not None]
     if sweeps:

@@ -1627,8 +1627,8 @@ AGENT_BEING_REMADE = {
 
 
 def test_every_finished_campaign_run_has_its_agent_committed():
-    """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step has
-    its agent.pt tracked by git (`campaign.sh start` trains a run without one again), and
+    """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step
+    has its agent.pt tracked by git (`campaign.sh start` trains a run without one again), and
     .gitignore lets a run's agent.pt and the shipped actors through, but no checkpoint."""
     try:
         tracked = subprocess.run(["git", "-C", str(HERE), "ls-files", "-z", "--", "results"],
@@ -2094,6 +2094,35 @@ def test_report_tables_match_independent_iqm(tmp_path):
     speed = table(text, "Fig. 5 data: mean velocity [m/s] over training, Country Road")
     assert parse(speed["300k"]["LFF-DS"])[0] == pytest.approx(trimmed([12.0, 13.0, 14.0]))
 
+
+
+def test_report_follows_highways_failure_rate_and_speed_over_training(tmp_path):
+    """Highway's runs get Fig. 5's curves as Country Road's do: the failure rate (a collision or
+    off the road) and the mean speed at every evaluation, each cell the IQM over the runs."""
+    root = tmp_path / "runs"
+    grid = [20_000, 40_000, 60_000, 80_000, 100_000]
+    for ex, speeds in (("lffds", [20.0, 22.0, 21.0, 25.0]), ("ds", [19.0, 18.0, 23.0, 20.0])):
+        for seed, speed in enumerate(speeds):
+            write_run(root, f"{ex}_{seed}", "highway", ex, seed,
+                      {s: 30.0 + seed + i for i, s in enumerate(grid)}, steps=100_000,
+                      b_cut=3.0, speed=speed)
+    out = tmp_path / "out"
+    text = report(root, out, n_boot=2000)
+    assert (out / "fig5_highway.png").stat().st_size > 0
+    assert not (out / "fig5_countryroad.png").exists()
+    failure = table(text, "Fig. 5 data: failure rate (a collision or off the road) over training, "
+                          "Highway")
+    speed = table(text, "Fig. 5 data: mean velocity [m/s] over training, Highway")
+    assert list(failure) == list(speed) == ["20k", "40k", "60k", "80k", "100k"]
+    for i, step in enumerate(failure):
+        # write_run: evaluation i of every run has failure rate 0.5 / (i + 1), speed its own + i
+        assert parse(failure[step]["LFF-DS"])[0] == pytest.approx(0.5 / (i + 1), abs=6e-4)
+        for agent, speeds in (("LFF-DS", [20.0, 22.0, 21.0, 25.0]),
+                              ("DS", [19.0, 18.0, 23.0, 20.0])):
+            point, low, high, where = parse(speed[step][agent])
+            assert where == "n=4" and point == pytest.approx(trimmed(speeds) + i, abs=0.006)
+            assert min(speeds) + i - 0.006 <= low <= point <= high <= max(speeds) + i + 0.006
+    assert "Country Road" not in text.split("## Fig. 5")[1]
 
 def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
     """The report's P(X > Y) of each pair the paper compares, against a count over every pair of
