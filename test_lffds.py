@@ -1619,11 +1619,7 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
 
 # Finished campaign runs whose agent.pt is being made again, with the reason; an entry must go once
 # the agent is committed (the test below fails while one stays).
-AGENT_BEING_REMADE = {
-    # never committed (`.gitignore` had *.pt); run again from 36c2038, its rows equal the committed
-    # ones so far
-    "results/countryroad-100k/countryroad-ds-s0",
-}
+AGENT_BEING_REMADE = set()
 
 
 def test_every_finished_campaign_run_has_its_agent_committed():
