@@ -1534,7 +1534,7 @@ class Trainer(Hooks):
         self.check_weights_finite()
         step = self.learner.step
         n = self.cfg.final_eval_episodes if step == self.cfg.steps else self.cfg.eval_episodes
-        self.evaluating = True
+        self.evaluating, t0 = True, time.perf_counter()
         with contextlib.suppress(KeyboardInterrupt):
             row = evaluate(self.learner.agent, self.eval_envs, n, self.cfg.eval_seed, self.device,
                            step)
@@ -1544,6 +1544,11 @@ class Trainer(Hooks):
                                for v in map(row.get, EVAL_HEADER)])  # steps exact
             self.last_eval = float(row["return_mean"])
             self.eval_step = step
+            # what the evaluation cost, so that a log splits a run's time into training and it
+            seconds = time.perf_counter() - t0
+            episodes = f"{n:,} episode{'s' * (n != 1)}"
+            print(f"evaluation at step {step:,}: {episodes} in {seconds:.1f} s, return "
+                  f"{self.last_eval:.2f}", file=sys.stderr, flush=True)
 
     def end_episode(self, episode, info):
         """The ended episode's train.csv row; a checkpoint when checkpoint_every steps have passed

@@ -775,6 +775,19 @@ def finished_run(tmp_path_factory):
     return out
 
 
+
+def test_each_evaluation_logs_what_it_cost(tmp_path):
+    """A line on stderr for every evaluation row, with its episodes, seconds and return, so that
+    a run's log splits its time into training and evaluation."""
+    _, _, err = run_cli(*MINI, "--steps", "100", "--final-eval-episodes", "2", "--out",
+                        tmp_path / "run")
+    rows = read_csv(tmp_path / "run" / "evals.csv")
+    lines = re.findall(r"evaluation at step ([0-9,]+): (\d+) episodes? in ([0-9.]+) s, "
+                       r"return (-?[0-9.]+)\n", err)
+    assert [(int(s.replace(",", "")), int(n)) for s, n, _, _ in lines] == [(50, 1), (100, 2)]
+    assert [r for *_, r in lines] == [f"{float(row['return_mean']):.2f}" for row in rows]
+    assert "1 episode in" in err and "2 episodes in" in err
+
 @pytest.fixture(scope="module")
 def stopped_run(tmp_path_factory):
     """A MINI run of 100 steps that SIGINT stopped at step 70; copy it before changing it."""
