@@ -2731,6 +2731,8 @@ def _improvement_table(groups, n_boot, seed):
                                            for r in g["runs"]
                                            if math.isfinite(r["evals"]["return_mean"][-1])]
               for g in groups if not g["split"]}  # each run's last evaluation
+    curves = {(g["env"], g["extractor"]): dict(g["curve"]["return_mean"])
+              for g in groups if not g["split"]}
     rows = []
     for env in REPORT_ENVS:
         for x, y in IMPROVEMENT_PAIRS:
@@ -2743,15 +2745,29 @@ def _improvement_table(groups, n_boot, seed):
                          f"{_steps_label(min(steps), max(steps))}")
                 rows.append([REPORT_ENVS[env], f"{REPORT_AGENTS[x]} > {REPORT_AGENTS[y]}",
                              f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})",
-                             "yes" if low > 0.5 else "no"])
+                             "yes" if low > 0.5 else "no",
+                             _intervals_apart(curves[env, x], curves[env, y])])
     if not rows:
         return []
     return ["", "## Probability of improvement, final evaluation return", "",
             "P(X > Y): the chance that a run of X ends above a run of Y, ties counting half "
             "(Agarwal et al. 2021), [95 % percentile interval, X's and Y's runs resampled "
             f"independently, {n_boot} resamples, seed {seed}]. "
-            "X is significantly better than Y where the interval lies above 0.5.", "",
-            _markdown_table(["Env", "X > Y", "P(X > Y) [95 % CI]", "interval above 0.5"], rows)]
+            "X is significantly better than Y where the interval lies above 0.5. The last column "
+            "is the weaker test, over training: the evaluations at which the two IQM intervals "
+            "of the return (Fig. 4's data) do not overlap.", "",
+            _markdown_table(["Env", "X > Y", "P(X > Y) [95 % CI]", "interval above 0.5",
+                             "IQM intervals apart"], rows)]
+
+
+def _intervals_apart(x, y):
+    """Where two curves' ({step: cell}) IQM intervals do not overlap: 'X above at 30k, 60k; below
+    at none (of 10 evaluations)', over the steps both have."""
+    shared = sorted(set(x) & set(y))
+    above = [_steps_label(s) for s in shared if x[s]["low"] > y[s]["high"]]
+    below = [_steps_label(s) for s in shared if x[s]["high"] < y[s]["low"]]
+    return (f"X above at {', '.join(above) or 'none'}; below at {', '.join(below) or 'none'} "
+            f"(of {len(shared)} evaluations)")
 
 
 def _curve_table(groups, metric, decimals):

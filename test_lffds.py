@@ -2133,6 +2133,22 @@ def test_report_follows_highways_failure_rate_and_speed_over_training(tmp_path):
             assert min(speeds) + i - 0.006 <= low <= point <= high <= max(speeds) + i + 0.006
     assert "Country Road" not in text.split("## Fig. 5")[1]
 
+
+def test_report_names_the_evaluations_where_two_agents_intervals_are_apart(tmp_path):
+    """Beside P(X > Y), the evaluations at which the IQM intervals of X and Y do not overlap: X's
+    four runs end every run of Y's above at 100k, equal at 200k, below at 300k."""
+    root = tmp_path / "runs"
+    for seed in range(4):
+        d = 0.1 * seed
+        write_run(root, f"lffds_{seed}", "parking", "lffds", seed,
+                  {100_000: 5.0 + d, 200_000: 3.0 + d, 300_000: 1.0 + d})
+        write_run(root, f"ds_{seed}", "parking", "ds", seed,
+                  {100_000: 1.0 + d, 200_000: 3.0 + d, 300_000: 5.0 + d})
+    rows = table(report(root, tmp_path / "out", n_boot=2000), "Probability of improvement", key=1)
+    assert rows["LFF-DS > DS"]["IQM intervals apart"] == (
+        "X above at 100k; below at 300k (of 3 evaluations)")
+    assert parse(rows["LFF-DS > DS"]["P(X > Y) [95 % CI]"])[0] == 0.0  # every final below
+
 def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
     """The report's P(X > Y) of each pair the paper compares, against a count over every pair of
     final returns."""
