@@ -2498,9 +2498,8 @@ REPORT_ENVS = {"highway": "Highway", "countryroad": "Country Road",
                "parking": "Parking"}  # Table II's columns
 # the tasks whose failure rate and mean speed the report follows over training (Fig. 5), and what
 # their failure is
-DRIVING_ENVS = {"countryroad": "Country Road", "highway": "Highway"}
-DRIVING_ENVS_FAILURE = {"countryroad": "failure rate",
-                        "highway": "failure rate (a collision or off the road)"}
+FAILURE_TITLES = {"countryroad": "failure rate",
+                  "highway": "failure rate (a collision or off the road)"}
 REPORT_AGENTS = {"cnn": "CNN", "flat": "Flat", "ds": "DS", "positional": "Positional+DS",
                  "siren": "SIREN+DS", "lffds": "LFF-DS"}  # the tables' rows, in order
 # a new one, by its name, last
@@ -2799,7 +2798,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
         g["final"] = {m: _cell([(r["evals"]["step"][-1], r["evals"][m][-1]) for r in g["runs"]],
                                n_boot, seed)
                       for m in metrics}  # each run's last evaluation
-        metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] in DRIVING_ENVS)
+        metrics = ["return_mean"] + ["failure_rate", "speed_mean"] * (g["env"] in FAILURE_TITLES)
         g["curve"] = {m: _curve(g["runs"], m, n_boot, seed) for m in metrics}
     colours = {label: f"C{i % 10}" for i, label in
                enumerate(dict.fromkeys(g["label"]
@@ -2831,12 +2830,12 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     _plot_curve_panels(panels, colours, out_dir / "fig4_return.png")
     figures = ["fig4_return.png"]
 
-    for env, name in DRIVING_ENVS.items():  # Fig. 5 is Country Road's; Highway's is alike
-        road = [g for g in groups if g["env"] == env]
+    for env, failure in FAILURE_TITLES.items():  # Fig. 5 is Country Road's; Highway's is alike
+        road, name = [g for g in groups if g["env"] == env], REPORT_ENVS[env]
         if not road:
             continue
         panels = []
-        for metric, title, d in (("failure_rate", DRIVING_ENVS_FAILURE[env], 3),
+        for metric, title, d in (("failure_rate", failure, 3),
                                  ("speed_mean", "mean velocity [m/s]", 2)):
             text += ["", f"## Fig. 5 data: {title} over training, {name}", "",
                      _curve_table(road, metric, d)]

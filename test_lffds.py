@@ -1629,12 +1629,6 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
             "at step 0 (last episode end); last evaluation (step,return): 10000,2.5")
 
 
-
-# Finished campaign runs whose agent.pt is being made again, with the reason; an entry must go once
-# the agent is committed (the test below fails while one stays).
-AGENT_BEING_REMADE = set()
-
-
 def test_every_finished_campaign_run_has_its_agent_committed():
     """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step
     has its agent.pt tracked by git (`campaign.sh start` trains a run without one again), and
@@ -1650,11 +1644,9 @@ def test_every_finished_campaign_run_has_its_agent_committed():
         rows = read_csv(config.parent / "evals.csv")
         if rows and float(rows[-1]["step"]) >= json.loads(config.read_text())["steps"]:
             finished.append(config.parent.relative_to(HERE).as_posix())
-    missing = {run for run in finished if f"{run}/agent.pt" not in tracked}
+    missing = [run for run in finished if f"{run}/agent.pt" not in tracked]
     assert len(finished) >= 16  # Parking's and Country Road's LFF-DS and DS runs at least
-    assert missing == AGENT_BEING_REMADE, (
-        f"finished campaign runs without a committed agent.pt: {sorted(missing)}; "
-        f"AGENT_BEING_REMADE: {sorted(AGENT_BEING_REMADE)}")
+    assert not missing, f"finished campaign runs without a committed agent.pt: {missing}"
     probe = ["results/a-100k/run/agent.pt", "results/a-100k/a-lffds-actor.pt", "runs/a/agent.pt",
              "results/a-100k/run/checkpoint.pt"]
     ignored = subprocess.run(["git", "-C", str(HERE), "check-ignore", "--no-index", *probe],

@@ -29,8 +29,12 @@ for _ in range(2000):
     buf.add(obs, a, r, te, nobs, te or tr)
     obs = env.reset()[0] if te or tr else nobs
 orig_grid = lffds.CNNExtractor.grid
+
+
 def grid_nchw(self, objects):
     return orig_grid(self, objects).contiguous()
+
+
 variants = {}
 for name in ("now", "nchw", "cl_weights"):
     torch.manual_seed(0)
@@ -38,6 +42,8 @@ for name in ("now", "nchw", "cl_weights"):
     if name == "cl_weights":
         ag = ag.to(memory_format=torch.channels_last)
     variants[name] = ag
+
+
 def run(name, n):
     lffds.CNNExtractor.grid = grid_nchw if name == "nchw" else orig_grid
     ag = variants[name]
@@ -45,7 +51,10 @@ def run(name, n):
     for _ in range(n):
         ag.update(buf.sample(cfg.batch_size, "cpu"))
     return (time.process_time() - t) / n
-for name in variants: run(name, 2)
+
+
+for name in variants:  # warm-up
+    run(name, 2)
 times = {k: [] for k in variants}
 for block in range(int(sys.argv[2])):
     for name in variants:
