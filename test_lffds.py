@@ -1653,6 +1653,49 @@ def test_every_finished_campaign_run_has_its_agent_committed():
                              capture_output=True, text=True, timeout=60).stdout.split()
     assert ignored == probe[2:]
 
+
+def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
+    """results/run_cost.py on a made-up log.txt written as Progress writes it (a line a minute,
+    the rate since the segment's start rounded to 0.1), whose training rate and evaluation
+    seconds are known: 12 steps/s, evaluations of 300 s at 20k and 420 s at 40k (the second
+    made twice, a death and a resume at 30,500 between: the later one, 420 s, counts), and the
+    last one at 60k of 1,000 s, after the last line, found from the files' times."""
+    spec = importlib.util.spec_from_file_location("run_cost", HERE / "results" / "run_cost.py")
+    run_cost = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_cost)
+    rate, evals = 12.0, {20000: 300.0, 40000: 420.0, 60000: 1000.0}
+    lines = []
+
+    def segment(start, stop, evals, header):
+        lines.extend([header, f"step {start:,}/60,000 | starting | eval - | episodes 0"])
+        step, t, shown = start, 0.0, 0.0
+        while step < stop:
+            if step in evals and step != 60000:
+                t += evals[step]
+            step, t = step + 1, t + 1 / rate
+            if t - shown >= 60.0:
+                shown = t
+                lines.append(f"step {step:,}/60,000 | {(step - start) / t:.1f} steps/s | ETA 1 "
+                             "min | eval 1.00 | episodes 3")
+        return t - shown  # seconds from the last line to the end
+
+    segment(0, 45000, {20000: 300.0, 40000: 333.0}, "training lffds on highway for 60,000 "
+            "steps on cpu; run folder /x")
+    tail = segment(30500, 60000, evals, "training lffds on highway for 60,000 steps on cpu, "
+                   "resumed at step 30,500; run folder /x")
+    (tmp_path / "log.txt").write_text("\n".join(lines) + "\n")
+    (tmp_path / "config.json").write_text(json.dumps({"eval_every": 20000, "steps": 60000}))
+    (tmp_path / "evals.csv").write_text("step,return_mean\n20000,1\n40000,2\n60000,3\n")
+    (tmp_path / "agent.pt").write_bytes(b"")
+    os.utime(tmp_path / "log.txt", (1e9, 1e9))
+    os.utime(tmp_path / "evals.csv", (1e9 + tail + evals[60000],) * 2)
+    cost = run_cost.cost(tmp_path)
+    assert cost["train_rate"] == pytest.approx(rate, rel=0.01)
+    assert sorted(cost["evals"]) == [20000, 40000, 60000]
+    for step, (seconds, bound) in cost["evals"].items():
+        assert abs(seconds - evals[step]) <= bound + 6.0, (step, seconds, bound)
+        assert bound < 60.0
+
 # =============================================================================================
 # the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS
 # =============================================================================================

@@ -7,8 +7,8 @@
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one
 #                                      # thread each
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
-#   bash results/campaign.sh collect   # copy the runs' small files into results/*-100k/ (then
-#                                      # commit them)
+#   bash results/campaign.sh collect   # copy the runs' small files and logs into
+#                                      # results/*-100k/ (then commit them)
 #
 # Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
 # a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
@@ -122,6 +122,8 @@ collect)
         if [ ! -f "$dst/evals.csv" ] ||
              [ "$(wc -l < "$src/evals.csv")" -ge "$(wc -l < "$dst/evals.csv")" ]; then
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
+          # its rate lines, which results/run_cost.py splits into training and evaluation time
+          if [ -f "$src/log.txt" ]; then cp "$src/log.txt" "$dst/"; fi
         fi
         if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
         info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print(
