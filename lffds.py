@@ -1000,6 +1000,9 @@ def summarise(step, episodes):
         # but its last
         row["speed_mean"] = np.mean([(e.speed_sum - e.info["speed"]) / max(e.length - 1, 1)
                                      for e in episodes])
+    if "offroad" in last[0]:  # Highway's failures split in their two causes (for --eval only)
+        row["collision_rate"] = np.mean([i["crashed"] for i in last])
+        row["offroad_rate"] = np.mean([i["failure"] and not i["crashed"] for i in last])
     if "pose_error" in last[0]:  # Table IV: errors of the final pose, absolute, averaged
         row["dx"], row["dy"], row["dyaw"] = np.abs(np.array([i["pose_error"] for i in last],
                                                             dtype=float)).mean(0)
@@ -1824,6 +1827,8 @@ def eval_command(args, given_options):
     print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: "
           f"return {row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate "
           f"{row['failure_rate']:.2f}"
+          + (f" (collisions {row['collision_rate']:.2f}, off the road {row['offroad_rate']:.2f})"
+             if "collision_rate" in row else "")
           + (f", mean speed {row['speed_mean']:.2f} m/s" if row["speed_mean"] != "" else "")
           + (f", final pose |dx| {row['dx']:.3f} m |dy| {row['dy']:.3f} m |dyaw| "
              f"{row['dyaw']:.2f} deg r_pose {row['r_pose']:.3f}" if row["dx"] != "" else ""))

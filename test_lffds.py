@@ -683,6 +683,29 @@ def test_evaluation_summary_follows_the_originals_definitions():
     assert row["return_mean"] == pytest.approx((-0.7 + 0.7) / 2) and row["failure_rate"] == 0.5
     # every step but the last, as the original
     assert row["speed_mean"] == pytest.approx((15.0 + 4.0) / 2)
+    assert "collision_rate" not in row  # Highway's split alone
+
+
+def test_highway_failures_split_into_collisions_and_leaving_the_road():
+    """Highway's episodes end on a collision or off the road (highway-env's offroad_terminal):
+    the summary splits its failure rate in the two, from the adapter's info at the end of real
+    episodes: one driven off the road at full left steering, one into the traffic ahead at full
+    throttle, one that does nothing and lasts (truncated short)."""
+    episodes = []
+    for action, steps in (([0.0, -1.0], 400), ([1.0, 0.0], 400), ([0.0, 0.0], 3)):
+        env, e = lffds.make_env("highway"), lffds.Episode()
+        env.reset(seed=1)
+        for _ in range(steps):
+            _, reward, terminated, _, info = env.step(np.array(action, np.float32))
+            e.add(reward, info)
+            if terminated:
+                break
+        episodes.append(e)
+    ends = [(e.info["crashed"], e.info["offroad"], e.info["failure"]) for e in episodes]
+    assert ends == [(False, True, True), (True, False, True), (False, False, False)], ends
+    row = lffds.summarise(0, episodes)
+    assert (row["collision_rate"], row["offroad_rate"]) == (1 / 3, 1 / 3)
+    assert row["collision_rate"] + row["offroad_rate"] == row["failure_rate"]
 
 
 def test_an_evaluation_episode_does_not_depend_on_the_episodes_beside_it():
