@@ -7,11 +7,11 @@ A run at a commit from 8ef47fd on logs each evaluation's seconds ("evaluation at
 episodes in S s"); those are taken as they are. Older runs print only their rate lines, one a
 minute: "step A/N | R steps/s" with R = (A - S) / (seconds since the segment started at step S).
 So the time at a line is (A - S) / R; a gap that holds an evaluation (the loop evaluates at the
-top of step E, after the line of step E) lasts its training steps at the rate of the gaps beside it,
-plus the evaluation. R's rounding to 0.1 bounds each such figure, and the script prints the bound.
-The last evaluation is followed by no line: its seconds are the time from log.txt's last write (the
-last rate line) to evals.csv's (its row), less the training steps between them, so they hold only
-while the folder's files are untouched since the run ended.
+top of step E, after the line of step E) lasts its training steps at the rate of the gaps beside
+it, plus the evaluation. R's rounding to 0.1 bounds each such figure, and the script prints the
+bound. The last evaluation is followed by no line: its seconds are the time from log.txt's last
+write (the last rate line) to evals.csv's (its row), less the training steps between them, so they
+hold only while the folder's files are untouched since the run ended.
 """
 import csv
 import json
@@ -21,7 +21,8 @@ import statistics
 import sys
 
 LINE = re.compile(r"^step ([\d,]+)/([\d,]+) \| (?:([\d.]+) steps/s|starting)")
-START = re.compile(r"^training \S+ on \S+ for [\d,]+ steps on \S+?(?:, resumed at step ([\d,]+))?;")
+START = re.compile(r"^training \S+ on \S+ for [\d,]+ steps on \S+?"
+                   r"(?:, resumed at step ([\d,]+))?;")
 LOGGED = re.compile(r"^evaluation at step ([\d,]+): [\d,]+ episodes? in ([\d.]+) s")
 
 
@@ -99,7 +100,8 @@ def main(folders):
         bound_h = sum(b for _, b in c["evals"].values()) / 3600
         print(f"{os.path.basename(os.path.normpath(folder))}: training {c['train_rate']:.1f} "
               f"steps/s, {train_h:.2f} h per {c['steps']:,} steps; evaluations "
-              f"{eval_h:.2f} h +- {bound_h:.2f} ({len(c['evals'])} of them); together {train_h + eval_h:.2f} h")
+              f"{eval_h:.2f} h +- {bound_h:.2f} ({len(c['evals'])} of them); together "
+              f"{train_h + eval_h:.2f} h")
         for step, (seconds, bound) in c["evals"].items():
             print(f"  evaluation at {step:,}: {seconds / 60:.1f} min +- {bound / 60:.1f}")
 
