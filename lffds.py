@@ -2814,7 +2814,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
             "evaluation step(s) behind the cell; final = each run's last evaluation)."]
     skipped = [r for r in runs if not r["evals"]["step"].size]
     if skipped:
-        text += ["", "Left out, no evaluation yet: " + ", ".join(str(r["path"]) for r in skipped)]
+        text += ["", "Left out, no evaluation yet: " + ", ".join(r["path"].name for r in skipped)]
     text += _agent_table(groups, TABLE2_ROWS, "Table II: final evaluation return")
     pose_agents = [g for g in groups if g["env"] == "parking" and g["final"]["dx"]]
     if pose_agents:

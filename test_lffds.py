@@ -2173,8 +2173,11 @@ def test_report_follows_highways_failure_rate_and_speed_over_training(tmp_path):
             write_run(root, f"{ex}_{seed}", "highway", ex, seed,
                       {s: 30.0 + seed + i for i, s in enumerate(grid)}, steps=100_000,
                       b_cut=3.0, speed=speed)
+    write_run(root, "ds_4", "highway", "ds", 4, {}, steps=100_000, b_cut=3.0)  # just started
     out = tmp_path / "out"
     text = report(root, out, n_boot=2000)
+    # named by its folder, not by a path of this machine (report.md is committed)
+    assert "\nLeft out, no evaluation yet: ds_4\n" in text
     assert (out / "fig5_highway.png").stat().st_size > 0
     assert not (out / "fig5_countryroad.png").exists()
     failure = table(text, "Fig. 5 data: failure rate (a collision or off the road) over training, "
