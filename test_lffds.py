@@ -798,7 +798,6 @@ def finished_run(tmp_path_factory):
     return out
 
 
-
 def test_each_evaluation_logs_what_it_cost(tmp_path):
     """A line on stderr for every evaluation row, with its episodes, seconds and return, so that
     a run's log splits its time into training and evaluation."""
@@ -810,6 +809,7 @@ def test_each_evaluation_logs_what_it_cost(tmp_path):
     assert [(int(s.replace(",", "")), int(n)) for s, n, _, _ in lines] == [(50, 1), (100, 2)]
     assert [r for *_, r in lines] == [f"{float(row['return_mean']):.2f}" for row in rows]
     assert "1 episode in" in err and "2 episodes in" in err
+
 
 @pytest.fixture(scope="module")
 def stopped_run(tmp_path_factory):
@@ -1689,12 +1689,12 @@ def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
     rate, evals = 12.0, {20000: 300.0, 40000: 420.0, 60000: 1000.0}
     lines = []
 
-    def segment(start, stop, evals, header):
+    def segment(start, stop, durations, header):
         lines.extend([header, f"step {start:,}/60,000 | starting | eval - | episodes 0"])
         step, t, shown = start, 0.0, 0.0
         while step < stop:
-            if step in evals and step != 60000:
-                t += evals[step]
+            if step in durations and step != 60000:
+                t += durations[step]
             step, t = step + 1, t + 1 / rate
             if t - shown >= 60.0:
                 shown = t
@@ -1718,6 +1718,7 @@ def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
     for step, (seconds, bound) in cost["evals"].items():
         assert abs(seconds - evals[step]) <= bound + 6.0, (step, seconds, bound)
         assert bound < 60.0
+
 
 # =============================================================================================
 # the comparison extractors: Flat, CNN, Positional+DS, SIREN+DS
@@ -2209,6 +2210,7 @@ def test_report_names_the_evaluations_where_two_agents_intervals_are_apart(tmp_p
     assert rows["LFF-DS > DS"]["IQM intervals apart"] == (
         "X above at 100k; below at 300k (of 3 evaluations)")
     assert parse(rows["LFF-DS > DS"]["P(X > Y) [95 % CI]"])[0] == 0.0  # every final below
+
 
 def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
     """The report's P(X > Y) of each pair the paper compares, against a count over every pair of

@@ -77,10 +77,10 @@ def cost(folder):
             steps_trained, seconds_trained = steps_trained + steps, seconds_trained + train
             if step not in evals or evals[step][1]:  # the latest of an evaluation made twice
                 evals[step] = (t - train, bound)
-        last_rates = [g[1] / g[2] for g in gaps[-3:] if g[0] is None]
+        # the last segment's (the one the run ended in): its last line and last minutes' rates
+        last, last_rates = seg[-1][0], [g[1] / g[2] for g in gaps[-3:] if g[0] is None]
     rate = steps_trained / seconds_trained
     if total not in evals and os.path.exists(os.path.join(folder, "agent.pt")):
-        last = seg[-1][0]
         end = os.path.getmtime(os.path.join(folder, "evals.csv"))
         seconds = end - os.path.getmtime(os.path.join(folder, "log.txt"))
         # the steps after the last line, at the rates of its last minutes (their spread the bound)
