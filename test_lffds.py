@@ -1652,6 +1652,25 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
             "at step 0 (last episode end); last evaluation (step,return): 10000,2.5")
 
 
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_start_refuses_a_python_without_the_requirements(tmp_path):
+    """On a new machine without `pip install -r requirements.txt`, `campaign.sh start` went through
+    the whole queue, every run failing at its import; it refuses before making anything. (A stub
+    git as well, so that a start that went on could not add worktrees to this repository.)"""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name in ("python", "git"):
+        (bin_dir / name).write_text("#!/bin/sh\nexit 1\n")
+        (bin_dir / name).chmod(0o755)
+    campaign = tmp_path / "campaign"
+    proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "start"],
+                          env={**os.environ, "CAMPAIGN": str(campaign),
+                               "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"},
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "pip install -r" in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not campaign.exists()
+
+
 def test_every_finished_campaign_run_has_its_agent_committed():
     """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step
     has its agent.pt tracked by git (`campaign.sh start` trains a run without one again), and

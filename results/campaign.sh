@@ -72,6 +72,12 @@ start)
   [ $# -eq 1 ] || {
     echo "campaign.sh start takes no argument: each task's commit is COMMIT in $0" >&2; exit 2
   }
+  # on a new machine, before anything is made: without the requirements every run of the queue
+  # would fail at its import, one after the other
+  python -c 'import numpy, torch, gymnasium, highway_env' 2> /dev/null || {
+    echo "campaign.sh start: python cannot import the requirements; first" \
+      "pip install -r $REPO/requirements.txt" >&2; exit 2
+  }
   mkdir -p "$CAMPAIGN"
   for run in "${RUNS[@]}"; do  # a run finished and committed on another machine is done here too
     kept=$REPO/results/${run%%-*}-100k/$run
