@@ -2747,9 +2747,13 @@ def _improvement_table(groups, n_boot, seed):
                 steps = x_steps + y_steps
                 where = (f"n={len(x_returns)} vs {len(y_returns)}, "
                          f"{_steps_label(min(steps), max(steps))}")
+                # one run's bootstrap interval is its value alone: no test
+                single = [REPORT_AGENTS[a] for a, r in ((x, x_returns), (y, y_returns))
+                          if len(r) < 2]
                 rows.append([REPORT_ENVS[env], f"{REPORT_AGENTS[x]} > {REPORT_AGENTS[y]}",
                              f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})",
-                             "yes" if low > 0.5 else "no",
+                             f"no test: one run of {' and '.join(single)}" if single
+                             else "yes" if low > 0.5 else "no",
                              _intervals_apart(curves[env, x], curves[env, y])])
     if not rows:
         return []
@@ -2759,19 +2763,26 @@ def _improvement_table(groups, n_boot, seed):
             f"independently, {n_boot} resamples, seed {seed}]. "
             "X is significantly better than Y where the interval lies above 0.5. The last column "
             "is the weaker test, over training: the evaluations at which the two IQM intervals "
-            "of the return (Fig. 4's data) do not overlap.", "",
+            "of the return (Fig. 4's data) do not overlap. Neither test is made with a single run "
+            "of an agent, whose interval is its value alone.", "",
             _markdown_table(["Env", "X > Y", "P(X > Y) [95 % CI]", "interval above 0.5",
                              "IQM intervals apart"], rows)]
 
 
 def _intervals_apart(x, y):
     """Where two curves' ({step: cell}) IQM intervals do not overlap: 'X above at 30k, 60k; below
-    at none (of 10 evaluations)', over the steps both have."""
-    shared = sorted(set(x) & set(y))
+    at none (of 10 evaluations)', over the steps both have with two runs or more each (one run's
+    interval is its value alone: no test)."""
+    both = set(x) & set(y)
+    shared = sorted(s for s in both if min(x[s]["n"], y[s]["n"]) >= 2)
+    if not shared:
+        return "no test: one run"
     above = [_steps_label(s) for s in shared if x[s]["low"] > y[s]["high"]]
     below = [_steps_label(s) for s in shared if x[s]["high"] < y[s]["low"]]
+    untested = (f"; {len(both) - len(shared)} with one run untested" if len(shared) < len(both)
+                else "")
     return (f"X above at {', '.join(above) or 'none'}; below at {', '.join(below) or 'none'} "
-            f"(of {len(shared)} evaluations)")
+            f"(of {len(shared)} evaluations{untested})")
 
 
 def _curve_table(groups, metric, decimals):

@@ -2217,17 +2217,20 @@ def test_report_follows_highways_failure_rate_and_speed_over_training(tmp_path):
 
 def test_report_names_the_evaluations_where_two_agents_intervals_are_apart(tmp_path):
     """Beside P(X > Y), the evaluations at which the IQM intervals of X and Y do not overlap: X's
-    four runs end every run of Y's above at 100k, equal at 200k, below at 300k."""
+    four runs end every run of Y's above at 100k, equal at 200k, below at 300k; at 150k, which
+    seed 0 of each has alone, one run's interval is no test."""
     root = tmp_path / "runs"
     for seed in range(4):
         d = 0.1 * seed
         write_run(root, f"lffds_{seed}", "parking", "lffds", seed,
-                  {100_000: 5.0 + d, 200_000: 3.0 + d, 300_000: 1.0 + d})
+                  {100_000: 5.0 + d, **({150_000: 9.0} if seed == 0 else {}), 200_000: 3.0 + d,
+                   300_000: 1.0 + d})
         write_run(root, f"ds_{seed}", "parking", "ds", seed,
-                  {100_000: 1.0 + d, 200_000: 3.0 + d, 300_000: 5.0 + d})
+                  {100_000: 1.0 + d, **({150_000: 0.0} if seed == 0 else {}), 200_000: 3.0 + d,
+                   300_000: 5.0 + d})
     rows = table(report(root, tmp_path / "out", n_boot=2000), "Probability of improvement", key=1)
     assert rows["LFF-DS > DS"]["IQM intervals apart"] == (
-        "X above at 100k; below at 300k (of 3 evaluations)")
+        "X above at 100k; below at 300k (of 3 evaluations; 1 with one run untested)")
     assert parse(rows["LFF-DS > DS"]["P(X > Y) [95 % CI]"])[0] == 0.0  # every final below
 
 
@@ -2248,7 +2251,10 @@ def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
                  / (len(x) * len(y)))
         assert point == pytest.approx(count, abs=0.006) and low <= point <= high
         assert where.startswith(f"n={len(x)} vs {len(y)}")
-        assert rows[pair]["interval above 0.5"] == ("yes" if low > 0.5 else "no")
+        # Flat's one run has an interval of its value alone: neither test is made
+        assert rows[pair]["interval above 0.5"] == (
+            "no test: one run of Flat" if len(y) == 1 else "yes" if low > 0.5 else "no")
+        assert (rows[pair]["IQM intervals apart"] == "no test: one run") == (len(y) == 1)
     # every LFF-DS run ends above every DS run
     assert rows["LFF-DS > DS"]["interval above 0.5"] == "yes"
     assert 6.0 in park["ds"]  # DS > Flat holds a tie, which counts one half
