@@ -1654,9 +1654,10 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_start_refuses_a_python_without_the_requirements(tmp_path):
-    """On a new machine without `pip install -r requirements.txt`, `campaign.sh start` went through
-    the whole queue, every run failing at its import; it refuses before making anything. (A stub
-    git as well, so that a start that went on could not add worktrees to this repository.)"""
+    """On a new machine without `pip install -r requirements.txt`, `campaign.sh start` would go
+    through the whole queue, every run failing at its import; it refuses before making anything.
+    (A stub git as well, so that a start that went on could not add worktrees to this
+    repository.)"""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     for name in ("python", "git"):
