@@ -2516,6 +2516,8 @@ TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", 
 IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"),
                      ("ds", "cnn"), ("positional", "ds"), ("lffds", "positional"), ("siren", "ds"),
                      ("lffds", "siren"))
+# runs an agent needs for a significance test: one run's bootstrap interval is its value alone
+MIN_RUNS_TESTED = 2
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2),
                   ("dyaw", "Δyaw [deg] ↓", 2), ("r_pose", "r_pose ↑", 3),
                   ("failure_rate", "failure rate ↓ (not in the paper's table)", 2))
@@ -2747,9 +2749,8 @@ def _improvement_table(groups, n_boot, seed):
                 steps = x_steps + y_steps
                 where = (f"n={len(x_returns)} vs {len(y_returns)}, "
                          f"{_steps_label(min(steps), max(steps))}")
-                # one run's bootstrap interval is its value alone: no test
                 single = [REPORT_AGENTS[a] for a, r in ((x, x_returns), (y, y_returns))
-                          if len(r) < 2]
+                          if len(r) < MIN_RUNS_TESTED]
                 rows.append([REPORT_ENVS[env], f"{REPORT_AGENTS[x]} > {REPORT_AGENTS[y]}",
                              f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})",
                              f"no test: one run of {' and '.join(single)}" if single
@@ -2771,10 +2772,10 @@ def _improvement_table(groups, n_boot, seed):
 
 def _intervals_apart(x, y):
     """Where two curves' ({step: cell}) IQM intervals do not overlap: 'X above at 30k, 60k; below
-    at none (of 10 evaluations)', over the steps both have with two runs or more each (one run's
-    interval is its value alone: no test)."""
+    at none (of 10 evaluations)', over the steps both have with MIN_RUNS_TESTED runs or more
+    each."""
     both = set(x) & set(y)
-    shared = sorted(s for s in both if min(x[s]["n"], y[s]["n"]) >= 2)
+    shared = sorted(s for s in both if min(x[s]["n"], y[s]["n"]) >= MIN_RUNS_TESTED)
     if not shared:
         return "no test: one run"
     above = [_steps_label(s) for s in shared if x[s]["low"] > y[s]["high"]]
