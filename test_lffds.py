@@ -580,9 +580,10 @@ def sb3_parameters(data, tag):
 
 def test_one_update_is_sb3s_update(sb3_reference):
     """From the same weights, on the same batch, with the same torch seed: SB3's losses and entropy
-    coefficient, and its new parameters to float32 rounding for all but a handful of elements
-    (Adam's first step is lr sign(g): a gradient within rounding of zero may flip on another CPU).
-    """
+    coefficient, and its new parameters to float32 rounding, except where the element's gradient
+    is itself within rounding of zero: Adam's first step is lr g / (|g| + 1e-8), which for such a
+    g follows its rounding. (SB3's data were made on an AMD EPYC: there no element differs; on an
+    Intel Xeon 56 of Flat's 1.17M do, each with |g| under 6e-6 of its tensor's largest.)"""
     maker, data, sac = sb3_reference
     initial = maker.trained_parameters(sac)
     torch.manual_seed(int(data["update_seeds"][0]))
@@ -591,13 +592,18 @@ def test_one_update_is_sb3s_update(sb3_reference):
     np.testing.assert_allclose(ours, data["losses"][0], rtol=1e-5)
     mine, theirs = maker.trained_parameters(sac), sb3_parameters(data, "first")
     assert [p.shape for p in mine] == [p.shape for p in theirs]
-    def differing(a, b):
-        return sum(int((~torch.isclose(x, y, rtol=1e-5, atol=1e-7)).sum()) for x, y in zip(a, b))
-    # one update moves far more than the handful allowed below
-    assert differing(initial, theirs) > 100_000
-    off = differing(mine, theirs)
-    assert off <= 10, (f"{off} of {sum(p.numel() for p in mine):,} parameters differ from SB3's "
-                       "beyond rounding")
+    off = lambda x, y: ~torch.isclose(x, y, rtol=1e-5, atol=1e-7)
+    # one update moves far more than the rounding allowed below
+    assert sum(int(off(x, y).sum()) for x, y in zip(initial, theirs)) > 100_000
+    # each parameter's gradient of its last loss (update() leaves them), in trained_parameters'
+    # order; a float32 sum of the batch's B terms rounds by up to about B eps of their size
+    grads = [p.grad for p in (*sac.actor.parameters(), *sac.critic.parameters())]
+    rounding = len(data["batches"][0]) * torch.finfo(torch.float32).eps
+    beyond = [(tuple(x.shape), float(g[off(x, y)].abs().max() / g.abs().max()))
+              for x, y, g in zip(mine, theirs, grads)
+              if off(x, y).any() and g[off(x, y)].abs().max() > rounding * g.abs().max()]
+    assert not beyond, ("parameters that differ from SB3's beyond rounding, with a gradient of "
+                        f"(shape, |g| / its tensor's largest |g|): {beyond}")
 
 
 def test_twenty_updates_stay_with_sb3(sb3_reference):
@@ -1670,6 +1676,54 @@ def test_campaign_start_refuses_a_python_without_the_requirements(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "pip install -r" in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not campaign.exists()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_collect_keeps_a_further_committed_copy_and_describes_that_copy(tmp_path):
+    """A run started again from step 0 on a new machine (another CPU) leaves the committed copy,
+    evaluated further, as it is; its state row named the new copy's hardware and progress beside
+    the old copy's files. The row describes the committed copy, and where the new one stands;
+    once the new copy is as far, its files replace the old ones, all of them."""
+    repo, campaign, run = tmp_path / "repo", tmp_path / "campaign", "highway-lffds-s1"
+    (repo / "results" / "highway-100k").mkdir(parents=True)
+    shutil.copy(HERE / "results" / "campaign.sh", repo / "results")
+    readme = repo / "results" / "highway-100k" / "README.md"
+    readme.write_text("# kept\n\n<!-- the runs' states: collect writes from here -->\n"
+                      "<!-- to here -->\n\ntail kept\n")
+
+    def folder(path, hardware, evals, rate):
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "config.json").write_text(json.dumps({"commit": "3128db9abc",
+                                                      "hardware": hardware}))
+        (path / "evals.csv").write_text(HEADER + "\n" + "".join(
+            f"{step},200,{ret},1,0.9,20,,,,,{ret}\n" for step, ret in evals))
+        (path / "train.csv").write_text(f"step,episode,return,length,failure\n"
+                                        f"{evals[-1][0] + 17 if evals else 5000},3,1.5,40,1\n")
+        (path / "log.txt").write_text(f"step 1,000/100,000 | {rate} steps/s | ETA 9 min\n")
+        return {f.name: f.read_bytes() for f in path.iterdir()}
+
+    committed = folder(repo / "results" / "highway-100k" / run, "cpu: Old", [(20000, 6.5),
+                                                                            (40000, 8.3)], 11.3)
+    folder(campaign / run, "cpu: New", [(20000, 7.1)], 16.3)
+    collect = lambda: subprocess.run(["bash", str(repo / "results" / "campaign.sh"), "collect"],
+                                     env={**os.environ, "CAMPAIGN": str(campaign)},
+                                     capture_output=True, text=True, timeout=60)
+    proc = collect()
+    assert proc.returncode == 0 and not proc.stderr, proc.stderr
+    dst = repo / "results" / "highway-100k" / run
+    assert {f.name: f.read_bytes() for f in dst.iterdir()} == committed
+    text = readme.read_text()
+    row = next(line for line in text.splitlines() if line.startswith(f"| {run} |"))
+    assert row == (f"| {run} | at step 40017 (last episode end); last evaluation (step,return): "
+                   "40000,8.3; started again from step 0 on cpu: New: at step 20017 (last "
+                   "episode end); last evaluation (step,return): 20000,7.1 | 3128db9 | cpu: Old "
+                   "| 11.3 steps/s |"), row
+    assert text.startswith("# kept\n") and text.endswith("\ntail kept\n")
+    new = folder(campaign / run, "cpu: New", [(20000, 7.1), (40000, 9.2)], 16.1)
+    assert collect().returncode == 0
+    assert {f.name: f.read_bytes() for f in dst.iterdir()} == new
+    row = next(line for line in readme.read_text().splitlines() if line.startswith(f"| {run} |"))
+    assert row.endswith("40000,9.2 | 3128db9 | cpu: New | 16.1 steps/s |"), row
 
 
 def test_every_finished_campaign_run_has_its_agent_committed():
@@ -3065,8 +3119,11 @@ def test_highway_simulation_is_highway_envs_own_step_for_step(polygon_tests):
 def test_highway_simulation_with_road_objects_is_highway_envs_own(polygon_tests):
     """In both roads an Obstacle 60 m ahead of the ego, amid the traffic, a Landmark on it and one
     12 m ahead (not solid: hit, never crashed; never a neighbour): still highway-env's own, step
-    for step, until the ego crashes; a vehicle runs into the obstacle, vehicles run over both
-    Landmarks."""
+    for step, until the ego crashes, in 4 seeded episodes; in some of them a vehicle runs into the
+    obstacle and vehicles run over both Landmarks. (Which ones depends on the CPU: numpy's
+    OpenBLAS rounds its dot products by the kernel it picks, and highway-env's traffic follows;
+    seeds 0 and 1 have all of it with both the Haswell and the SkylakeX kernel, seed 3 only with
+    Haswell's.)"""
     from highway_env.vehicle.objects import Landmark, Obstacle
 
     def scene(road):
@@ -3077,11 +3134,14 @@ def test_highway_simulation_with_road_objects_is_highway_envs_own(polygon_tests)
 
     env = make_highway_env()
     own = highway_own_sim(env)
-    list(highway_side_by_side(env, own, 3, lambda rng: np.array([1.0, 0.0]), 40, polygon_tests,
-                              scene))
-    landmark, obstacle, landmark_12_m = own.road.objects
-    assert own.vehicle.crashed and obstacle.crashed and landmark.hit and landmark_12_m.hit
-    assert not (landmark.crashed or landmark_12_m.crashed)
+    all_of_it = 0
+    for seed in range(4):
+        list(highway_side_by_side(env, own, seed, lambda rng: np.array([1.0, 0.0]), 40,
+                                  polygon_tests, scene))
+        landmark, obstacle, landmark_12_m = own.road.objects
+        assert own.vehicle.crashed and not (landmark.crashed or landmark_12_m.crashed)
+        all_of_it += obstacle.crashed and landmark.hit and landmark_12_m.hit
+    assert all_of_it >= 1
 
 
 def test_highway_neighbours_are_highway_envs_on_ties_lanes_and_objects():

@@ -53,8 +53,8 @@ done
 
 # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not
 # started
-state() {
-  local dir=$CAMPAIGN/$1
+state() {  # RUN [its folder, default $CAMPAIGN/RUN]
+  local dir=${2:-$CAMPAIGN/$1}
   if [ -f "$dir/agent.pt" ] || [ -f "$REPO/results/${1%%-*}-100k/$1/agent.pt" ]; then echo done
   elif [ -f "$dir/evals.csv" ]; then
     local step= ev
@@ -65,6 +65,14 @@ state() {
     echo "at step ${step:-0} (last episode end); last evaluation (step,return): ${ev:-none}"
   else echo "not started"; fi
 }
+
+# a run folder's commit and hardware, from its config.json
+setting() {
+  python3 -c 'import json, sys; print(json.load(open(sys.argv[1])).get(sys.argv[2]) or "?")' \
+    "$1/config.json" "$2"
+}
+commit() { setting "$1" commit | cut -c1-7; }
+hardware() { setting "$1" hardware; }
 
 main() {  # parsed whole before it runs: editing this file cannot change a campaign in progress
 case ${1:-} in
@@ -124,22 +132,25 @@ collect)
         if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |"; continue; fi
         mkdir -p "$dst"
         # a run started again on a new machine leaves a further-evaluated committed copy as it is
-        # until it is as far
-        if [ ! -f "$dst/evals.csv" ] ||
-             [ "$(wc -l < "$src/evals.csv")" -ge "$(wc -l < "$dst/evals.csv")" ]; then
+        # until it is as far, and its row describes that copy (its files, hardware and rate), with
+        # where the new one stands
+        from=$src again=
+        if [ -f "$dst/evals.csv" ] &&
+             [ "$(wc -l < "$src/evals.csv")" -lt "$(wc -l < "$dst/evals.csv")" ]; then
+          from=$dst again="; started again from step 0 on $(hardware "$src"): $(state "$run")"
+        else
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
           # its rate lines, which results/run_cost.py splits into training and evaluation time
           if [ -f "$src/log.txt" ]; then cp "$src/log.txt" "$dst/"; fi
         fi
         if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
-        info=$(python3 -c 'import json, sys; c = json.load(open(sys.argv[1])); print(
-          (c.get("commit") or "?")[:7], "|", c.get("hardware") or "?")' "$src/config.json")
-        if [ -f "$src/log.txt" ]; then
-          rate=$(grep -o '[0-9.]* steps/s' "$src/log.txt" | tail -1 || true)
+        if [ -f "$from/log.txt" ]; then
+          rate=$(grep -o '[0-9.]* steps/s' "$from/log.txt" | tail -1 || true)
         else
           rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true)
         fi
-        echo "| $run | $(state "$run") | $info | ${rate:-} |"
+        echo "| $run | $(state "$run" "$from")$again | $(commit "$from") | $(hardware "$from")" \
+          "| ${rate:-} |"
       done
       echo; echo "$END"; })
     # the block between the marks is replaced, the rest of README.md kept; a new README.md is the
@@ -160,5 +171,6 @@ open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
   sed -n '2,19p' "$0"; exit 2 ;;
 esac
 }
-main "$@"
-exit
+# one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
+# after main returns
+main "$@"; exit
