@@ -599,9 +599,9 @@ def test_one_update_is_sb3s_update(sb3_reference):
     # order; a float32 sum of the batch's B terms rounds by up to about B eps of their size
     grads = [p.grad for p in (*sac.actor.parameters(), *sac.critic.parameters())]
     rounding = len(data["batches"][0]) * torch.finfo(torch.float32).eps
-    beyond = [(tuple(x.shape), float(g[off(x, y)].abs().max() / g.abs().max()))
-              for x, y, g in zip(mine, theirs, grads)
-              if off(x, y).any() and g[off(x, y)].abs().max() > rounding * g.abs().max()]
+    ratios = [(tuple(x.shape), float(g[differs].abs().max() / g.abs().max()))
+              for x, y, g in zip(mine, theirs, grads) if (differs := off(x, y)).any()]
+    beyond = [(shape, ratio) for shape, ratio in ratios if ratio > rounding]
     assert not beyond, ("parameters that differ from SB3's beyond rounding, with a gradient of "
                         f"(shape, |g| / its tensor's largest |g|): {beyond}")
 

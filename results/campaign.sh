@@ -66,13 +66,14 @@ state() {  # RUN [its folder, default $CAMPAIGN/RUN]
   else echo "not started"; fi
 }
 
-# a run folder's commit and hardware, from its config.json
-setting() {
-  python3 -c 'import json, sys; print(json.load(open(sys.argv[1])).get(sys.argv[2]) or "?")' \
-    "$1/config.json" "$2"
+# FOLDER KEY...: those settings of a run folder's config.json, joined by " | " ("?" where missing;
+# the commit to 7 characters)
+settings() {
+  python3 -c 'import json, sys
+c = json.load(open(sys.argv[1]))
+print(" | ".join(str(c.get(k) or "?")[:7 if k == "commit" else None] for k in sys.argv[2:]))' \
+    "$1/config.json" "${@:2}"
 }
-commit() { setting "$1" commit | cut -c1-7; }
-hardware() { setting "$1" hardware; }
 
 main() {  # parsed whole before it runs: editing this file cannot change a campaign in progress
 case ${1:-} in
@@ -137,7 +138,7 @@ collect)
         from=$src again=
         if [ -f "$dst/evals.csv" ] &&
              [ "$(wc -l < "$src/evals.csv")" -lt "$(wc -l < "$dst/evals.csv")" ]; then
-          from=$dst again="; started again from step 0 on $(hardware "$src"): $(state "$run")"
+          from=$dst again="; started again from step 0 on $(settings "$src" hardware): $(state "$run")"
         else
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
           # its rate lines, which results/run_cost.py splits into training and evaluation time
@@ -149,8 +150,8 @@ collect)
         else
           rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true)
         fi
-        echo "| $run | $(state "$run" "$from")$again | $(commit "$from") | $(hardware "$from")" \
-          "| ${rate:-} |"
+        echo "| $run | $(state "$run" "$from")$again | $(settings "$from" commit hardware) |" \
+          "${rate:-} |"
       done
       echo; echo "$END"; })
     # the block between the marks is replaced, the rest of README.md kept; a new README.md is the
