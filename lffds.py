@@ -1596,17 +1596,19 @@ class Trainer(Hooks):
 
 class Progress:
     """The rate line on stderr: one as training starts, then one every 60 s (on a tty as in a
-    file)."""
+    file). Its rate is that of the minute since the line before (an evaluation in it included, as
+    its own line says), so that a pause (SIGSTOP) or a slow stretch shows in one line and is gone
+    by the next; the ETA is the steps left at that rate."""
 
     def __init__(self, total, start):
-        self.total, self.start_step, self.t0, self.shown = total, start, time.time(), -math.inf
+        self.total, self.last, self.shown = total, start, -math.inf
 
     def show(self, step, last_eval, episodes):
         now = time.time()
         if now - self.shown < 60.0:
             return
-        self.shown = now
-        rate = (step - self.start_step) / max(now - self.t0, 1e-9)
+        rate = (step - self.last) / max(now - self.shown, 1e-9)  # 0 at the first line
+        self.last, self.shown = step, now
         speed = (f"{rate:.1f} steps/s | ETA {(self.total - step) / rate / 60:,.0f} min" if rate > 0
                  else "starting")
         ev = "-" if last_eval is None else f"{last_eval:.2f}"

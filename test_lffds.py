@@ -729,17 +729,22 @@ def test_an_evaluation_episode_does_not_depend_on_the_episodes_beside_it():
     assert np.mean([row["failure_rate"] for row in alone]) == together["failure_rate"]
 
 
-def test_rate_line_at_once_then_every_60_s(monkeypatch, capsys):
+def test_rate_line_at_once_then_every_60_s_at_the_rate_since_the_line_before(monkeypatch,
+                                                                           capsys):
     clock = [1000.0]
     monkeypatch.setattr(lffds.time, "time", lambda: clock[0])
-    progress = lffds.Progress(total=1000, start=0)
-    for t, step in ((0.0, 0), (30.0, 300), (61.0, 610), (90.0, 900), (122.0, 1000)):
+    progress = lffds.Progress(total=2000, start=0)
+    # 10 steps/s, a 2 h pause (SIGSTOP) after step 610, then 10 steps/s again
+    for t, step in ((0.0, 0), (30.0, 300), (61.0, 610), (90.0, 900), (122.0, 1000),
+                    (7322.0, 1010), (7383.0, 1620)):
         clock[0] = 1000.0 + t
-        progress.show(step, None, 3)
+        progress.show(step, 0.5 if step > 900 else None, 3)
     lines = capsys.readouterr().err.splitlines()
-    assert lines[0] == "step 0/1,000 | starting | eval - | episodes 3"
-    assert lines[1:] == ["step 610/1,000 | 10.0 steps/s | ETA 1 min | eval - | episodes 3",
-                         "step 1,000/1,000 | 8.2 steps/s | ETA 0 min | eval - | episodes 3"]
+    assert lines[0] == "step 0/2,000 | starting | eval - | episodes 3"
+    assert lines[1:] == ["step 610/2,000 | 10.0 steps/s | ETA 2 min | eval - | episodes 3",
+                         "step 1,000/2,000 | 6.4 steps/s | ETA 3 min | eval 0.50 | episodes 3",
+                         "step 1,010/2,000 | 0.0 steps/s | ETA 11,880 min | eval 0.50 | episodes 3",
+                         "step 1,620/2,000 | 10.0 steps/s | ETA 1 min | eval 0.50 | episodes 3"]
 
 
 def run_cli(*args, check=True):
@@ -1792,6 +1797,36 @@ def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
     for step, (seconds, bound) in cost["evals"].items():
         assert abs(seconds - evals[step]) <= bound + 6.0, (step, seconds, bound)
         assert bound < 60.0
+
+
+def test_run_cost_takes_the_logged_evaluations_and_leaves_a_pause_out(tmp_path, monkeypatch,
+                                                                      capsys):
+    """results/run_cost.py on a log as today's training writes it: Progress's lines (the rate
+    since the line before) on a made-up clock, 12 steps/s, a 2 h pause (SIGSTOP) at step 30,000,
+    and an evaluation line with its seconds at 20k (300 s) and at the last step, 40k (1,000 s):
+    those seconds, and the training rate without the pause."""
+    spec = importlib.util.spec_from_file_location("run_cost", HERE / "results" / "run_cost.py")
+    run_cost = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_cost)
+    clock = [0.0]
+    monkeypatch.setattr(lffds.time, "time", lambda: clock[0])
+    evals = {20000: 300.0, 40000: 1000.0}
+    print("training lffds on highway for 40,000 steps on cpu; run folder /x", file=sys.stderr)
+    progress = lffds.Progress(40000, 0)
+    for step in range(40001):
+        if step in evals:
+            clock[0] += evals[step]
+            print(f"evaluation at step {step:,}: 200 episodes in {evals[step]:.1f} s, return 1.00",
+                  file=sys.stderr)
+        progress.show(step, None, 0)
+        clock[0] += 1 / 12 + 7200.0 * (step == 30000)
+    (tmp_path / "log.txt").write_text(capsys.readouterr().err)
+    (tmp_path / "config.json").write_text(json.dumps({"eval_every": 20000, "steps": 40000}))
+    (tmp_path / "evals.csv").write_text("step,return_mean\n20000,1\n40000,2\n")
+    (tmp_path / "agent.pt").write_bytes(b"")
+    cost = run_cost.cost(tmp_path)
+    assert cost["train_rate"] == pytest.approx(12.0, rel=0.01)
+    assert cost["evals"] == {20000: (300.0, 0.0), 40000: (1000.0, 0.0)}
 
 
 # =============================================================================================

@@ -4,14 +4,15 @@ folder's log.txt (which stays in $HOME/lffds-campaign; results/ keeps a copy).
     python results/run_cost.py ~/lffds-campaign/highway-lffds-s0 [more run folders]
 
 A run at a commit from 8ef47fd on logs each evaluation's seconds ("evaluation at step N: n
-episodes in S s"); those are taken as they are. Older runs print only their rate lines, one a
-minute: "step A/N | R steps/s" with R = (A - S) / (seconds since the segment started at step S).
-So the time at a line is (A - S) / R; a gap that holds an evaluation (the loop evaluates at the
-top of step E, after the line of step E) lasts its training steps at the rate of the gaps beside
-it, plus the evaluation. R's rounding to 0.1 bounds each such figure, and the script prints the
-bound. The last evaluation is followed by no line: its seconds are the time from log.txt's last
-write (the last rate line) to evals.csv's (its row), less the training steps between them, so they
-hold only while the folder's files are untouched since the run ended.
+episodes in S s"); those are taken as they are, and its rate lines' R is not needed (from the
+commit after 14cacb4 on, R is the rate since the line before). Older runs print only their rate
+lines, one a minute: "step A/N | R steps/s" with R = (A - S) / (seconds since the segment started
+at step S). So the time at a line is (A - S) / R; a gap that holds an evaluation (the loop
+evaluates at the top of step E, after the line of step E) lasts its training steps at the rate of
+the gaps beside it, plus the evaluation. R's rounding to 0.1 bounds each such figure, and the
+script prints the bound. The last evaluation is followed by no line: its seconds are the time from
+log.txt's last write (the last rate line) to evals.csv's (its row), less the training steps
+between them, so they hold only while the folder's files are untouched since the run ended.
 """
 import csv
 import json
