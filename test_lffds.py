@@ -551,12 +551,18 @@ def test_squashed_gaussian_log_prob_matches_change_of_variables():
     assert a.abs().max() <= 1
 
 
+def load_script(relative):
+    """A script of the repository (not a package module) imported from its path, e.g.
+    "results/run_cost.py"."""
+    path = HERE / relative
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def sb3_maker():
-    spec = importlib.util.spec_from_file_location("make_sb3_reference",
-                                                  HERE / "tests" / "make_sb3_reference.py")
-    maker = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(maker)
-    return maker
+    return load_script("tests/make_sb3_reference.py")
 
 
 @pytest.fixture(params=["lffds", "ds", "flat"])
@@ -734,7 +740,7 @@ def test_rate_line_at_once_then_every_60_s_at_the_rate_since_the_line_before(mon
     clock = [1000.0]
     monkeypatch.setattr(lffds.time, "time", lambda: clock[0])
     progress = lffds.Progress(total=2000, start=0)
-    # 10 steps/s, a 2 h pause (SIGSTOP) after step 610, then 10 steps/s again
+    # a 2 h pause (SIGSTOP) after step 1,000: one line shows it, the next is at 10 steps/s again
     for t, step in ((0.0, 0), (30.0, 300), (61.0, 610), (90.0, 900), (122.0, 1000),
                     (7322.0, 1010), (7383.0, 1620)):
         clock[0] = 1000.0 + t
@@ -1762,9 +1768,7 @@ def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
     seconds are known: 12 steps/s, evaluations of 300 s at 20k and 420 s at 40k (the second
     made twice, a death and a resume at 30,500 between: the later one, 420 s, counts), and the
     last one at 60k of 1,000 s, after the last line, found from the files' times."""
-    spec = importlib.util.spec_from_file_location("run_cost", HERE / "results" / "run_cost.py")
-    run_cost = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_cost)
+    run_cost = load_script("results/run_cost.py")
     rate, evals = 12.0, {20000: 300.0, 40000: 420.0, 60000: 1000.0}
     lines = []
 
@@ -1805,9 +1809,7 @@ def test_run_cost_takes_the_logged_evaluations_and_leaves_a_pause_out(tmp_path, 
     since the line before) on a made-up clock, 12 steps/s, a 2 h pause (SIGSTOP) at step 30,000,
     and an evaluation line with its seconds at 20k (300 s) and at the last step, 40k (1,000 s):
     those seconds, and the training rate without the pause."""
-    spec = importlib.util.spec_from_file_location("run_cost", HERE / "results" / "run_cost.py")
-    run_cost = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_cost)
+    run_cost = load_script("results/run_cost.py")
     clock = [0.0]
     monkeypatch.setattr(lffds.time, "time", lambda: clock[0])
     evals = {20000: 300.0, 40000: 1000.0}
