@@ -1767,7 +1767,8 @@ def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
     the rate since the segment's start rounded to 0.1), whose training rate and evaluation
     seconds are known: 12 steps/s, evaluations of 300 s at 20k and 420 s at 40k (the second
     made twice, a death and a resume at 30,500 between: the later one, 420 s, counts), and the
-    last one at 60k of 1,000 s, after the last line, found from the files' times."""
+    last one at 60k of 1,000 s, after the last line, found from the files' times, in the run's
+    own folder only: in a copy (results/ keeps one) those times are not the run's."""
     run_cost = load_script("results/run_cost.py")
     rate, evals = 12.0, {20000: 300.0, 40000: 420.0, 60000: 1000.0}
     lines = []
@@ -1789,18 +1790,24 @@ def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
             "steps on cpu; run folder /x")
     tail = segment(30500, 60000, evals, "training lffds on highway for 60,000 steps on cpu, "
                    "resumed at step 30,500; run folder /x")
-    (tmp_path / "log.txt").write_text("\n".join(lines) + "\n")
-    (tmp_path / "config.json").write_text(json.dumps({"eval_every": 20000, "steps": 60000}))
-    (tmp_path / "evals.csv").write_text("step,return_mean\n20000,1\n40000,2\n60000,3\n")
-    (tmp_path / "agent.pt").write_bytes(b"")
-    os.utime(tmp_path / "log.txt", (1e9, 1e9))
-    os.utime(tmp_path / "evals.csv", (1e9 + tail + evals[60000],) * 2)
-    cost = run_cost.cost(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "log.txt").write_text("\n".join(lines) + "\n")
+    (run / "config.json").write_text(json.dumps({"eval_every": 20000, "steps": 60000,
+                                                 "out": str(run)}))
+    (run / "evals.csv").write_text("step,return_mean\n20000,1\n40000,2\n60000,3\n")
+    (run / "agent.pt").write_bytes(b"")
+    os.utime(run / "log.txt", (1e9, 1e9))
+    os.utime(run / "evals.csv", (1e9 + tail + evals[60000],) * 2)
+    cost = run_cost.cost(run)
     assert cost["train_rate"] == pytest.approx(rate, rel=0.01)
-    assert sorted(cost["evals"]) == [20000, 40000, 60000]
+    assert sorted(cost["evals"]) == [20000, 40000, 60000] and not cost["untimed"]
     for step, (seconds, bound) in cost["evals"].items():
         assert abs(seconds - evals[step]) <= bound + 6.0, (step, seconds, bound)
         assert bound < 60.0
+    copy = shutil.copytree(run, tmp_path / "copy")  # times kept, but not the run's folder
+    assert run_cost.cost(copy) == {**cost, "untimed": True,
+                                   "evals": {s: cost["evals"][s] for s in (20000, 40000)}}
 
 
 def test_run_cost_takes_the_logged_evaluations_and_leaves_a_pause_out(tmp_path, monkeypatch,
@@ -1823,7 +1830,8 @@ def test_run_cost_takes_the_logged_evaluations_and_leaves_a_pause_out(tmp_path, 
         progress.show(step, None, 0)
         clock[0] += 1 / 12 + 7200.0 * (step == 30000)
     (tmp_path / "log.txt").write_text(capsys.readouterr().err)
-    (tmp_path / "config.json").write_text(json.dumps({"eval_every": 20000, "steps": 40000}))
+    (tmp_path / "config.json").write_text(json.dumps({"eval_every": 20000, "steps": 40000,
+                                                      "out": "/elsewhere"}))
     (tmp_path / "evals.csv").write_text("step,return_mean\n20000,1\n40000,2\n")
     (tmp_path / "agent.pt").write_bytes(b"")
     cost = run_cost.cost(tmp_path)

@@ -12,7 +12,8 @@ evaluates at the top of step E, after the line of step E) lasts its training ste
 the gaps beside it, plus the evaluation. R's rounding to 0.1 bounds each such figure, and the
 script prints the bound. The last evaluation is followed by no line: its seconds are the time from
 log.txt's last write (the last rate line) to evals.csv's (its row), less the training steps
-between them, so they hold only while the folder's files are untouched since the run ended.
+between them, so they hold only in the run's own folder (config.json's "out") while its files are
+untouched since the run ended; in a copy (results/ keeps one) that evaluation is left untimed.
 """
 import csv
 import json
@@ -81,7 +82,9 @@ def cost(folder):
         # the last segment's (the one the run ended in): its last line and last minutes' rates
         last, last_rates = seg[-1][0], [g[1] / g[2] for g in gaps[-3:] if g[0] is None]
     rate = steps_trained / seconds_trained
-    if total not in evals and os.path.exists(os.path.join(folder, "agent.pt")):
+    finished = total not in evals and os.path.exists(os.path.join(folder, "agent.pt"))
+    own = os.path.realpath(cfg["out"]) == os.path.realpath(folder)  # else its file times are not
+    if finished and own:
         end = os.path.getmtime(os.path.join(folder, "evals.csv"))
         seconds = end - os.path.getmtime(os.path.join(folder, "log.txt"))
         # the steps after the last line, at the rates of its last minutes (their spread the bound)
@@ -89,7 +92,7 @@ def cost(folder):
         evals[total] = (seconds - statistics.mean(left), (max(left) - min(left)) / 2)
     with open(os.path.join(folder, "evals.csv"), newline="") as f:
         kept = {int(row["step"]) for row in csv.DictReader(f)}
-    return {"train_rate": rate, "steps": total,
+    return {"train_rate": rate, "steps": total, "untimed": finished and not own,
             "evals": {s: v for s, v in sorted(evals.items()) if s in kept and v}}
 
 
@@ -105,6 +108,10 @@ def main(folders):
               f"{train_h + eval_h:.2f} h")
         for step, (seconds, bound) in c["evals"].items():
             print(f"  evaluation at {step:,}: {seconds / 60:.1f} min +- {bound / 60:.1f}")
+        if c["untimed"]:
+            print(f"  evaluation at {c['steps']:,}: not timed (not in the totals): log.txt has no "
+                  "line for it and this folder is a copy, not config.json's out, so its file "
+                  "times are not the run's")
 
 
 if __name__ == "__main__":
