@@ -1117,14 +1117,27 @@ def provenance(device):
         commit = head + "-dirty" * bool(changes)
     except (OSError, subprocess.SubprocessError):
         commit = None
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = platform.processor() or platform.machine()
-        with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:  # Linux names the model
-            name = next((line.split(":", 1)[1].strip() for line in f
-                         if line.startswith("model name")), name)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     return {"commit": commit, "torch": torch.__version__, "hardware": f"{device.type}: {name}"}
+
+
+def cpu_name(cpuinfo="/proc/cpuinfo"):
+    """The CPU's model name with, where Linux gives them, its family and model numbers, and the
+    instruction set of torch's kernels. A seeded run replays only where the kernels round alike,
+    and one name can cover several CPUs: the 2-vCPU "AMD EPYC" machines our runs had were of four
+    generations (a Zen 3 and a Zen 5 trained a seed alike for 1,500 steps, an Intel Xeon did
+    not)."""
+    fields = {}
+    with contextlib.suppress(OSError), open(cpuinfo) as f:
+        for line in f:
+            if not line.strip():  # the first processor's block ends
+                break
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in fields and "model" in fields:
+        name += f", family {fields['cpu family']} model {fields['model']}"
+    return f"{name}, torch {torch.backends.cpu.get_cpu_capability()}"
 
 
 def config_dict(cfg):

@@ -1035,6 +1035,25 @@ def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path
     assert lffds.provenance(torch.device("cpu"))["commit"] is None
 
 
+def test_the_hardware_names_the_cpu_family_and_model_that_one_model_name_hides(tmp_path):
+    """Two 2-vCPU machines that Linux both names "AMD EPYC" (Zen 3 and Zen 5) train a seed to other
+    numbers: config.json tells them apart by the first processor's family and model."""
+    def cpuinfo(family, model):
+        block = (f"processor\t: {{}}\nvendor_id\t: AuthenticAMD\ncpu family\t: {family}\n"
+                 f"model\t\t: {model}\nmodel name\t: AMD EPYC\n\n")
+        path = tmp_path / f"cpuinfo-{family}"
+        path.write_text(block.format(0) + block.format(1).replace(str(model), "99"))
+        return lffds.cpu_name(path)
+
+    capability = torch.backends.cpu.get_cpu_capability()
+    assert cpuinfo(25, 1) == f"AMD EPYC, family 25 model 1, torch {capability}"
+    assert cpuinfo(26, 2) == f"AMD EPYC, family 26 model 2, torch {capability}"
+    (tmp_path / "bare").write_text("model name\t: Some CPU\n")  # no family: the name alone
+    assert lffds.cpu_name(tmp_path / "bare") == f"Some CPU, torch {capability}"
+    missing = lffds.cpu_name(tmp_path / "none")  # not Linux: what platform says
+    assert missing.endswith(f", torch {capability}") and len(missing) > len(capability) + 8
+
+
 def test_a_new_run_never_replaces_a_folder_that_holds_run_files(tmp_path):
     for name in lffds.RunFolder.FILES:
         folder = tmp_path / name
