@@ -1036,8 +1036,9 @@ def test_config_json_records_the_commit_torch_and_hardware_of_the_start(tmp_path
 
 
 def test_the_hardware_names_the_cpu_family_and_model_that_one_model_name_hides(tmp_path):
-    """Two 2-vCPU machines that Linux both names "AMD EPYC" (Zen 3 and Zen 5) train a seed to other
-    numbers: config.json tells them apart by the first processor's family and model."""
+    """Linux names CPUs of several generations "AMD EPYC" alike (our machines: Zen 2 to Zen 5):
+    config.json tells them apart by the first processor's family and model, a later processor's
+    block aside."""
     def cpuinfo(family, model):
         block = (f"processor\t: {{}}\nvendor_id\t: AuthenticAMD\ncpu family\t: {family}\n"
                  f"model\t\t: {model}\nmodel name\t: AMD EPYC\n\n")
