@@ -1039,11 +1039,13 @@ def test_the_hardware_names_the_cpu_family_and_model_that_one_model_name_hides(t
     """Linux names CPUs of several generations "AMD EPYC" alike (our machines: Zen 2 to Zen 5):
     config.json tells them apart by the first processor's family and model, a later processor's
     block aside."""
-    def cpuinfo(family, model):
-        block = (f"processor\t: {{}}\nvendor_id\t: AuthenticAMD\ncpu family\t: {family}\n"
-                 f"model\t\t: {model}\nmodel name\t: AMD EPYC\n\n")
+    def block(processor, family, model):
+        return (f"processor\t: {processor}\nvendor_id\t: AuthenticAMD\ncpu family\t: {family}\n"
+                f"model\t\t: {model}\nmodel name\t: AMD EPYC\n\n")
+
+    def cpuinfo(family, model):  # a second processor of another family and model, not read
         path = tmp_path / f"cpuinfo-{family}"
-        path.write_text(block.format(0) + block.format(1).replace(str(model), "99"))
+        path.write_text(block(0, family, model) + block(1, 99, 99))
         return lffds.cpu_name(path)
 
     capability = torch.backends.cpu.get_cpu_capability()
