@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then
 # on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
+# then Flat and Positional+DS on Highway, alternating with SIREN+DS on Parking and Country Road;
 # each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
 # (Highway: 20k).
 #
@@ -31,7 +32,9 @@ BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here --
 # Flat and Positional+DS (Tables II and V) run from 93df418, whose Deep Sets sum runs phi on the
 # present rows alone, alternating tasks seed by seed; Highway's LFF-DS and DS from 3128db9, whose
 # simulator is highway-env's at 2.5x its speed, evaluated every 20k steps (200 episodes; 500 at
-# 100k). The Tables' runs and Highway's alternate: one of each queue, then the next.
+# 100k). The Tables' runs and Highway's alternate: one of each queue, then the next. Then Highway's
+# Flat and Positional+DS (Tables II and V) and SIREN+DS on Parking and Country Road (Table V), from
+# ca74016 (training as at 93df418; its config.json names the CPU's family and model), alternating.
 # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
 RUNS=()
 declare -A COMMIT=() EVERY=()  # each run's commit and evaluation interval
@@ -49,6 +52,14 @@ done
 for k in "${!tables[@]}"; do
   add "${tables[k]}" 93df418 10000
   if [ "$k" -lt ${#highway[@]} ]; then add "${highway[k]}" 3128db9 20000; fi
+done
+highway2=() siren=()
+for seed in 0 1 2 3; do
+  for ex in flat positional; do highway2+=("highway-$ex-s$seed"); done
+  for env in parking countryroad; do siren+=("$env-siren-s$seed"); done
+done
+for k in "${!highway2[@]}"; do
+  add "${highway2[k]}" ca74016 20000; add "${siren[k]}" ca74016 10000
 done
 
 # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not
