@@ -34,7 +34,8 @@ BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here --
 # simulator is highway-env's at 2.5x its speed, evaluated every 20k steps (200 episodes; 500 at
 # 100k). The Tables' runs and Highway's alternate: one of each queue, then the next. Then Highway's
 # Flat and Positional+DS (Tables II and V) and SIREN+DS on Parking and Country Road (Table V), from
-# ca74016 (training as at 93df418; its config.json names the CPU's family and model), alternating.
+# ca74016 (training as at 93df418: Parking's and Country Road's Positional+DS s2 replayed there
+# the same first train.csv rows; its config.json names the CPU's family and model), alternating.
 # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
 RUNS=()
 declare -A COMMIT=() EVERY=()  # each run's commit and evaluation interval
