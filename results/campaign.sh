@@ -54,13 +54,9 @@ for k in "${!tables[@]}"; do
   add "${tables[k]}" 93df418 10000
   if [ "$k" -lt ${#highway[@]} ]; then add "${highway[k]}" 3128db9 20000; fi
 done
-highway2=() siren=()
 for seed in 0 1 2 3; do
-  for ex in flat positional; do highway2+=("highway-$ex-s$seed"); done
-  for env in parking countryroad; do siren+=("$env-siren-s$seed"); done
-done
-for k in "${!highway2[@]}"; do
-  add "${highway2[k]}" ca74016 20000; add "${siren[k]}" ca74016 10000
+  add "highway-flat-s$seed" ca74016 20000; add "parking-siren-s$seed" ca74016 10000
+  add "highway-positional-s$seed" ca74016 20000; add "countryroad-siren-s$seed" ca74016 10000
 done
 
 # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not
