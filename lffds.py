@@ -8,11 +8,11 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 The method reads top to bottom in one stretch, each name defined before it is used but three:
 Config.resolved calls env_overrides (just below it), make_env makes HighwayEnv (the appendix),
 make_learner calls make_sac (after the method, beside the baseline extractors it chooses among).
-    lines 73-266    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 269-334   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 337-514   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 517-634   the replay buffer: ReplayBuffer
-    lines 637-755   the training loop: Learner, make_learner, Hooks, train_sac
+    lines 75-275    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 278-343   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 346-523   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 526-643   the replay buffer: ReplayBuffer
+    lines 646-764   the training loop: Learner, make_learner, Hooks, train_sac
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN),
 make_extractor and make_sac; the run folder (Trainer, train_sac's hooks: evaluations, CSV rows,
 checkpoints, signals, finite checks, progress); the command line; the appendix (the highway-env
@@ -68,6 +68,8 @@ ENVS = ("parking", "countryroad", "highway")
 EXTRACTORS = ("lffds", "ds", "flat", "cnn", "positional", "siren")
 DEVICES = ("auto", "cpu", "cuda")
 CHOICES = {"env": ENVS, "extractor": EXTRACTORS, "device": DEVICES}
+# SIREN's omega_0 (Sitzmann et al. 2020): of its first layer, and the default of the others
+SIREN_FIRST_OMEGA, SIREN_OMEGA = 30.0, 30.0
 
 
 # -------------------------------------------------------------------------------------------------
@@ -170,6 +172,9 @@ class Config:
     seed: int = _opt(0, "seed of the networks, the replay sampling and the training env")
     b_cut: float | None = _opt(None, "LFF cut-off frequency of eq. (5)")
     grid_cell: float | None = _opt(None, "CNN occupancy-grid cell in m, with --extractor cnn")
+    siren_omega: float | None = _opt(None, "omega_0 of SIREN+DS's sine layers after the first "
+                                     f"(the first keeps {SIREN_FIRST_OMEGA:g}), with --extractor "
+                                     f"siren; default: {SIREN_OMEGA:g}")
     gamma: float = _opt(0.95, "discount factor")
     lr: float = _opt(3e-4, "Adam learning rate of actor, critics and entropy coefficient")
     batch_size: int = _opt(256, "transitions per gradient step")
@@ -215,10 +220,14 @@ class Config:
             out=self.out or os.path.join("runs", f"{self.env}-{self.extractor}-s{self.seed}"))
         _check("grid_cell", cfg.grid_cell, cfg.grid_cell is None or cfg.extractor == "cnn",
                "only with --extractor cnn")
+        _check("siren_omega", cfg.siren_omega,
+               cfg.siren_omega is None or cfg.extractor == "siren", "only with --extractor siren")
+        if cfg.extractor == "siren" and cfg.siren_omega is None:
+            cfg = dataclasses.replace(cfg, siren_omega=SIREN_OMEGA)  # config.json names it
         positive = ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
                     "final_eval_episodes", "checkpoint_every", "threads")
-        float32_normal = ("b_cut", "grid_cell", "lr", "ou_sigma", "ou_theta", "ou_dt",
-                          "init_alpha")
+        float32_normal = ("b_cut", "grid_cell", "siren_omega", "lr", "ou_sigma", "ou_theta",
+                          "ou_dt", "init_alpha")
         for names, ok, accepted in (
                 (positive, lambda v: v > 0, "a positive integer"),
                 (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
@@ -895,7 +904,7 @@ class SirenLayer(nn.Module):
     builds all of phi from them. W ~ U(-1/in, 1/in) in the first layer, U(-sqrt(6/in)/omega_0,
     sqrt(6/in)/omega_0) after it; b as nn.Linear."""
 
-    def __init__(self, in_features, out_features, omega_0=30.0, is_first=False):
+    def __init__(self, in_features, out_features, omega_0=SIREN_FIRST_OMEGA, is_first=False):
         super().__init__()
         self.omega_0 = omega_0
         self.linear = nn.Linear(in_features, out_features)
@@ -907,11 +916,12 @@ class SirenLayer(nn.Module):
         return torch.sin(self.omega_0 * self.linear(x))
 
 
-def make_phi(name, in_features, sizes, b_cut):
+def make_phi(name, in_features, sizes, b_cut, siren_omega=None):
     """Item encoder phi of a Deep Sets variant other than LFF-DS (DeepSets' own phi; Tables III and
     V): layers of the widths `sizes`, FC + ReLU (ds), the PositionalEncoding then FC + ReLU
-    (positional), SIREN layers throughout (siren). b_cut sets the band of the positional
-    encoding."""
+    (positional), SIREN layers throughout (siren: omega_0 30 in the first, siren_omega in the
+    others, default 30, each initialised by SIREN's rule for its omega_0). b_cut sets the band of
+    the positional encoding."""
     first, rest = sizes[0], tuple(sizes[1:])
     if name == "ds":
         return mlp(in_features, sizes)
@@ -919,13 +929,17 @@ def make_phi(name, in_features, sizes, b_cut):
         return nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
     if name == "siren":
         widths = (in_features, *sizes)
-        return nn.Sequential(*(SirenLayer(i, o, is_first=k == 0)
+        hidden = SIREN_OMEGA if siren_omega is None else siren_omega
+        omegas = (SIREN_FIRST_OMEGA, *[hidden] * (len(widths) - 2))
+        return nn.Sequential(*(SirenLayer(i, o, omegas[k], is_first=k == 0)
                                for k, (i, o) in enumerate(zip(widths, widths[1:]))))
     raise ValueError(f"no Deep Sets item encoder named {name!r}")
 
 
-def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None):
-    """The feature extractor `name` for `env_name`'s observation space, Table III's sizes."""
+def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None,
+                   siren_omega=None):
+    """The feature extractor `name` for `env_name`'s observation space, Table III's sizes (None:
+    the default of each setting)."""
     _check_choice("extractor", name, EXTRACTORS)
     _check_choice("env", env_name, ENVS)
     facts = ENV_FACTS[env_name]
@@ -936,7 +950,7 @@ def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None
         return CNNExtractor(observation_space, env_name, grid_cell)
     n_features = observation_space["objects"].shape[1] - 1  # less the presence flag
     b_cut = facts.b_cut if b_cut is None else b_cut
-    phi = None if name == "lffds" else make_phi(name, n_features, arch["phi"], b_cut)
+    phi = None if name == "lffds" else make_phi(name, n_features, arch["phi"], b_cut, siren_omega)
     return DeepSets(n_features, arch["phi"], arch["rho"], observation_space["state"].shape[0],
                     b_cut, state_fc=arch["state_fc"], phi=phi)
 
@@ -945,7 +959,7 @@ def make_sac(cfg, observation_space, action_dim):
     """SAC with cfg.extractor's extractors (one for the actor, one for the critic) for the
     observation space."""
     return SAC(cfg, action_dim, lambda: make_extractor(cfg.extractor, observation_space, cfg.env,
-                                                       cfg.b_cut, cfg.grid_cell))
+                                                       cfg.b_cut, cfg.grid_cell, cfg.siren_omega))
 
 
 def count_parameters(module):
@@ -1101,6 +1115,7 @@ def csv_step(path, row):
 
 
 CODE_FILES = ("lffds.py", "parking.py", "countryroad.py")  # the code a run's commit names
+PROVENANCE = ("commit", "torch", "hardware")  # config.json's keys that are not settings
 
 
 def provenance(device):
@@ -1147,6 +1162,9 @@ def config_dict(cfg):
 def config_from_dict(values, source=None):
     """The Config of config_dict's values (lists back to tuples). Those of a file (`source`: its
     path) are checked at once (Config.resolved), and a one-line ValueError names the file."""
+    if values.get("extractor") == "siren" and "siren_omega" not in values:
+        # written before the setting: every sine layer had omega_0 30, whatever the default is now
+        values = {**values, "siren_omega": 30.0}
     try:
         cfg = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
     except TypeError as e:  # a file of another lffds version
@@ -2632,6 +2650,10 @@ def _load_run(folder):
             or type(steps) is not int or not isinstance(b_cut, (type(None), int, float))):
         raise ValueError(f"{path}: env={env!r}, extractor={extractor!r}, seed={seed!r}, "
                          f"steps={steps!r}, b_cut={b_cut!r}: expected an lffds run's config")
+    # its settings checked as the command line's, the defaults of those it does not name filled in
+    # (a file of an earlier lffds), so that runs group by what they ran
+    settings = config_dict(config_from_dict(
+        {k: v for k, v in config.items() if k not in PROVENANCE}, path).resolved())
     path = folder / "evals.csv"
     if not path.is_file():
         raise ValueError(f"{path}: missing, an incomplete run")
@@ -2663,29 +2685,38 @@ def _load_run(folder):
         evals["step"].append(step)
     evals = {c: np.array(values, dtype=np.int64 if c == "step" else float)
              for c, values in evals.items()}
-    return {"path": folder, "config": config, "env": env, "extractor": extractor, "seed": seed,
-            "steps": steps, "b_cut": None if b_cut is None else float(b_cut), "evals": evals}
+    return {"path": folder, "config": settings, "env": env, "extractor": extractor, "seed": seed,
+            "steps": steps, "b_cut": settings["b_cut"], "evals": evals}
+
+
+def _setting_text(value):
+    return f"{value:g}" if isinstance(value, float) else json.dumps(value)
 
 
 def _group_runs(runs):
-    """Agents per env: one group per extractor, split by b_cut where its runs use several."""
+    """Agents per env: one group per extractor, split by the settings its runs differ in
+    (RUN_IDENTITY but the seed), which its label names: "SIREN+DS (siren_omega=1)". b_cut: the
+    group's when it is one of those settings (a b_cut sweep), else None."""
     by_pair = {}
     for run in runs:
         by_pair.setdefault((run["env"], run["extractor"]), []).append(run)
     groups = []
     for (env, extractor), pair_runs in by_pair.items():
-        b_cuts = sorted({r["b_cut"] for r in pair_runs},
-                        key=lambda b: -math.inf if b is None else b)
-        split = len(b_cuts) > 1
-        for b_cut in b_cuts if split else [None]:
-            label = REPORT_AGENTS[extractor]
-            if split:
-                label += " (b_cut=null)" if b_cut is None else f" (b_cut={b_cut:g})"
-            groups.append({"env": env, "extractor": extractor, "b_cut": b_cut, "split": split,
-                           "label": label,
-                           "order": (list(REPORT_AGENTS).index(extractor),
-                                     -math.inf if b_cut is None else b_cut),
-                           "runs": [r for r in pair_runs if not split or r["b_cut"] == b_cut]})
+        varying = [k for k in RUN_IDENTITY if k != "seed"
+                   and len({json.dumps(r["config"][k]) for r in pair_runs}) > 1]
+        by_settings = {}
+        for r in pair_runs:
+            by_settings.setdefault(tuple(r["config"][k] for k in varying), []).append(r)
+        for values, same in by_settings.items():
+            named = ", ".join(f"{k}={_setting_text(v)}" for k, v in zip(varying, values))
+            # numbers in their order, before any other value
+            order = [(0, v, "") if isinstance(v, (int, float)) else (1, 0, json.dumps(v))
+                     for v in values]
+            groups.append({"env": env, "extractor": extractor, "split": bool(varying),
+                           "b_cut": same[0]["b_cut"] if "b_cut" in varying else None,
+                           "label": REPORT_AGENTS[extractor] + f" ({named})" * bool(varying),
+                           "order": (list(REPORT_AGENTS).index(extractor), *order),
+                           "runs": same})
     return sorted(groups, key=lambda g: (list(REPORT_ENVS).index(g["env"]), g["order"]))
 
 

@@ -1669,7 +1669,8 @@ def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_train_csv(tmp_path):
     """`campaign.sh status` with an empty CAMPAIGN called the committed runs "not started", and a
-    run with evals.csv but no train.csv printed a tail: error."""
+    run with evals.csv but no train.csv printed a tail: error. The SIREN+DS runs wait, held, for
+    issue 53's choice of SIREN's reading."""
     script = HERE / "results" / "campaign.sh"
     status = lambda: subprocess.run(["bash", str(script), "status"],
                                     env={**os.environ, "CAMPAIGN": str(tmp_path)},
@@ -1679,9 +1680,12 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
     proc = status()
     states = dict(line.split(None, 1) for line in proc.stdout.splitlines())
     assert proc.returncode == 0 and not proc.stderr and any(map(done, states)), proc.stderr
-    assert all((state == "done") == done(run) and state in ("done", "not started")
+    held = {run for run, state in states.items() if state.startswith("held for issue ")}
+    assert all((state == "done") == done(run) and (state in ("done", "not started") or run in held)
                for run, state in states.items())
-    partial = next((run for run in states if not done(run)), None)
+    assert held == {f"{env}-siren-s{seed}" for env in ("parking", "countryroad")
+                    for seed in range(4)} - {run for run in held if done(run)}
+    partial = next((run for run in states if not done(run) and run not in held), None)
     if partial:  # one the campaign has not finished yet
         (tmp_path / partial).mkdir()
         (tmp_path / partial / "evals.csv").write_text(HEADER + "\n10000,1,2.5,0,0,,,,,,2.5\n")
@@ -1689,6 +1693,59 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
         assert not proc.stderr and f"{partial} " in proc.stdout, proc.stderr
         assert dict(line.split(None, 1) for line in proc.stdout.splitlines())[partial] == (
             "at step 0 (last episode end); last evaluation (step,return): 10000,2.5")
+
+
+# The commit of the campaign's latest runs (results/campaign.sh): main's seeded training must
+# replay it bit for bit, so that runs started from main and from it stay comparable.
+CAMPAIGN_COMMIT = "ca74016"
+REPLAY_SCRIPT = """
+import hashlib, json, torch, lffds
+torch.set_num_threads(1)
+out = {}
+for env_name, extractor in %r:
+    cfg = lffds.Config(env=env_name, extractor=extractor, seed=3, steps=150, batch_size=16,
+                       learning_starts=40, buffer_size=1000).resolved()
+    learner = lffds.make_learner(cfg, lffds.make_env(env_name))
+    lffds.train_sac(cfg, learner, lffds.Hooks())
+    digest = hashlib.sha256()
+    for name, tensor in learner.agent.state_dict().items():
+        digest.update(name.encode() + tensor.numpy().tobytes())
+    for array in (learner.buffer.reward, learner.buffer.action, *learner.buffer.obs.values()):
+        digest.update(array.tobytes())
+    row = lffds.evaluate(learner.agent, [lffds.make_env(env_name) for _ in range(2)], 2, 0,
+                         torch.device("cpu"))
+    out[env_name + "-" + extractor] = [digest.hexdigest(), row["returns"]]
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_seeded_training_replays_the_campaign_commit_bit_for_bit(tmp_path):
+    """A seeded run of main takes the same steps, updates and evaluations as one of the campaign's
+    commit, to the last bit: both codes train each extractor (every env at least once) for 110
+    updates from the same seed in one process each on this machine, and the weights, the replay
+    buffer and two evaluation episodes compare equal. (Only the machine's rounding may differ
+    between machines; here both run on one.)"""
+    old = tmp_path / CAMPAIGN_COMMIT
+    old.mkdir()
+    for name in lffds.CODE_FILES:
+        shown = subprocess.run(["git", "-C", str(HERE), "show", f"{CAMPAIGN_COMMIT}:{name}"],
+                               capture_output=True, timeout=60)
+        if shown.returncode:
+            pytest.skip(f"commit {CAMPAIGN_COMMIT} is not in this clone's history")
+        (old / name).write_bytes(shown.stdout)
+    cases = [("parking", "lffds"), ("countryroad", "ds"), ("highway", "flat"),
+             ("parking", "siren"), ("countryroad", "positional"), ("highway", "cnn")]
+    runs = [subprocess.Popen([sys.executable, "-c", REPLAY_SCRIPT % (cases,)], cwd=code,
+                             env={**os.environ, "PYTHONPATH": str(code)}, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for code in (old, HERE)]  # side by side, one core each
+    outputs = [run.communicate(timeout=300) for run in runs]
+    for run, (_, err) in zip(runs, outputs):
+        assert run.returncode == 0, err[-2000:]
+    was, now = (json.loads(out) for out, _ in outputs)
+    assert list(now) == [f"{env}-{extractor}" for env, extractor in cases]
+    assert now == was
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
@@ -2076,6 +2133,66 @@ def test_siren_init_ranges():
     assert [type(m) for m in phi] == [SirenLayer] * 3 and phi[0].linear.weight.abs().max() <= 1 / 4
 
 
+@pytest.mark.parametrize("omega", [30.0, 1.0])
+def test_siren_omega_sets_the_later_layers_by_sirens_formulas(omega):
+    """siren_omega is omega_0 of every SIREN layer after the first (the first keeps 30): each
+    layer's weights U(-1/in, 1/in) first, U(-sqrt(6/in)/omega_0, +) after (Sitzmann et al. 2020,
+    Sec. 3.2), and phi's forward the composition of sin(omega_0 (W x + b)), written out here."""
+    torch.manual_seed(0)
+    phi = make_phi("siren", 4, (64, 32, 128), 30.0, siren_omega=omega)
+    assert [layer.omega_0 for layer in phi] == [30.0, omega, omega]
+    for k, layer in enumerate(phi):
+        n_in = layer.linear.in_features
+        bound = 1 / n_in if k == 0 else math.sqrt(6 / n_in) / omega
+        top = layer.linear.weight.abs().max().item()
+        assert 0.9 * bound < top <= bound
+    x = torch.rand(7, 4) * 2 - 1
+    h = x.double()
+    for k, layer in enumerate(phi):
+        w, b = layer.linear.weight.double(), layer.linear.bias.double()
+        h = torch.sin((30.0 if k == 0 else omega) * (h @ w.T + b))
+    torch.testing.assert_close(phi(x).double(), h, rtol=0, atol=1e-4)
+    # the setting reaches both extractors of the agent, and only SIREN+DS reads it
+    cfg = lffds.Config(env="parking", extractor="siren", siren_omega=omega).resolved()
+    agent = lffds.make_sac(cfg, space("parking"), 2)
+    for net in (agent.actor, agent.critic, agent.critic_target):
+        assert [layer.omega_0 for layer in net.extractor.phi] == [30.0, omega, omega]
+
+
+def test_siren_omega_setting_is_checked_recorded_and_read_back(tmp_path, capsys):
+    """--siren-omega: a positive finite number, with --extractor siren only, refused in one line
+    naming it; config.json records the value a run used (30 when not given); a SIREN+DS
+    config.json written before the setting existed reads back as 30, what that code ran."""
+    for bad in ("0", "-1", "nan", "inf", "1e39"):
+        with pytest.raises(SystemExit) as stop:
+            lffds.main(["--env", "parking", "--extractor", "siren", "--siren-omega", bad,
+                        "--out", str(tmp_path / "x")])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].endswith(f"siren_omega={float(bad)!r} is not accepted: expected a number "
+                                "from 1.18e-38 to 3.4e+38"), err
+    for extractor in ("lffds", "ds", "positional"):
+        with pytest.raises(ValueError, match="^siren_omega=1.0 is not accepted: expected only "
+                                             "with --extractor siren$"):
+            lffds.Config(extractor=extractor, siren_omega=1.0).resolved()
+    assert lffds.Config(extractor="siren").resolved().siren_omega == 30.0
+    assert lffds.Config(extractor="ds").resolved().siren_omega is None
+    for given, recorded in ((["--siren-omega", "1"], 1.0), ([], 30.0)):
+        out = tmp_path / f"run{recorded:g}"
+        lffds.main(["--env", "parking", "--extractor", "siren", *given, "--steps", "3",
+                    "--eval-every", "3", "--eval-episodes", "1", "--threads", "1",
+                    "--out", str(out)])
+        assert json.loads((out / "config.json").read_text())["siren_omega"] == recorded
+        agent, cfg, _ = lffds.load_agent(out / "agent.pt")
+        assert cfg.siren_omega == recorded
+        assert [layer.omega_0 for layer in agent.actor.extractor.phi] == [30.0, recorded,
+                                                                          recorded]
+    old = json.loads((HERE / "results/parking-100k/parking-siren-s0/config.json").read_text())
+    assert "siren_omega" not in old  # trained at ca74016, before the setting
+    settings = {k: v for k, v in old.items() if k not in lffds.PROVENANCE}
+    assert lffds.config_from_dict(settings, "old.json").resolved().siren_omega == 30.0
+
+
 @pytest.mark.parametrize("env_name", ENVS)
 def test_parameter_counts(env_name):
     arch = ENV_FACTS[env_name].arch
@@ -2416,6 +2533,33 @@ def test_report_bcut_sweep(tmp_path):
         assert parse(row["return after 10 % of the steps"])[0] == pytest.approx(b + 0.5)
 
 
+def test_report_keeps_runs_of_other_settings_apart_naming_what_differs(tmp_path):
+    """A cell pools the runs whose settings agree but for the seed: two readings of SIREN+DS
+    become two agents named by their siren_omega, and a run whose config.json leaves a setting
+    out is read with that setting's default (SIREN+DS written before siren_omega: 30)."""
+    root = tmp_path / "runs"
+    for seed in range(2):
+        write_run(root, f"siren1_{seed}", "parking", "siren", seed, {100_000: 1.0 + seed})
+        new30 = write_run(root, f"siren30_{seed}", "parking", "siren", seed,
+                          {100_000: 3.0 + seed})
+        if seed:  # the other seed's config.json names siren_omega 30, as a run of today writes
+            config = json.loads((new30 / "config.json").read_text())
+            (new30 / "config.json").write_text(json.dumps({**config, "siren_omega": 30}))
+        config = json.loads((root / f"siren1_{seed}" / "config.json").read_text())
+        (root / f"siren1_{seed}" / "config.json").write_text(
+            json.dumps({**config, "siren_omega": 1.0}))
+    write_run(root, "lr", "parking", "ds", 0, {100_000: 5.0})
+    odd = write_run(root, "lr2", "parking", "ds", 1, {100_000: 7.0})
+    config = json.loads((odd / "config.json").read_text())
+    (odd / "config.json").write_text(json.dumps({**config, "lr": 0.1, "gamma": 0.5}))
+    t5 = table(report(root, tmp_path / "out", n_boot=500), "Table V")
+    assert list(t5) == ["DS (gamma=0.5, lr=0.1)", "DS (gamma=0.95, lr=0.0003)",
+                        "SIREN+DS (siren_omega=1)", "SIREN+DS (siren_omega=30)"]
+    assert parse(t5["SIREN+DS (siren_omega=1)"]["Parking"])[:3] == (1.5, 1.0, 2.0)
+    assert parse(t5["SIREN+DS (siren_omega=30)"]["Parking"])[:3] == (3.5, 3.0, 4.0)
+    assert parse(t5["DS (gamma=0.5, lr=0.1)"]["Parking"])[0] == 7.0
+
+
 def test_load_runs_errors_name_the_file(tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no runs in .*empty"):
         (tmp_path / "empty").mkdir()
@@ -2445,8 +2589,11 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
     # good's seed, other steps
     longer = write_run(root, "longer", "parking", "ds", 0, {100_000: 7.0}, steps=600_000)
     text = report(root, tmp_path / "out", n_boot=200)
-    # good and longer
-    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (6.5, "n=2, 100k-200k")
+    # good and longer, each its own agent: a run of other planned steps is another setting
+    t2 = table(text, "Table II")
+    assert list(t2) == ["DS (steps=300000)", "DS (steps=600000)"]
+    assert parse(t2["DS (steps=300000)"]["Parking"])[::3] == (6.0, "n=1, 200k")
+    assert parse(t2["DS (steps=600000)"]["Parking"])[::3] == (7.0, "n=1, 100k")
     err = capsys.readouterr().err
     for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: "
                   "expected a finite number",
@@ -2492,7 +2639,7 @@ def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
     write_run(root / "b", "parking-ds-s1", "parking", "ds", 1, {100_000: 7.0, 200_000: 8.0})
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=2, 200k")
-    assert ("2 runs of parking/ds seed 0 (b_cut None) with the same settings: "
+    assert ("2 runs of parking/ds seed 0 (b_cut 30.0) with the same settings: "
             in capsys.readouterr().err)
     assert [run["path"] for run in load_runs(root)][0] == first.resolve()
 

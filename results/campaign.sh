@@ -5,8 +5,8 @@
 # each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
 # (Highway: 20k).
 #
-#   bash results/campaign.sh start     # run or resume every unfinished run, two at a time, one
-#                                      # thread each
+#   bash results/campaign.sh start     # run or resume every unfinished run, two at a time
+#                                      # (PARALLEL=1: one), one thread each
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
 #   bash results/campaign.sh collect   # copy the runs' small files and logs into
 #                                      # results/*-100k/ (then commit them)
@@ -22,6 +22,9 @@ set -euo pipefail
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
+# runs at once, one core each (PARALLEL=1 leaves a core to other work)
+PARALLEL=${PARALLEL:-2}
+case $PARALLEL in [1-9]) ;; *) echo "campaign.sh: PARALLEL=$PARALLEL; accepted: 1-9" >&2; exit 2;; esac
 # what results/ keeps of a run, with agent.pt once it is done
 SMALL=(config.json evals.csv train.csv)
 # in results/<task>-100k/README.md
@@ -58,12 +61,19 @@ for seed in 0 1 2 3; do
   add "highway-flat-s$seed" ca74016 20000; add "parking-siren-s$seed" ca74016 10000
   add "highway-positional-s$seed" ca74016 20000; add "countryroad-siren-s$seed" ca74016 10000
 done
+# Runs that `start` leaves out until their issue decides how they run: SIREN+DS waits for issue 53's
+# measurement and its 50k runs of both readings of SIREN, which choose its default (and its commit)
+declare -A HELD=()
+for seed in 0 1 2 3; do for env in parking countryroad; do
+  HELD[$env-siren-s$seed]="held for issue 53 (which reading of SIREN)"
+done; done
 
 # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not
 # started
 state() {  # RUN [its folder, default $CAMPAIGN/RUN]
   local dir=${2:-$CAMPAIGN/$1}
   if [ -f "$dir/agent.pt" ] || [ -f "$REPO/results/${1%%-*}-100k/$1/agent.pt" ]; then echo done
+  elif [ -n "${HELD[$1]:-}" ]; then echo "${HELD[$1]}"
   elif [ -f "$dir/evals.csv" ]; then
     local step= ev
     if [ -f "$dir/train.csv" ]; then
@@ -106,9 +116,10 @@ start)
       git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
   for run in "${RUNS[@]}"; do
-    [ -f "$CAMPAIGN/$run/agent.pt" ] || echo "$run ${COMMIT[$run]} ${EVERY[$run]}"
+    [ -f "$CAMPAIGN/$run/agent.pt" ] || [ -n "${HELD[$run]:-}" ] ||
+      echo "$run ${COMMIT[$run]} ${EVERY[$run]}"
   done |
-  xargs -P 2 -L 1 sh -c '
+  xargs -P "$PARALLEL" -L 1 sh -c '
     run=$0; every=$2; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
     set -- $(echo "$run" | tr - " ")
     if [ -f "$dir/checkpoint.pt" ]; then
@@ -177,7 +188,7 @@ open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
       "$readme" "$task" "$BEGIN" "$END" "$block"
   done ;;
 *)
-  sed -n '2,19p' "$0"; exit 2 ;;
+  sed -n '2,20p' "$0"; exit 2 ;;
 esac
 }
 # one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
