@@ -3,13 +3,14 @@
 # on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
 # then Flat and Positional+DS on Highway, alternating with SIREN+DS on Parking and Country Road;
 # each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
-# (Highway: 20k).
+# (Highway: 20k); then issue 53's four 50k SIREN+DS runs on Parking (results/parking-50k).
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time
-#                                      # (PARALLEL=1: one), one thread each
+#                                      # (PARALLEL=1: one; ONLY=REGEX: those whose names match),
+#                                      # one thread each
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
 #   bash results/campaign.sh collect   # copy the runs' small files and logs into
-#                                      # results/*-100k/ (then commit them)
+#                                      # results/<task>-<steps>k/ (then commit them)
 #
 # Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
 # a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
@@ -24,7 +25,10 @@ CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
 # runs at once, one core each (PARALLEL=1 leaves a core to other work)
 PARALLEL=${PARALLEL:-2}
-case $PARALLEL in [1-9]) ;; *) echo "campaign.sh: PARALLEL=$PARALLEL; accepted: 1-9" >&2; exit 2;; esac
+case $PARALLEL in
+  [1-9]) ;;
+  *) echo "campaign.sh: PARALLEL=$PARALLEL is not accepted: expected 1-9" >&2; exit 2 ;;
+esac
 # what results/ keeps of a run, with agent.pt once it is done
 SMALL=(config.json evals.csv train.csv)
 # in results/<task>-100k/README.md
@@ -41,8 +45,9 @@ BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here --
 # the same first train.csv rows; its config.json names the CPU's family and model), alternating.
 # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
 RUNS=()
-declare -A COMMIT=() EVERY=()  # each run's commit and evaluation interval
-add() { RUNS+=("$1"); COMMIT[$1]=$2; EVERY[$1]=$3; }
+# each run's commit, evaluation interval, steps (default STEPS) and further lffds.py options
+declare -A COMMIT=() EVERY=() STEPS_OF=() OPTIONS=()
+add() { RUNS+=("$1"); COMMIT[$1]=$2; EVERY[$1]=$3; STEPS_OF[$1]=${4:-$STEPS}; OPTIONS[$1]=${5:-}; }
 for env in parking countryroad; do for seed in 0 1 2 3; do for ex in lffds ds; do
   add "$env-$ex-s$seed" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000
 done; done; done
@@ -61,18 +66,30 @@ for seed in 0 1 2 3; do
   add "highway-flat-s$seed" ca74016 20000; add "parking-siren-s$seed" ca74016 10000
   add "highway-positional-s$seed" ca74016 20000; add "countryroad-siren-s$seed" ca74016 10000
 done
-# Runs that `start` leaves out until their issue decides how they run: SIREN+DS waits for issue 53's
-# measurement and its 50k runs of both readings of SIREN, which choose its default (and its commit)
+# Runs that `start` leaves out until their issue decides how they run: SIREN+DS waits for issue
+# 53's measurement and its 50k runs of both readings of SIREN, which choose its default (and its
+# commit)
 declare -A HELD=()
 for seed in 0 1 2 3; do for env in parking countryroad; do
   HELD[$env-siren-s$seed]="held for issue 53 (which reading of SIREN)"
 done; done
+# Issue 53's choice of SIREN's reading (results/parking-50k): Parking SIREN+DS seeds 1 and 2 of
+# omega_0 30 in every sine layer (SIREN's own, the default so far) and of omega_0 1 after the
+# first, 50k steps each, from 92fe2a2 (the first commit with --siren-omega; its training replays
+# ca74016's bit for bit, test_seeded_training_replays_the_campaign_commit_bit_for_bit).
+# task-extractor-seed-reading: the reading's options follow the seed
+for seed in 1 2; do for omega in 30 1; do
+  add "parking-siren-s$seed-omega$omega" 92fe2a2 10000 50000 "--siren-omega $omega"
+done; done
+
+# RUN's folder under results/: results/<task>-<its steps in thousands>k/RUN
+kept() { echo "$REPO/results/${1%%-*}-$((STEPS_OF[$1] / 1000))k/$1"; }
 
 # done (here, or its agent.pt committed under results/, as start counts it) | at step N | not
 # started
 state() {  # RUN [its folder, default $CAMPAIGN/RUN]
   local dir=${2:-$CAMPAIGN/$1}
-  if [ -f "$dir/agent.pt" ] || [ -f "$REPO/results/${1%%-*}-100k/$1/agent.pt" ]; then echo done
+  if [ -f "$dir/agent.pt" ] || [ -f "$(kept "$1")/agent.pt" ]; then echo done
   elif [ -n "${HELD[$1]:-}" ]; then echo "${HELD[$1]}"
   elif [ -f "$dir/evals.csv" ]; then
     local step= ev
@@ -107,7 +124,7 @@ start)
   }
   mkdir -p "$CAMPAIGN"
   for run in "${RUNS[@]}"; do  # a run finished and committed on another machine is done here too
-    kept=$REPO/results/${run%%-*}-100k/$run
+    kept=$(kept "$run")
     if [ -f "$kept/agent.pt" ] && [ ! -f "$CAMPAIGN/$run/agent.pt" ]; then
       mkdir -p "$CAMPAIGN/$run"; (cd "$kept" && cp "${SMALL[@]}" agent.pt "$CAMPAIGN/$run/"); fi
   done
@@ -116,16 +133,18 @@ start)
       git -C "$REPO" worktree add --detach "$CAMPAIGN/code-$commit" "$commit"
   done
   for run in "${RUNS[@]}"; do
+    [[ $run =~ ${ONLY:-.} ]] || continue  # ONLY=REGEX: the runs whose names match it alone
     [ -f "$CAMPAIGN/$run/agent.pt" ] || [ -n "${HELD[$run]:-}" ] ||
-      echo "$run ${COMMIT[$run]} ${EVERY[$run]}"
+      echo "$run ${COMMIT[$run]} ${EVERY[$run]} ${STEPS_OF[$run]} ${OPTIONS[$run]}"
   done |
   xargs -P "$PARALLEL" -L 1 sh -c '
-    run=$0; every=$2; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"; cd '"$CAMPAIGN"'/code-$1
+    run=$0; every=$2; steps=$3; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"
+    cd '"$CAMPAIGN"'/code-$1; shift 3; options=$*
     set -- $(echo "$run" | tr - " ")
     if [ -f "$dir/checkpoint.pt" ]; then
       exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
     fi
-    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps '"$STEPS"' \
+    exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps "$steps" $options \
       --eval-every "$every" --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" \
       >> "$dir/log.txt" 2>&1'
   ;;
@@ -134,10 +153,18 @@ status)
 # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
 # its marks
 collect)
-  for task in parking countryroad highway; do
-    # no run of this task has started
-    compgen -G "$CAMPAIGN/$task-*/config.json" > /dev/null || continue
-    readme=$REPO/results/$task-100k/README.md
+  # each results folder (results/<task>-<steps>k) of the queue, in its order
+  mapfile -t folders < <(for run in "${RUNS[@]}"; do dirname "$(kept "$run")"; done |
+                           awk '!seen[$0]++')
+  for folder in "${folders[@]}"; do
+    mine=()  # its runs
+    for run in "${RUNS[@]}"; do
+      [ "$(dirname "$(kept "$run")")" != "$folder" ] || mine+=("$run")
+    done
+    started=
+    for run in "${mine[@]}"; do [ ! -f "$CAMPAIGN/$run/config.json" ] || started=1; done
+    [ -n "$started" ] || continue  # no run of this folder has started
+    readme=$folder/README.md
     mkdir -p "$(dirname "$readme")"
     # the rates of runs finished on another machine (no log.txt here)
     old=$(cat "$readme" 2>/dev/null || true)
@@ -146,9 +173,8 @@ collect)
       echo "The runs' states ($(date -u +%F), \`bash results/campaign.sh collect\`):"; echo
       echo "| run | state | commit | hardware | rate of its last progress line |"
       echo "|---|---|---|---|---|"
-      for run in "${RUNS[@]}"; do
-        [ "${run%%-*}" = "$task" ] || continue
-        src=$CAMPAIGN/$run; dst=$REPO/results/$task-100k/$run
+      for run in "${mine[@]}"; do
+        src=$CAMPAIGN/$run; dst=$(kept "$run")
         if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |"; continue; fi
         mkdir -p "$dst"
         # a run started again on a new machine leaves a further-evaluated committed copy as it is
@@ -157,7 +183,8 @@ collect)
         from=$src again=
         if [ -f "$dst/evals.csv" ] &&
              [ "$(wc -l < "$src/evals.csv")" -lt "$(wc -l < "$dst/evals.csv")" ]; then
-          from=$dst again="; started again from step 0 on $(settings "$src" hardware): $(state "$run")"
+          again="; started again from step 0 on $(settings "$src" hardware): $(state "$run")"
+          from=$dst
         else
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
           # its rate lines, which results/run_cost.py splits into training and evaluation time
@@ -176,19 +203,19 @@ collect)
     # the block between the marks is replaced, the rest of README.md kept; a new README.md is the
     # block alone
     python3 -c 'import sys
-path, task, begin, end, block = sys.argv[1:]
+path, name, begin, end, block = sys.argv[1:]
 try:
     text = open(path, encoding="utf-8").read()
 except FileNotFoundError:
-    text = f"# {task}-100k\n\n{begin}\n{end}\n"
+    text = f"# {name}\n\n{begin}\n{end}\n"
 if begin not in text or end not in text:
     sys.exit(f"{path}: no {begin!r} ... {end!r} to put the states between")
 head, rest = text.split(begin, 1)
 open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
-      "$readme" "$task" "$BEGIN" "$END" "$block"
+      "$readme" "$(basename "$folder")" "$BEGIN" "$END" "$block"
   done ;;
 *)
-  sed -n '2,20p' "$0"; exit 2 ;;
+  sed -n '2,21p' "$0"; exit 2 ;;
 esac
 }
 # one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
