@@ -20,6 +20,7 @@
 # results/ (`start` copies its small files into $CAMPAIGN). Ctrl-C or SIGTERM to this script's
 # process group stops the runs with a checkpoint each; `start` again continues them.
 set -euo pipefail
+shopt -s inherit_errexit  # set -e also inside $(...)
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
@@ -110,6 +111,34 @@ print(" | ".join(str(c.get(k) or "?")[:7 if k == "commit" else None] for k in sy
     "$1/config.json" "${@:2}"
 }
 
+# RUN FOLDER: nothing if FOLDER holds a whole run of RUN (SMALL's files, and a config.json of RUN's
+# env, extractor, seed, steps, commit and options as the queue has them); else why not, one line,
+# and status 1
+foreign() {
+  local missing=() f
+  for f in "${SMALL[@]}"; do [ -f "$2/$f" ] || missing+=("$f"); done
+  if [ ${#missing[@]} -gt 0 ]; then echo "no ${missing[*]}"; return 1; fi
+  python3 -c 'import json, sys
+run, path, commit, steps, options = sys.argv[1:]
+env, extractor, seed = run.split("-")[:3]
+want = {"env": env, "extractor": extractor, "seed": int(seed[1:]), "steps": int(steps)}
+words = options.split()
+for flag, value in zip(words[::2], words[1::2]):  # --siren-omega 1: siren_omega 1.0
+    want[flag[2:].replace("-", "_")] = float(value)
+try:
+    config = json.load(open(path, encoding="utf-8"))
+    assert isinstance(config, dict)
+except (OSError, ValueError, AssertionError):
+    sys.exit(f"{path} holds no run settings")
+differ = [f"{k} {config.get(k)!r} (queued: {v!r})" for k, v in want.items() if config.get(k) != v]
+got = config.get("commit")
+if not (isinstance(got, str) and got.startswith(commit)):
+    differ.append(f"commit {got!r} (queued: {commit})")
+if differ:
+    sys.exit(f"{path} is not the queued {run}: " + ", ".join(differ))' \
+    "$1" "$2/config.json" "${COMMIT[$1]}" "${STEPS_OF[$1]}" "${OPTIONS[$1]}" 2>&1 || return 1
+}
+
 main() {  # parsed whole before it runs: editing this file cannot change a campaign in progress
 case ${1:-} in
 start)
@@ -153,6 +182,8 @@ status)
 # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
 # its marks
 collect)
+  refused=$(mktemp)  # what could not be copied, a line each
+  trap 'rm -f "$refused"' EXIT
   # each results folder (results/<task>-<steps>k) of the queue, in its order
   mapfile -t folders < <(for run in "${RUNS[@]}"; do dirname "$(kept "$run")"; done |
                            awk '!seen[$0]++')
@@ -174,29 +205,44 @@ collect)
       echo "| run | state | commit | hardware | rate of its last progress line |"
       echo "|---|---|---|---|---|"
       for run in "${mine[@]}"; do
-        src=$CAMPAIGN/$run; dst=$(kept "$run")
-        if [ ! -f "$src/config.json" ]; then echo "| $run | not started | | | |"; continue; fi
-        mkdir -p "$dst"
-        # a run started again on a new machine leaves a further-evaluated committed copy as it is
-        # until it is as far, and its row describes that copy (its files, hardware and rate), with
-        # where the new one stands
-        from=$src again=
-        if [ -f "$dst/evals.csv" ] &&
+        src=$CAMPAIGN/$run; dst=$(kept "$run") from= again=
+        if [ -f "$src/config.json" ] && ! why=$(foreign "$run" "$src"); then
+          echo "campaign.sh collect: $src not copied: $why" >> "$refused"
+        elif [ -f "$dst/agent.pt" ] && [ -f "$src/config.json" ]; then
+          # committed and finished: kept as it is
+          for f in "${SMALL[@]}" agent.pt; do
+            if ! cmp -s "$src/$f" "$dst/$f"; then
+              echo "campaign.sh collect: $src not copied: its $f differs from that of the" \
+                "finished run committed in $dst, which is never replaced" >> "$refused"
+              break
+            fi
+          done
+        elif [ -f "$src/config.json" ] && [ -f "$dst/evals.csv" ] &&
              [ "$(wc -l < "$src/evals.csv")" -lt "$(wc -l < "$dst/evals.csv")" ]; then
+          # a run started again on a new machine leaves a further-evaluated committed copy as it
+          # is until it is as far, and its row describes that copy (its files, hardware and
+          # rate), with where the new one stands
           again="; started again from step 0 on $(settings "$src" hardware): $(state "$run")"
-          from=$dst
-        else
+        elif [ -f "$src/config.json" ]; then
+          mkdir -p "$dst"
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
           # its rate lines, which results/run_cost.py splits into training and evaluation time
           if [ -f "$src/log.txt" ]; then cp "$src/log.txt" "$dst/"; fi
+          if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
         fi
-        if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
-        if [ -f "$from/log.txt" ]; then
-          rate=$(grep -o '[0-9.]* steps/s' "$from/log.txt" | tail -1 || true)
-        else
+        # the row: what is committed now (copied or not)
+        if [ ! -f "$dst/config.json" ]; then
+          state="not started"
+          if [ -f "$src/config.json" ]; then state="not copied: see collect's message"; fi
+          echo "| $run | $state | | | |"
+          continue
+        fi
+        if [ -f "$dst/log.txt" ]; then
+          rate=$(grep -o '[0-9.]* steps/s' "$dst/log.txt" | tail -1 || true)
+        else  # finished on another machine before logs were kept
           rate=$(grep -F "| $run |" <<< "$old" | grep -o '[0-9.]* steps/s' | tail -1 || true)
         fi
-        echo "| $run | $(state "$run" "$from")$again | $(settings "$from" commit hardware) |" \
+        echo "| $run | $(state "$run" "$dst")$again | $(settings "$dst" commit hardware) |" \
           "${rate:-} |"
       done
       echo; echo "$END"; })
@@ -213,7 +259,8 @@ if begin not in text or end not in text:
 head, rest = text.split(begin, 1)
 open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
       "$readme" "$(basename "$folder")" "$BEGIN" "$END" "$block"
-  done ;;
+  done
+  if [ -s "$refused" ]; then cat "$refused" >&2; exit 1; fi ;;
 *)
   sed -n '2,21p' "$0"; exit 2 ;;
 esac
