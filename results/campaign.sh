@@ -3,7 +3,8 @@
 # on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
 # then Flat and Positional+DS on Highway, alternating with SIREN+DS on Parking and Country Road;
 # each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
-# (Highway: 20k); then issue 53's four 50k SIREN+DS runs on Parking (results/parking-50k).
+# (Highway: 20k); then issue 53's four 50k SIREN+DS runs on Parking (results/parking-50k) and
+# issue 55's 200k LFF-DS and DS runs on Parking and Country Road (results/<task>-200k).
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time
 #                                      # (PARALLEL=1: one; ONLY=REGEX: those whose names match),
@@ -82,6 +83,15 @@ done; done
 for seed in 1 2; do for omega in 30 1; do
   add "parking-siren-s$seed-omega$omega" 92fe2a2 10000 50000 "--siren-omega $omega"
 done; done
+# Issue 55's 200k horizon (results/<task>-200k): LFF-DS and DS on Parking and Country Road, seeds
+# 0-3, each at its 100k run's commit, so that its first ten evaluations are its 100k run's. The
+# 100k runs' checkpoints were lost with the machine that trained them (2026-12-24), so each is
+# trained again from step 0; a machine that still holds one's 100k checkpoint.pt can put it in
+# the 200k run's folder first, and `start` resumes it. Extractors alternate, then tasks, seed by
+# seed.
+for seed in 0 1 2 3; do for env in parking countryroad; do for ex in lffds ds; do
+  add "$env-$ex-s$seed-200k" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000 200000
+done; done; done
 
 # RUN's folder under results/: results/<task>-<its steps in thousands>k/RUN
 kept() { echo "$REPO/results/${1%%-*}-$((STEPS_OF[$1] / 1000))k/$1"; }
@@ -262,7 +272,7 @@ open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
   done
   if [ -s "$refused" ]; then cat "$refused" >&2; exit 1; fi ;;
 *)
-  sed -n '2,21p' "$0"; exit 2 ;;
+  sed -n '2,22p' "$0"; exit 2 ;;
 esac
 }
 # one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
