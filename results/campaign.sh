@@ -4,7 +4,8 @@
 # then Flat and Positional+DS on Highway, alternating with SIREN+DS on Parking and Country Road;
 # each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
 # (Highway: 20k); then issue 53's four 50k SIREN+DS runs on Parking (results/parking-50k) and
-# issue 55's 200k LFF-DS and DS runs on Parking and Country Road (results/<task>-200k).
+# issue 55's 200k LFF-DS and DS runs on Parking and Country Road (results/<task>-200k); then
+# issue 54's CNN on the three tasks.
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time
 #                                      # (PARALLEL=1: one; ONLY=REGEX: those whose names match),
@@ -92,6 +93,12 @@ done; done
 for seed in 0 1 2 3; do for env in parking countryroad; do for ex in lffds ds; do
   add "$env-$ex-s$seed-200k" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000 200000
 done; done; done
+# Issue 54's CNN (Table II's first row) on the three tasks, seeds 0-3, from ca74016 as Highway's
+# Flat and Positional+DS (Table III's convolutions, grid cells 1 m on the cone tasks, 3 m on
+# Highway), tasks alternating seed by seed
+for seed in 0 1 2 3; do for env in parking countryroad highway; do
+  add "$env-cnn-s$seed" ca74016 "$([ $env = highway ] && echo 20000 || echo 10000)"
+done; done
 
 # RUN's folder under results/: results/<task>-<its steps in thousands>k/RUN
 kept() { echo "$REPO/results/${1%%-*}-$((STEPS_OF[$1] / 1000))k/$1"; }
@@ -272,7 +279,7 @@ open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
   done
   if [ -s "$refused" ]; then cat "$refused" >&2; exit 1; fi ;;
 *)
-  sed -n '2,22p' "$0"; exit 2 ;;
+  sed -n '2,23p' "$0"; exit 2 ;;
 esac
 }
 # one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
