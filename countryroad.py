@@ -12,8 +12,10 @@ only (pygame to render, matplotlib to plot tracks). Importing it registers
 """
 
 import argparse
+import io
 import math
 import numbers
+import os
 import time
 import warnings
 
@@ -49,6 +51,7 @@ K_CONE, K_SPEED = 0.2, 0.01  # reward per cone hit, per m/s along the track
 CHORD = 0.5  # m: the track direction is the centre line's chord over the next 0.5 m
 VELOCITY_BOUND, YAW_RATE_BOUND = 1.5, 2.0 * math.pi  # x TOP_SPEED, rad/s: box bounds, not clips
 MAX_STEPS = 100_000  # the longest episode accepted
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # the observations' type
 
 
 def interpret(action):
@@ -330,7 +333,10 @@ class CountryRoadEnv(gymnasium.Env):
 
     ## Arguments
     `CountryRoadEnv(render_mode=None, **keywords)` or `gymnasium.make("lffds/CountryRoad-v0")`; an
-    unknown keyword raises TypeError, a bad value ValueError; `reset` takes no options.
+    unknown keyword raises TypeError, a bad value ValueError (a yaw_rate_scale below 1.85e-38
+    rad/s too: the bound would be inf); `reset` takes no options. A step whose car state is not
+    finite, or beyond float32 where observed (the explicit Euler sub-steps diverge for a dt far
+    too long: dt=1e6), raises FloatingPointError naming dt.
 
     | keyword        | default | meaning                                                       |
     |----------------|---------|---------------------------------------------------------------|
@@ -366,6 +372,10 @@ class CountryRoadEnv(gymnasium.Env):
         if time_limit / dt > MAX_STEPS:
             raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in "
                              f"time_limit={time_limit!r}")
+        if yaw_rate_scale is not None and not YAW_RATE_BOUND / yaw_rate_scale < FLOAT32_MAX:
+            raise ValueError(f"yaw_rate_scale={yaw_rate_scale!r}: expected at least "
+                             f"{YAW_RATE_BOUND / FLOAT32_MAX:.3g} rad/s, so that the yaw rate's "
+                             "bound 2 pi / yaw_rate_scale stays a float32 number")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / dt}
         self.dt, self.time_limit, self.idle_speed = float(dt), float(time_limit), float(idle_speed)
@@ -409,6 +419,19 @@ class CountryRoadEnv(gymnasium.Env):
         car, track = self.car, self.track
         x0, y0 = car.x, car.y
         car.step(*interpret(self._check_action(action)))
+        # A dt too long for the car's explicit Euler sub-steps makes them diverge: stop at the
+        # first state that is not finite, or beyond float32 where observed, before NaN or inf
+        # reach the observation, the reward or math.cos (a sum is inf or NaN when a term is).
+        if not (math.isfinite(car.x + car.y + car.yaw + car.vx_world + car.vy_world)
+                and (abs(car.seen_vx) + abs(car.seen_vy)) / TOP_SPEED
+                + abs(car.yaw_rate) / self.yaw_rate_scale < FLOAT32_MAX):
+            raise FloatingPointError(
+                f"CountryRoadEnv: the car's state left the finite float32 numbers in the step to "
+                f"t = {self.time + self.dt:.6g} s (v_x {car.seen_vx:.3g} m/s, v_y "
+                f"{car.seen_vy:.3g} m/s, yaw rate {car.yaw_rate:.3g} rad/s): likely "
+                f"dt={self.dt!r} s is too long for its 10 explicit Euler sub-steps"
+                + (f" (or yaw_rate_scale={self.yaw_rate_scale!r} rad/s too small)"
+                   if self.yaw_rate_scale != 1.0 else ""))
         # a running sum, as the original's: step 600 reaches 60.0000000000006 s
         self.time += self.dt
         observation, hits = self._observe()
@@ -607,8 +630,15 @@ def plot_tracks(count, path, seed=0):
         ax.set_title(f"{track.length:.0f} m, {len(track.cones)} cones", fontsize=9)
         ax.set_aspect("equal")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    picture = io.BytesIO()  # encoded in memory, then written whole or not at all
+    try:
+        fig.savefig(picture, format=os.path.splitext(path)[1][1:].lower() or "png", dpi=120)
+    finally:
+        plt.close(fig)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(picture.getbuffer())
+    os.replace(tmp, path)
 
 
 def main(argv=None):

@@ -8,11 +8,11 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 The method reads top to bottom in one stretch, each name defined before it is used but three:
 Config.resolved calls env_overrides (just below it), make_env makes HighwayEnv (the appendix),
 make_learner calls make_sac (after the method, beside the baseline extractors it chooses among).
-    lines 75-275    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 278-343   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 346-523   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 526-643   the replay buffer: ReplayBuffer
-    lines 646-764   the training loop: Learner, make_learner, Hooks, train_sac
+    lines 75-281    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 284-358   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
+    lines 361-538   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 541-658   the replay buffer: ReplayBuffer
+    lines 661-779   the training loop: Learner, make_learner, Hooks, train_sac
 Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN),
 make_extractor and make_sac; the run folder (Trainer, train_sac's hooks: evaluations, CSV rows,
 checkpoints, signals, finite checks, progress); the command line; the appendix (the highway-env
@@ -233,6 +233,7 @@ class Config:
                 (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
                  "at most 1,000,000 episodes"),
                 (("threads",), lambda v: v <= 1024, "at most 1,024 threads"),
+                (("steps",), lambda v: v < 2**63, "at most 2^63 - 1 steps (the report's int64)"),
                 (float32_normal, lambda v: FLOAT32_TINY <= v < FLOAT32_MAX,
                  f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
                 (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
@@ -271,8 +272,13 @@ def make_env(env_name, render_mode=None, **overrides):
     """The paper's three tasks as gymnasium envs with the set observation {state, objects}."""
     _check_choice("env", env_name, ENVS)
     env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv,
-                 "highway": HighwayEnv}
-    return env_class[env_name](render_mode=render_mode, **overrides)
+                 "highway": HighwayEnv}[env_name]
+    # the cone envs' keyword-only arguments; HighwayEnv names the highway-env keys it takes itself
+    keywords = env_class.__init__.__kwdefaults__ or {}
+    for key in overrides if keywords else ():
+        _check("env_kw", key, key in keywords,
+               f"a keyword of {env_name}, one of {', '.join(keywords)}")
+    return env_class(render_mode=render_mode, **overrides)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -311,9 +317,10 @@ class DeepSets(nn.Module):
     state').
 
     Input {"objects": (B, N, 1 + F), "state": (B, S)}: each object row is a presence flag (1 for
-    an object, 0 for an empty slot), then its F features. Output z: (B, features_dim). phi sees
-    each present object's features (not its flag); the sum runs over present objects only,
-    because zero padding is not neutral for LFF (sin(pi b) != 0 for a zero row).
+    an object, 0 for an empty slot), then its F features. Output z: (B, features_dim). A row is
+    present when its flag is > 0, the original's rule (so -1, 0 and NaN are absent, 0.3 present).
+    phi sees each present object's features (not its flag); the sum runs over present objects
+    only, because zero padding is not neutral for LFF (sin(pi b) != 0 for a zero row).
 
     From plain sizes: phi = LFF(F -> phi_sizes[0]) then FC + ReLU layers phi_sizes[1:] (LFF-DS);
     `phi` may be any other module from (..., F) to (..., phi_sizes[-1]) (b_cut is then unused).
@@ -330,11 +337,19 @@ class DeepSets(nn.Module):
         self.rho = mlp(phi_sizes[-1], rho_sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
         self.features_dim = rho_sizes[-1] + (state_fc or state_dim)  # the name SB3 reads
+        self.n_features, self.state_dim = n_features, state_dim
 
     def forward(self, obs):
         objects = obs["objects"]                                          # (B, N, 1 + F)
+        # a wider state would pass into z unseen, one wider or narrower than features_dim
+        if (objects.dim() != 3 or objects.shape[2] != 1 + self.n_features
+                or obs["state"].shape != (len(objects), self.state_dim)):
+            raise ValueError(f"DeepSets: expected objects (B, N, {1 + self.n_features}) and state "
+                             f"(B, {self.state_dim}), given objects {tuple(objects.shape)} and "
+                             f"state {tuple(obs['state'].shape)}")
         # eq. (3): phi of each present object's features, added into its own sample's sum
-        sample, slot = objects[..., 0].nonzero(as_tuple=True)             # (P,) each: present rows
+        # = the masked sum over all N slots, sum_i m_i phi(x_i) with m_i = [flag_i > 0]
+        sample, slot = (objects[..., 0] > 0).nonzero(as_tuple=True)       # (P,) each: present rows
         phi_x = self.phi(objects[sample, slot, 1:])                       # (P, D)
         pooled = phi_x.new_zeros(len(objects), phi_x.shape[1])            # (B, D)
         pooled.index_add_(0, sample, phi_x)                               # row p into sample[p]
@@ -798,7 +813,9 @@ class CNNExtractor(nn.Module):
     y_lo + (i + 1) cell), column j covers x likewise, ego frame, so i grows to the left and j
     forward. An object at exactly x_hi or y_hi falls in the last cell, one outside the box is
     dropped; any number may share a cell. Channels: the per-cell maximum of the env's grid_max
-    columns, then its grid_nearest columns of the cell's nearest object.
+    columns, then its grid_nearest columns of the cell's nearest object. A row is an object when
+    its flag is > 0, DeepSets' rule (-1, 0 and NaN are absent); Highway's flag column is itself a
+    grid_max channel, so there a flag of 0.3 reads 0.3.
     """
 
     def __init__(self, observation_space, env_name, cell=None):
@@ -840,7 +857,7 @@ class CNNExtractor(nn.Module):
         cells = self.height * self.width
         x = objects[..., 1] * self.scale_x  # m, ego frame
         y = objects[..., 2] * self.scale_y  # m
-        inside = ((objects[..., 0] > 0.5) & (x >= self.x_lo) & (x <= self.x_hi)
+        inside = ((objects[..., 0] > 0) & (x >= self.x_lo) & (x <= self.x_hi)
                   & (y >= self.y_lo) & (y <= self.y_hi))
         col = ((x - self.x_lo) / self.cell).floor().clamp(0, self.width - 1).long()
         row = ((y - self.y_lo) / self.cell).floor().clamp(0, self.height - 1).long()
@@ -1073,14 +1090,15 @@ class RunFolder:
     def start(self, cfg, step, eval_step, origin):
         """config.json with the current settings and the `origin` of the run (see provenance), and
         the CSVs cut to the rows the checkpoint has seen (a killed run writes the later ones
-        again). The CSVs are read before any file is written: one that is not ours is refused,
-        naming it, and changes nothing."""
+        again), read by name and written back in lffds's column order. The CSVs are read before
+        any file is written: one that is not ours, or a row that cannot be read, is refused,
+        naming it, and changes nothing (no row is dropped but those after the checkpoint)."""
         kept = {}
         for path, header, last_step in ((self.train, TRAIN_HEADER, step),
                                         (self.evals, EVAL_HEADER, eval_step)):
-            rows = csv_rows(path)[1:] if os.path.exists(path) else []
-            kept[path] = [header, *(r for r in rows
-                                    if len(r) == len(header) and csv_step(path, r) <= last_step)]
+            records = csv_records(path, header) if os.path.exists(path) else []
+            kept[path] = [header, *([r[c] for c in header] for r in records
+                                    if csv_step(path, r["step"]) <= last_step)]
         write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
         for path, rows in kept.items():
             text = io.StringIO()
@@ -1092,25 +1110,43 @@ class RunFolder:
             csv.writer(f).writerow(row)
 
 
-def csv_rows(path):
-    """The rows of a CSV that this program appends to, less blank lines and a torn last line (its
-    writer was killed)."""
+def csv_records(path, columns):
+    """The rows of a CSV that this program appends to (evals.csv: EVAL_HEADER, train.csv:
+    TRAIN_HEADER) as dicts {column: text}, read by the header's names, less blank lines and a torn
+    last line (its writer was killed); [] for an empty file. A header of other `columns` (in any
+    order, each once) or a row of another number of cells is refused, never skipped: a one-line
+    ValueError names the file and the line."""
     try:
         with open(path, newline="", encoding="utf-8") as f:
             text = f.read()
-        return [row for row in csv.reader(io.StringIO(text[:text.rfind("\n") + 1])) if row]
+        reader = csv.reader(io.StringIO(text[:text.rfind("\n") + 1]))
+        lines = [(reader.line_num, row) for row in reader if row]  # line numbers as an editor's
     except (UnicodeDecodeError, csv.Error) as e:  # binary, or a NUL byte
         raise ValueError(f"{path}: not a CSV file of lffds ({e})") from None
+    if not lines:
+        return []
+    (_, header), *rows = lines
+    if sorted(header) != sorted(columns):
+        raise ValueError(f"{path}: columns {','.join(header)}: expected {','.join(columns)}, "
+                         "each once, in any order")
+    for line, row in rows:
+        if len(row) != len(header):
+            raise ValueError(f"{path}: line {line} has {len(row)} cells: expected {len(header)}, "
+                             "one a column")
+    return [dict(zip(header, row)) for _, row in rows]
 
 
-def csv_step(path, row):
-    """The step of an evals.csv or train.csv row, a whole number (earlier evals.csv files wrote
-    1,000,000 as 1e+06), or a one-line ValueError naming the file."""
+def csv_step(path, text):
+    """The step of an evals.csv or train.csv row (the text of its step column), a whole number
+    read exactly (earlier evals.csv files wrote 1,000,000 as 1e+06), or a one-line ValueError
+    naming the file."""
+    if text.isascii() and text.isdigit():  # not through a float, which rounds beyond 2^53
+        return int(text)
     with contextlib.suppress(ValueError):
-        step = float(row[0])
+        step = float(text)
         if step >= 0 and step.is_integer():  # not nan, inf, 300.7 or -1
             return int(step)
-    raise ValueError(f"{path}: step={row[0]!r} in a row: expected a whole number of steps, as "
+    raise ValueError(f"{path}: step={text!r} in a row: expected a whole number of steps, as "
                      "lffds writes")
 
 
@@ -1181,12 +1217,17 @@ def config_from_dict(values, source=None):
 def write_atomic(path, *chunks):
     """Write the byte chunks to `path` whole or not at all: a temp file, fsync, os.replace."""
     tmp = f"{path}.{os.getpid()}.tmp"  # two processes never share one
-    with open(tmp, "wb") as f:
-        for chunk in chunks:
-            f.write(chunk)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            for chunk in chunks:
+                f.write(chunk)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, Ctrl-C (KeyboardInterrupt): no temp file left behind
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 def save_atomic(state, path, kind):
@@ -1673,7 +1714,7 @@ def agent_of_state(state, path, render_mode=None, env_kw=(), **changes):
 def export_actor(path, out):
     """--export-actor: the policy of a checkpoint or agent file alone (what --eval, --video and
     --activations use), a quarter of an agent file's size, to `out`, which must not exist yet."""
-    _check("out", out, not os.path.lexists(out), "a path where no file is yet")
+    check_output_file("out", out)
     state = load_file(path, ("lffds-checkpoint", "lffds-agent"))
     agent, _, _ = agent_of_state(state, path)  # the file is read and verified once
     actor = {"config": state["config"], "step": state["step"], "action_dim": state["action_dim"],
@@ -1814,12 +1855,15 @@ def list_extractors():
         env.close()
 
 
-def check_output_file(name, path, suffixes):
-    """Refuse, before any work, an output file `path` that does not end in one of `suffixes`, is a
-    folder, or cannot be written: a file named as write_atomic's temporary ones is made beside it
-    and removed."""
-    _check(name, path, path.lower().endswith(suffixes), "a path ending in " + ", ".join(suffixes))
+def check_output_file(name, path, suffixes=()):
+    """Refuse, before any work, an output file `path` that does not end in one of `suffixes` (when
+    given), is a folder, exists (a file of the user's is never written over), or cannot be
+    written: a file named as write_atomic's temporary ones is made beside it and removed."""
+    if suffixes:
+        _check(name, path, path.lower().endswith(suffixes),
+               "a path ending in " + ", ".join(suffixes))
     _check(name, path, not os.path.isdir(path), "a file, not a folder")
+    _check(name, path, not os.path.lexists(path), "a path where no file is yet")
     probe = f"{path}.{os.getpid()}.tmp"
     try:
         open(probe, "wb").close()
@@ -1850,12 +1894,21 @@ def eval_command(args, given_options):
     if render_mode is None:  # episodes in lockstep, as in training
         envs += [make_env(cfg.env, **env_overrides(cfg)) for _ in range(min(n, EVAL_WAVE) - 1)]
     row = evaluate(agent, envs, n, cfg.eval_seed, device, frames=frames)
+    # training stops on a non-finite observation or reward; such an evaluation is no result either
+    not_finite = [k for k, v in row.items()
+                  if isinstance(v, numbers.Real) and not math.isfinite(v)]
+    if not_finite:
+        raise FloatingPointError(f"{args.eval}: non-finite {', '.join(not_finite)} in {n} "
+                                 f"episodes on {cfg.env}, likely from the env's settings (env_kw "
+                                 f"{list(cfg.env_kw)}): no result")
     if args.video:
         from PIL import Image  # Pillow comes with matplotlib
 
         images = [Image.fromarray(frame) for frame in frames]
-        images[0].save(args.video, save_all=True, append_images=images[1:], loop=0,
+        gif = io.BytesIO()  # encoded in memory, then written whole or not at all
+        images[0].save(gif, format="GIF", save_all=True, append_images=images[1:], loop=0,
                        duration=round(1000 / env.metadata.get("render_fps", 10)))
+        write_atomic(args.video, gif.getbuffer())
         print(f"{args.video}: {len(frames)} frames of the first episode")
     print(f"{args.eval}: {cfg.env}/{cfg.extractor}, {n} episodes from seed {cfg.eval_seed}: "
           f"return {row['return_mean']:.3f} +- {row['return_std']:.3f}, failure rate "
@@ -1884,7 +1937,10 @@ def run_command(args, given_options):
     if command == "eval":
         return eval_command(args, given_options)
     if command == "report":
-        text = report(args.report, args.out or "report", n_boot=args.n_boot)
+        out = args.out or "report"
+        _check("out", out, os.path.isdir(out) or not os.path.lexists(out),
+               "a folder for report.md and the figures, not a file")
+        text = report(args.report, out, n_boot=args.n_boot)
         print(text)
         return text
     if command == "activations":
@@ -2654,20 +2710,28 @@ def _load_run(folder):
     # (a file of an earlier lffds), so that runs group by what they ran
     settings = config_dict(config_from_dict(
         {k: v for k, v in config.items() if k not in PROVENANCE}, path).resolved())
+    # a whole number of a number setting as the command line reads it (b_cut 30 as 30.0): one
+    # value, one group
+    settings.update((f.name, float(settings[f.name])) for f in dataclasses.fields(Config)
+                    if float in (f.type, *typing.get_args(f.type))
+                    and isinstance(settings[f.name], int))
     path = folder / "evals.csv"
     if not path.is_file():
         raise ValueError(f"{path}: missing, an incomplete run")
-    header, *rows = csv_rows(path) or [EVAL_HEADER]
-    if not set(EVAL_HEADER) <= set(header):
-        raise ValueError(f"{path}: columns {', '.join(header)}: expected {', '.join(EVAL_HEADER)}")
-    evals = {c: [] for c in EVAL_HEADER if c != "returns"}
-    for row in (row for row in rows if len(row) == len(header)):
-        step = csv_step(path, row)
+    by_step = {}
+    for record in csv_records(path, EVAL_HEADER):
+        step = csv_step(path, record["step"])
         if step > steps:
-            raise ValueError(f"{path}: step={row[0]!r}: expected at most the run's steps={steps}")
-        for column, text in zip(header, row):
-            if column == "step" or column not in EVAL_HEADER:
-                continue
+            raise ValueError(f"{path}: step={record['step']!r}: expected at most the run's "
+                             f"steps={steps}")
+        if step in by_step:  # Table II would take one row, Fig. 4 the other
+            raise ValueError(f"{path}: step={step} in two rows: expected one evaluation a step")
+        by_step[step] = record
+    evals = {c: [] for c in EVAL_HEADER if c != "returns"}
+    # ordered by step: a run's final evaluation is its largest step's, whatever the rows' order
+    for step, record in sorted(by_step.items()):
+        for column in EVAL_HEADER[1:]:
+            text = record[column]
             if not text and column in OPTIONAL_COLUMNS:
                 # the env has no such measure (speed, final pose)
                 values = [math.nan]
@@ -2853,8 +2917,6 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     evaluated = [r for r in runs if r["evals"]["step"].size]
     if not evaluated:
         raise ValueError(f"none of the {len(runs)} runs in {paths} has an evaluation yet")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     groups = _group_runs(evaluated)
     for g in groups:
         metrics = ["return_mean"] + [m for m, _, _ in TABLE4_METRICS] * (g["env"] == "parking")
@@ -2890,8 +2952,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
                  _curve_table(env_groups, "return_mean", 2)]
         panels.append((REPORT_ENVS[env], "evaluation return",
                        [(g["label"], g["curve"]["return_mean"]) for g in env_groups]))
-    _plot_curve_panels(panels, colours, out_dir / "fig4_return.png")
-    figures = ["fig4_return.png"]
+    figures = {"fig4_return.png": (_plot_curve_panels, panels, colours)}  # drawn once checked
 
     for env, failure in FAILURE_TITLES.items():  # Fig. 5 is Country Road's; Highway's is alike
         road, name = [g for g in groups if g["env"] == env], REPORT_ENVS[env]
@@ -2903,8 +2964,7 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
             text += ["", f"## Fig. 5 data: {title} over training, {name}", "",
                      _curve_table(road, metric, d)]
             panels.append((name, title, [(g["label"], g["curve"][metric]) for g in road]))
-        _plot_curve_panels(panels, colours, out_dir / f"fig5_{env}.png")
-        figures.append(f"fig5_{env}.png")
+        figures[f"fig5_{env}.png"] = (_plot_curve_panels, panels, colours)
 
     sweeps = [g for g in groups if g["split"] and g["b_cut"] is not None]
     if sweeps:
@@ -2917,12 +2977,31 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
                  _format(g["final"]["return_mean"], 2), _format(g["early"], 2)] for g in sweeps]
         text += ["", "## Fig. 6 data: final return over b_cut", "", _markdown_table(
             ["Env", "Agent", "b_cut", "final return", "return after 10 % of the steps"], rows)]
-        _plot_bcut(sweeps, out_dir / "fig6_bcut.png")
-        figures.append("fig6_bcut.png")
+        figures["fig6_bcut.png"] = (_plot_bcut, sweeps)
 
     markdown = "\n".join(text + ["", "Figures: " + ", ".join(figures), ""])
-    (out_dir / "report.md").write_text(markdown, encoding="utf-8")
+    # every output checked before any is written: a refused one leaves no figure of this report
+    # beside the last report's files (which a new report replaces)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in [*figures, "report.md"]:
+        path = out_dir / name
+        blocked = ("a folder" if path.is_dir()
+                   else "read-only" if path.exists() and not os.access(path, os.W_OK) else None)
+        _check("out", str(out_dir), not blocked,
+               f"a folder in which the report can write {name} ({path} is {blocked})")
+    for name, (plot, *args) in figures.items():
+        plot(*args, out_dir / name)
+    write_atomic(out_dir / "report.md", markdown.encode())
     return markdown
+
+
+def save_figure(fig, path):
+    """A matplotlib Figure in the format its path's suffix names, at 120 dpi, encoded in memory
+    and written whole or not at all (write_atomic)."""
+    data = io.BytesIO()
+    fig.savefig(data, format=Path(path).suffix[1:].lower(), dpi=120)
+    write_atomic(path, data.getbuffer())
 
 
 def _plot_curve_panels(panels, colours, out_png):
@@ -2941,7 +3020,7 @@ def _plot_curve_panels(panels, colours, out_png):
         ax.xaxis.set_major_formatter(FuncFormatter(lambda s, _: _steps_label(int(s))))
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
-    fig.savefig(out_png, dpi=120)
+    save_figure(fig, out_png)
 
 
 def _plot_bcut(sweeps, out_png):
@@ -2967,7 +3046,7 @@ def _plot_bcut(sweeps, out_png):
         ax.set(title=REPORT_ENVS[env], xlabel="b_cut", ylabel="evaluation return (IQM)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
-    fig.savefig(out_png, dpi=120)
+    save_figure(fig, out_png)
 
 
 def activation_grid(phi, features_fn, extent, resolution=200, n_features=20):
@@ -3015,7 +3094,7 @@ def plot_activations(grids, extent, out_png):
                                 cmap=cmap),
                  ax=list(axes), label="index of the strongest feature",
                  ticks=range(0, n_colours, max(1, n_colours // 10)))
-    fig.savefig(out_png, dpi=120)
+    save_figure(fig, out_png)
     return fig
 
 

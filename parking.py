@@ -31,6 +31,7 @@ START_X = 8.0  # m, the car starts at x = START_X + U(0, 1)
 START_YAW_SPAN = math.radians(20.0)  # rad, yaw = (U(0, 1) - 0.5) x START_YAW_SPAN
 SPEED_SCALE = 10.0  # m/s, the original observes speed / SPEED_SCALE
 MAX_STEPS = 100_000  # longest episode the env agrees to run
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # the observations' type, and the returns' in agents
 
 
 def r_pose(x, y, yaw, u, v, kappa, x_max, y_max):
@@ -192,7 +193,9 @@ class ParkingEnv(gymnasium.Env):
     ## Arguments
     `ParkingEnv(render_mode=None, **keywords)` or `gymnasium.make("lffds/Parking-v0", ...)`.
     An unknown keyword raises TypeError naming it, a bad value ValueError; `reset` takes no
-    options.
+    options. ValueError too for a car whose speed, at most top speed + dt x power / (2 m/s x
+    mass), is beyond float32 once observed (power=1e300, mass=1e-300); a step whose pose is not
+    finite (a wheelbase of 1e-320 m) raises FloatingPointError naming the keywords behind it.
 
     | keyword               | default         | meaning                                          |
     |-----------------------|-----------------|--------------------------------------------------|
@@ -239,9 +242,9 @@ class ParkingEnv(gymnasium.Env):
         if max_time / dt > MAX_STEPS or episode_steps(max_time, dt) > MAX_STEPS:
             raise ValueError(f"dt={dt!r}: expected at most {MAX_STEPS} steps in "
                              f"max_time={max_time!r} s")
-        steps, float32_max = episode_steps(max_time, dt), float(np.finfo(np.float32).max)
-        if c * steps > float32_max:  # a return stays a float32 number, as agents store them
-            raise ValueError(f"c={c!r}: expected at most {float32_max / steps:.3g}, so that a "
+        steps = episode_steps(max_time, dt)
+        if c * steps > FLOAT32_MAX:  # a return stays a float32 number, as agents store them
+            raise ValueError(f"c={c!r}: expected at most {FLOAT32_MAX / steps:.3g}, so that a "
                              f"return of up to c x {steps} steps stays below float32's 3.4e38")
 
         self.render_mode = render_mode
@@ -253,12 +256,23 @@ class ParkingEnv(gymnasium.Env):
         self.car = car = Car(wheelbase=float(wheelbase), steer_max=float(steer_max),
                              steer_rate=float(steer_rate), mass=float(mass), power=float(power),
                              brake_force=float(brake_force), dt=float(dt))
+        # A step adds at most dt x power / (2 m/s x mass) to the speed (the engine force is capped
+        # at power / MIN_ENGINE_SPEED) and above the top speed only takes speed away: |speed|
+        # stays below their sum, which, observed, must be a float32 number.
+        top_speed = car.top_speed()  # m/s
+        speed_bound = top_speed + car.dt * car.power / (Car.MIN_ENGINE_SPEED * car.mass)  # m/s
+        speed_scale = top_speed if normalise_state else SPEED_SCALE  # m/s
+        if not speed_bound / speed_scale < FLOAT32_MAX:
+            raise ValueError(f"power={power!r}, mass={mass!r}, dt={dt!r}: expected a car whose "
+                             "speed stays a float32 number once observed (at most top speed + dt "
+                             f"x power / (2 m/s x mass) = {speed_bound:.3g} m/s, divided by "
+                             f"{speed_scale:.3g} m/s)")
         if normalise_state:
             # the text: "normalized by division with the maximum observable values"
-            self._state_scale, bound = (car.top_speed(), car.steer_max), np.ones(2, np.float32)
+            self._state_scale, bound = (top_speed, car.steer_max), np.ones(2, np.float32)
         else:  # the original: speed / 10 m/s (up to 1.87), steering in rad; finite, true bounds
             self._state_scale = (SPEED_SCALE, 1.0)
-            bound = np.array((math.ceil(car.top_speed()) / SPEED_SCALE, car.steer_max), np.float32)
+            bound = np.array((math.ceil(top_speed) / SPEED_SCALE, car.steer_max), np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = gymnasium.spaces.Dict({
             "state": gymnasium.spaces.Box(-bound, bound, dtype=np.float32),
@@ -298,7 +312,17 @@ class ParkingEnv(gymnasium.Env):
     def step(self, action):
         if self.cones is None:
             raise RuntimeError("ParkingEnv.step() called before reset()")
-        self.car.step(*self._check_action(action))
+        car = self.car
+        car.step(*self._check_action(action))
+        # A wheelbase or dt far out of range turns or moves the car past the finite numbers: stop
+        # at that step, before NaN or inf reach the observation, the reward or math.cos (the
+        # speed cannot: __init__ bounds it). A sum is inf or NaN when any of its terms is.
+        if not math.isfinite(car.x + car.y + car.yaw):
+            raise FloatingPointError(
+                f"ParkingEnv: the car's pose is not finite after step {self._steps + 1} (x "
+                f"{car.x:.3g} m, y {car.y:.3g} m, yaw {car.yaw:.3g} rad): likely wheelbase="
+                f"{car.wheelbase!r} m, steer_max={car.steer_max!r} rad or dt={self.dt!r} s out "
+                "of range")
         obs, hit = self._observe()
         failure = hit or not (-STREET_END <= self.car.x <= STREET_END)
         info = self._info(failure)

@@ -155,6 +155,21 @@ def test_deepsets_empty_set_is_finite(deepsets):
     torch.testing.assert_close(z[:, -2:], obs["state"])  # parking: state passes through
 
 
+def test_deepsets_refuses_inputs_of_other_widths_naming_both_shapes(deepsets):
+    """Given a state wider than its state_dim, DeepSets returned 131 columns for a features_dim
+    of 130, and only the actor's head failed, later (issue 57): the inputs' shapes are checked,
+    one line naming the expected and the given ones."""
+    obs = random_obs(3)  # objects (3, 100, 5), state (3, 2)
+    assert deepsets(obs).shape == (3, deepsets.features_dim)
+    for key, shape in (("state", (3, 3)), ("state", (2, 2)), ("objects", (3, 100, 6)),
+                       ("objects", (100, 5))):
+        given = {**obs, key: torch.zeros(shape)}
+        with pytest.raises(ValueError, match=re.escape(
+                "DeepSets: expected objects (B, N, 5) and state (B, 2), given objects "
+                f"{tuple(given['objects'].shape)} and state {tuple(given['state'].shape)}")):
+            deepsets(given)
+
+
 @pytest.mark.parametrize("env_name", lffds.ENVS)
 def test_lffds_and_ds_have_equal_parameter_counts(env_name):
     space = obs_space(*ENV_SHAPES[env_name])
@@ -311,6 +326,57 @@ def test_readme_runs_deepsets_in_stable_baselines3():
     assert isinstance(namespace["model"].actor.features_extractor, lffds.DeepSets)
 
 
+INSTALLED = """
+import countryroad, lffds, parking
+obs, _ = lffds.make_env("parking").reset(seed=0)
+print(lffds.__file__, parking.__file__, countryroad.__file__, tuple(obs["objects"].shape),
+      sep="\\n")
+"""
+
+
+def requirement(line):
+    """(name, sorted specifiers) of a requirement line: pip writes "gymnasium<2,>=1.0" for
+    requirements.txt's "gymnasium>=1.0,<2"."""
+    name, specifiers = re.fullmatch(r"([A-Za-z0-9_.-]+)\s*(.*)", line.strip()).groups()
+    return name.lower(), tuple(sorted(specifiers.replace(" ", "").split(",")))
+
+
+def test_pip_installs_the_three_modules_importable_from_any_folder(tmp_path):
+    """pyproject.toml as `pip install .` reads it, offline (no index, no build isolation: the
+    setuptools at hand builds): the three modules land in the target, import from another folder
+    and make Parking there; the install requires requirements.txt's pins, pytest only as the
+    "test" extra. Built from a copy, because setuptools writes build/ and *.egg-info beside
+    pyproject.toml."""
+    pytest.importorskip("setuptools", reason="--no-build-isolation builds with the setuptools here")
+    source, target, elsewhere = tmp_path / "checkout", tmp_path / "target", tmp_path / "elsewhere"
+    source.mkdir(), elsewhere.mkdir()
+    modules = ("lffds.py", "parking.py", "countryroad.py")
+    for name in ("pyproject.toml", "README.md", *modules):
+        shutil.copy2(HERE / name, source / name)
+    pip = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index",
+                          "--no-build-isolation", "--disable-pip-version-check", "--quiet",
+                          "--target", str(target), str(source)],
+                         capture_output=True, text=True, timeout=300)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    proc = subprocess.run([sys.executable, "-c", INSTALLED], cwd=elsewhere, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(target)})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    *files, shape = proc.stdout.splitlines()[-4:]  # after whatever an import may print
+    assert [Path(f) for f in files] == [target / name for name in modules]
+    assert all((target / name).read_bytes() == (HERE / name).read_bytes() for name in modules)
+    n_slots, _, n_features = ENV_SHAPES["parking"]
+    assert shape == str((n_slots, 1 + n_features))
+    (metadata,) = target.glob("lffds-*.dist-info/METADATA")
+    requires = [line.split(": ", 1)[1].split(";") for line in metadata.read_text().splitlines()
+                if line.startswith("Requires-Dist: ")]
+    pins = [requirement(line) for line in (HERE / "requirements.txt").read_text().splitlines()
+            if line.strip() and not line.startswith("#")]
+    assert sorted(requirement(r[0]) for r in requires if len(r) == 1) == sorted(
+        pin for pin in pins if pin[0] != "pytest")
+    assert [(requirement(r[0]), r[1].strip()) for r in requires if len(r) == 2] == [
+        (pin, 'extra == "test"') for pin in pins if pin[0] == "pytest"]
+
+
 def test_docstring_gives_the_reading_path():
     """The module docstring's line ranges are the method's sections, in order, each within 100
     columns; every name it lists is defined in its range."""
@@ -409,10 +475,10 @@ def real_obs(env_name):
 
 
 def masked_sum_over_all_slots(deep_sets, obs):
-    """eq. (3) as the masked sum over every slot: phi on all N rows, each times its presence flag
-    (0 or 1)."""
+    """eq. (3) as the masked sum over every slot: phi on all N rows, each times its mask
+    m_i = [flag_i > 0]."""
     objects = obs["objects"]
-    pooled = (deep_sets.phi(objects[..., 1:]) * objects[..., :1]).sum(1)
+    pooled = (deep_sets.phi(objects[..., 1:]) * (objects[..., :1] > 0)).sum(1)
     return torch.cat([deep_sets.rho(pooled), deep_sets.state_net(obs["state"])], dim=-1)
 
 
@@ -926,7 +992,8 @@ def test_sigkill_leaves_a_run_that_resumes(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     train, deadline = out / "train.csv", time.time() + 60
     try:  # killed as the first episode ends, while its checkpoint is written
-        while time.time() < deadline and len(lffds.csv_rows(train) if train.is_file() else []) < 2:
+        while time.time() < deadline and not (train.is_file()
+                                              and lffds.csv_records(train, lffds.TRAIN_HEADER)):
             time.sleep(0.01)
     finally:
         proc.kill()
@@ -1314,6 +1381,52 @@ def test_eval_honours_eval_seed_env_kw_and_env(finished_run, capsys):
     refused(["--eval", agent, "--render", "--video", "x.gif"], "--render and --video")
 
 
+def test_an_evaluation_with_a_non_finite_return_fails_naming_the_likely_setting(finished_run,
+                                                                                monkeypatch):
+    """`--eval countryroad-lffds-actor.pt --env-kw dt=1e6` printed `return nan +- nan` and exited
+    0 (issue 57). Such a run now stops in the env (the first state its physics cannot keep finite,
+    naming dt, exit 1, as training does), and an evaluation whose return is not finite for any
+    other reason fails as well, one line naming the env's settings, with no result printed."""
+    actor = HERE / "results" / "countryroad-100k" / "countryroad-lffds-actor.pt"
+    code, out, err = run_cli("--eval", actor, "--eval-episodes", "1", "--env-kw", "dt=1e6",
+                             check=False)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "dt=1000000.0" in err, err
+    assert out == ""
+    real_step = parking.ParkingEnv.step
+
+    def step(self, action):  # a NaN reward, whatever the keywords
+        obs, _, *rest = real_step(self, action)
+        return (obs, math.nan, *rest)
+
+    monkeypatch.setattr(parking.ParkingEnv, "step", step)
+    code, out, err = run_cli("--eval", finished_run / "agent.pt", "--eval-episodes", "2",
+                             "--env-kw", "x_max=40", check=False)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert "non-finite return_mean" in err and "env_kw ['x_max=40']" in err and out == ""
+
+
+def test_env_keywords_and_output_paths_are_refused_naming_the_option_and_what_it_takes(
+        finished_run, tmp_path):
+    """Four messages that did not say what was wrong (issue 57): a keyword of another env ended
+    in `ParkingEnv.__init__() got an unexpected keyword argument`, mass=1e-300 in `math domain
+    error`, --export-actor into a missing folder named its temporary file, and --report --out
+    FILE said `[Errno 17] File exists`."""
+    agent = finished_run / "agent.pt"
+    refused(["--eval", agent, "--env-kw", "left_first=true"],
+            "env_kw='left_first' is not accepted: expected a keyword of parking, one of x_max, "
+            "y_max, c, ")
+    refused(["--eval", agent, "--env-kw", "mass=1e-300"],
+            "mass=1e-300", "expected a car whose speed stays a float32 number")
+    missing = tmp_path / "no" / "actor.pt"
+    refused(["--export-actor", agent, "--out", missing],
+            f"out='{missing}' is not accepted: expected a file in a folder that exists and can "
+            f"be written ({missing.parent})")
+    (tmp_path / "file").write_text("kept")
+    refused(["--report", tmp_path, "--out", tmp_path / "file"],
+            f"out='{tmp_path / 'file'}' is not accepted: expected a folder")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
 def test_an_exported_actor_evaluates_as_its_agent_and_is_a_fraction_of_its_size(finished_run,
                                                                                 tmp_path):
     agent, actor = finished_run / "agent.pt", tmp_path / "actor.pt"
@@ -1373,6 +1486,68 @@ def test_activations_write_where_they_say_or_refuse_before_the_work(finished_run
     assert (stdout.startswith(f"{tmp_path / 'fig7.pdf'}: ")
             and (tmp_path / "fig7.pdf").read_bytes()[:4] == b"%PDF")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig7.pdf", "folder", "folder.png"]
+
+
+def test_video_and_activations_refuse_a_file_that_exists_before_the_work(finished_run, tmp_path,
+                                                                         monkeypatch):
+    """A signal during `--video keep.gif` left the keep.gif that was there at 0 bytes (issue 57):
+    an output file that exists is refused before the agent is loaded, as --export-actor refuses
+    one, and keeps its bytes."""
+    agent = finished_run / "agent.pt"
+    monkeypatch.setattr(lffds, "load_agent", lambda *args, **kwargs: pytest.fail("loaded"))
+    for args, kept in ((["--eval", agent, "--eval-episodes", "1", "--video"], "keep.gif"),
+                       (["--activations", agent, "--out"], "keep.png")):
+        (tmp_path / kept).write_text("precious")
+        refused([*args, tmp_path / kept],
+                f"='{tmp_path / kept}' is not accepted: expected a path where no file is yet")
+        assert (tmp_path / kept).read_text() == "precious"
+
+
+def test_a_signal_while_the_video_or_a_figure_is_written_leaves_no_file(finished_run, tmp_path,
+                                                                         monkeypatch):
+    """A signal during `--video keep.gif` left a torn file (issue 57). The GIF, --activations'
+    figure, the report's figures and countryroad.py's tracks are encoded in memory, then written
+    whole or not at all (write_atomic): here each encoder writes half its bytes where it is asked
+    to and is cut short (SIGINT through the command line, an error in a direct call), and no file
+    is left, neither at the path nor as a temporary one beside it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image
+
+    def cut_short(encode, stop):  # encode, write half of the bytes to the target, then stop()
+        @functools.wraps(encode)  # its signature: matplotlib passes only the keywords it names
+        def encoder(obj, target, *args, **kwargs):
+            whole = io.BytesIO()
+            encode(obj, whole, *args, **kwargs)
+            half = whole.getvalue()[:len(whole.getvalue()) // 2]
+            if hasattr(target, "write"):
+                target.write(half)
+            else:  # a path (matplotlib's savefig to a file name)
+                Path(target).write_bytes(half)
+            stop()
+        return encoder
+
+    def sigint():
+        os.kill(os.getpid(), signal.SIGINT)
+
+    def error():
+        raise RuntimeError("cut short")
+
+    agent, out, real_png = finished_run / "agent.pt", tmp_path / "out", FigureCanvasAgg.print_png
+    out.mkdir()
+    Image.init()  # registers the encoders, GIF's among them
+    monkeypatch.setitem(Image.SAVE_ALL, "GIF", cut_short(Image.SAVE_ALL["GIF"], sigint))
+    monkeypatch.setattr(FigureCanvasAgg, "print_png", cut_short(real_png, sigint))
+    for args in (["--eval", agent, "--eval-episodes", "1", "--video", out / "keep.gif"],
+                 ["--activations", agent, "--out", out / "fig7.png"]):
+        code, _, err = run_cli(*args, check=False)
+        assert code == 130, err
+    monkeypatch.setattr(FigureCanvasAgg, "print_png", cut_short(real_png, error))
+    write_run(tmp_path / "runs", "lffds_0", "parking", "lffds", 0, {100: 1.0, 200: 2.0})
+    with pytest.raises(RuntimeError, match="cut short"):
+        report([tmp_path / "runs"], out, n_boot=10)
+    with pytest.raises(RuntimeError, match="cut short"):
+        countryroad.plot_tracks(1, out / "tracks.png")
+    assert sorted(p.name for p in out.iterdir()) == []
 
 
 def test_torn_and_blank_csv_rows_break_neither_resume_nor_report(tmp_path, stopped_run):
@@ -1447,7 +1622,9 @@ def test_cli_rejects_bad_values_by_name(tmp_path):
                         (["--eval-seed", "-1"], "eval_seed=-1"),
                         (["--lr", "1e-50"], "lr=1e-50"), (["--b-cut", "1e-50"], "b_cut=1e-50"),
                         (["--seed", str(2**63)],
-                         f"seed={2**63} is not accepted: expected an integer from 0 to 2^63")):
+                         f"seed={2**63} is not accepted: expected an integer from 0 to 2^63"),
+                        (["--steps", str(2**63)],  # as a config.json's (the report's int64)
+                         f"steps={2**63} is not accepted: expected at most 2^63 - 1 steps")):
         code, _, err = run_cli(*args, "--out", tmp_path / "run", check=False)
         assert code == 2 and words in err, err
     assert not (tmp_path / "run").exists()
@@ -1641,6 +1818,53 @@ def test_resume_refuses_a_csv_that_is_not_ours_naming_it_before_it_writes(tmp_pa
         assert hashes(run) == files  # config.json too
 
 
+def test_resume_refuses_a_row_it_cannot_read_naming_its_line_and_deletes_nothing(tmp_path,
+                                                                                finished_run):
+    """A row with a cell too many or too few was deleted from its CSV for good when --resume
+    rewrote it (exit 0), and a header of other columns was replaced by lffds's: each is refused,
+    naming the file and the row's line or the columns, and no file changes."""
+    train = (finished_run / "train.csv").read_text().splitlines()
+    for name, edit, words in (
+            ("evals.csv", lambda lines: [lines[0], lines[1] + ",1", *lines[2:]],
+             "line 2 has 12 cells: expected 11, one a column"),
+            ("train.csv", lambda lines: [*lines, "90,3,0.5"],
+             f"line {len(train) + 1} has 3 cells: expected 5, one a column"),
+            ("train.csv", lambda lines: [line.rpartition(",")[0] for line in lines],
+             "columns step,episode,return,length: expected step,episode,return,length,failure, "
+             "each once, in any order")):
+        run = tmp_path / f"run-{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(finished_run, run)
+        (run / name).write_text("\n".join(edit((run / name).read_text().splitlines())) + "\n")
+        files = hashes(run)
+        refused(["--resume", "--out", run, "--steps", "150"], f"{run / name}: {words}")
+        assert hashes(run) == files
+
+
+def test_resume_reads_the_csvs_columns_by_name(tmp_path):
+    """--resume read each row's step from column 0 whatever the header said and wrote the rows back
+    under lffds's header: a CSV of reordered columns was refused for a step it misread, or came
+    back with its columns mixed. Rows are read by name and written back in lffds's order, those
+    after the checkpoint's steps cut."""
+    cfg = lffds.Config(env="parking", extractor="ds", out=str(tmp_path)).resolved()
+    evals = [dict(zip(lffds.EVAL_HEADER, (step, "1", value, "0", "0", "", "", "", "", "", value)))
+             for step, value in (("50", "0.5"), ("150", "0.7"))]
+    train = [dict(zip(lffds.TRAIN_HEADER, (step, episode, "-0.5", step, "1")))
+             for step, episode in (("40", "1"), ("120", "2"))]
+    moved = ["return_mean", "step", *(c for c in lffds.EVAL_HEADER if c not in ("step",
+                                                                                 "return_mean"))]
+    for name, rows, columns in (("evals.csv", evals, moved),
+                                ("train.csv", train, lffds.TRAIN_HEADER[::-1])):
+        with open(tmp_path / name, "w", newline="") as f:
+            writer = csv.DictWriter(f, columns)
+            writer.writeheader()
+            writer.writerows(rows)
+    lffds.RunFolder(tmp_path).start(cfg, 100, 50, {})
+    for name, rows, header in (("evals.csv", evals, lffds.EVAL_HEADER),
+                               ("train.csv", train, lffds.TRAIN_HEADER)):
+        assert (tmp_path / name).read_text().splitlines()[0] == ",".join(header)
+        assert read_csv(tmp_path / name) == rows[:1]
+
+
 def test_an_evaluation_row_holds_its_step_exactly_and_1e06_still_reads(tmp_path):
     """Steps were written as %.6g: 1,234,567 as 1.23457e+06, and a resume after 1,000,000 steps
     failed on 1e+06."""
@@ -1783,8 +2007,9 @@ def test_campaign_collect_keeps_a_further_committed_copy_and_describes_that_copy
 
     def folder(path, hardware, evals, rate):
         path.mkdir(parents=True, exist_ok=True)
-        (path / "config.json").write_text(json.dumps({"commit": "3128db9abc",
-                                                      "hardware": hardware}))
+        (path / "config.json").write_text(json.dumps(
+            {"env": "highway", "extractor": "lffds", "seed": 1, "steps": 100_000,
+             "commit": "3128db9abc", "hardware": hardware}))
         (path / "evals.csv").write_text(HEADER + "\n" + "".join(
             f"{step},200,{ret},1,0.9,20,,,,,{ret}\n" for step, ret in evals))
         (path / "train.csv").write_text(f"step,episode,return,length,failure\n"
@@ -1814,6 +2039,67 @@ def test_campaign_collect_keeps_a_further_committed_copy_and_describes_that_copy
     assert {f.name: f.read_bytes() for f in dst.iterdir()} == new
     row = next(line for line in readme.read_text().splitlines() if line.startswith(f"| {run} |"))
     assert row.endswith("40000,9.2 | 3128db9 | cpu: New | 16.1 steps/s |"), row
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_collect_copies_only_whole_runs_of_the_queue_and_never_replaces_a_finished_one(
+        tmp_path):
+    """`collect` copied whatever a CAMPAIGN folder held: a foreign config.json replaced a
+    committed finished run's (its README row then read "deadbee | evil"), and one stray folder
+    made every committed run's row "not started". Now it copies a run only when its folder is
+    whole and its config.json is the queue's run, never replaces a finished committed run with
+    other files, refuses (exit 1, naming the folder) what it leaves, and writes the rows from what
+    is committed; a stray folder changes nothing."""
+    repo, campaign = tmp_path / "repo", tmp_path / "campaign"
+    results = HERE / "results" / "parking-100k"
+    kept, done = repo / "results" / "parking-100k", "parking-lffds-s0"
+    kept.mkdir(parents=True)
+    shutil.copy(HERE / "results" / "campaign.sh", repo / "results")
+    shutil.copy(results / "README.md", kept)
+    shutil.copytree(results / done, kept / done)
+    before = {f: (kept / done / f).read_bytes() for f in os.listdir(kept / done)}
+    collect = lambda: subprocess.run(["bash", str(repo / "results" / "campaign.sh"), "collect"],
+                                     env={**os.environ, "CAMPAIGN": str(campaign)},
+                                     capture_output=True, text=True, timeout=120)
+    row = lambda run: next(line for line in (kept / "README.md").read_text().splitlines()
+                           if line.startswith(f"| {run} |"))
+    done_row = row(done)
+    assert done_row.startswith(f"| {done} | done | 8033e5c | cpu: AMD EPYC |")
+
+    (campaign / "parking-foo").mkdir(parents=True)  # a stray folder: nothing to collect
+    (campaign / "parking-foo" / "config.json").write_text("{}")
+    readme = (kept / "README.md").read_bytes()
+    proc = collect()
+    assert proc.returncode == 0 and not proc.stderr and (kept / "README.md").read_bytes() == readme
+
+    (campaign / done).mkdir()  # a foreign config.json where the finished run's would be
+    (campaign / done / "config.json").write_text('{"commit": "deadbeef", "hardware": "evil"}')
+    proc = collect()
+    assert proc.returncode == 1 and f"{campaign / done} not copied: no evals.csv train.csv" in (
+        proc.stderr), proc.stderr
+    for name in ("evals.csv", "train.csv"):
+        shutil.copy(results / done / name, campaign / done)
+    proc = collect()
+    assert proc.returncode == 1, proc.stderr
+    assert (f"{campaign / done} not copied: {campaign / done / 'config.json'} is not the queued "
+            f"{done}: env None (queued: 'parking')") in proc.stderr, proc.stderr
+    # the queue's own settings, but other evaluations than the committed finished run's
+    shutil.copy(results / done / "config.json", campaign / done)
+    (campaign / done / "evals.csv").write_text(HEADER + "\n")
+    proc = collect()
+    assert proc.returncode == 1 and "its evals.csv differs from that of the finished run" in (
+        proc.stderr), proc.stderr
+    assert {f: (kept / done / f).read_bytes() for f in os.listdir(kept / done)} == before
+    assert row(done) == done_row
+
+    shutil.rmtree(campaign / done)  # a whole run of the queue is copied, with its row
+    shutil.copytree(results / "parking-ds-s0", campaign / "parking-ds-s0")
+    proc = collect()
+    assert proc.returncode == 0 and not proc.stderr, proc.stderr
+    assert all((kept / "parking-ds-s0" / f).read_bytes() == (results / "parking-ds-s0" / f)
+               .read_bytes() for f in os.listdir(results / "parking-ds-s0"))
+    assert row("parking-ds-s0").startswith("| parking-ds-s0 | done | 8033e5c |")
+    assert row(done) == done_row and row("parking-ds-s1") == "| parking-ds-s1 | not started | | | |"
 
 
 def test_every_finished_campaign_run_has_its_agent_committed():
@@ -2080,6 +2366,38 @@ def test_cnn_grid_drops_outside_and_shares_cells():
     grid = net.grid(objects)
     assert grid[0].sum() == 0.0
     assert grid[1, :, 35, 35].tolist() == [1.0, 1.0] and grid[1].sum() == 2.0
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+@pytest.mark.parametrize("name", ["lffds", "ds", "cnn"])
+def test_a_row_is_present_when_its_flag_is_above_0_in_deep_sets_and_the_cnn(name, env_name):
+    """One presence rule, the original's (flag > 0, LFF-DS's batchify_set): rows flagged -1, 0
+    or NaN change nothing, though they hold objects that count when flagged 1; a row flagged 0.3
+    counts as if flagged 1 (in the CNN's grid but for Highway's presence channel, the per-cell
+    maximum of the flag itself, which reads 0.3)."""
+    torch.manual_seed(0)
+    net = extractor(name, env_name)
+    obs = batch(env_name, size=4)
+    flag_one = obs["objects"]
+    flag_one[:, 20:] = 0.0  # room for the absent rows
+    kept = flag_one.clone()
+    kept[:, 0, 0] = 0.3  # each sample's nearest object
+    flagged = kept.clone()
+    flagged[:, 20:23] = batch(env_name, size=4, seed=1)["objects"][:, :3]  # other objects ...
+    flagged[:, 20:23, 0] = torch.tensor([-1.0, 0.0, math.nan])  # ... flagged absent
+    counted, dropped = flagged.clone(), flag_one.clone()
+    counted[:, 20:23, 0], dropped[:, 0, 0] = 1.0, 0.0
+
+    def out(objects):
+        return (net.grid(objects) if name == "cnn"
+                else net({"state": obs["state"], "objects": objects}))
+
+    assert torch.equal(out(flagged), out(kept))  # -1, 0 and NaN: absent
+    assert not torch.equal(out(counted), out(kept))  # what absent rows would have changed
+    keep = ([c for c, column in enumerate(net.max_cols + net.nearest_cols) if column != 0]
+            if name == "cnn" else slice(None))  # the CNN's channels but the flag's own
+    assert torch.equal(out(kept)[:, keep], out(flag_one)[:, keep])  # 0.3: present, as 1
+    assert not torch.equal(out(dropped)[:, keep], out(flag_one)[:, keep])
 
 
 def test_cnn_grid_cell_override_and_limit():
@@ -2391,8 +2709,8 @@ def test_report_tables_match_independent_iqm(tmp_path):
     t4 = table(text, "Table IV")
     failure = "failure rate ↓ (not in the paper's table)"
     assert list(t4) == ["Δx [m] ↓", "Δy [m] ↓", "Δyaw [deg] ↓", "r_pose ↑", failure]
-    ds_failures = [float(lffds.csv_rows(run / "evals.csv")[-1][4]) for run in Path(root).rglob("*")
-                   if (run / "config.json").exists() and
+    ds_failures = [float(read_csv(run / "evals.csv")[-1]["failure_rate"])
+                   for run in Path(root).rglob("*") if (run / "config.json").exists() and
                    json.loads((run / "config.json").read_text())["env"] == "parking" and
                    json.loads((run / "config.json").read_text())["extractor"] == "ds"]
     assert len(ds_failures) == 4 and len(set(ds_failures)) > 1  # each DS run's last evaluation
@@ -2642,6 +2960,130 @@ def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
     assert ("2 runs of parking/ds seed 0 (b_cut 30.0) with the same settings: "
             in capsys.readouterr().err)
     assert [run["path"] for run in load_runs(root)][0] == first.resolve()
+
+
+def test_report_reads_evals_columns_by_name_and_refuses_other_columns(tmp_path, capsys):
+    """A header reordered to return_mean,episodes,step,... gave `7.00 (n=1, 7)`: the step was read
+    from column 0. Columns are read by name; a header of other columns (one missing, one added,
+    one twice) leaves its run out, the warning naming the file."""
+    root = tmp_path / "runs"
+    moved = write_run(root, "moved", "parking", "ds", 0, {100_000: 5.0, 200_000: 7.0})
+    rows = [line.split(",") for line in (moved / "evals.csv").read_text().splitlines()]
+    (moved / "evals.csv").write_text("".join(",".join([r[2], r[1], r[0], *r[3:]]) + "\n"
+                                             for r in rows))
+    others = {}
+    for seed, header in enumerate((HEADER.replace(",dyaw", ""), HEADER + ",extra",
+                                   HEADER.replace("return_std", "return_mean")), 1):
+        run = write_run(root, f"other{seed}", "parking", "ds", seed, {100_000: 9.0})
+        (run / "evals.csv").write_text((run / "evals.csv").read_text().replace(HEADER, header))
+        others[run / "evals.csv"] = header
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=1, 200k")
+    err = capsys.readouterr().err
+    for path, header in others.items():
+        assert (f"warning: {path}: columns {header}: expected {HEADER}, each once, in any order: "
+                "left out of the report") in err, err
+
+
+def test_report_final_is_the_largest_step_and_a_step_twice_is_refused(tmp_path, capsys):
+    """Rows of steps 200k then 100k gave Table II step 100k's value (the last row), and two rows of
+    one step gave Table II one value and Fig. 4 another: rows are ordered by step, and a step
+    twice leaves its run out, the warning naming the file."""
+    root = tmp_path / "runs"
+    write_run(root, "late", "parking", "ds", 0, {200_000: 7.0, 100_000: 5.0})
+    twice = write_run(root, "twice", "parking", "ds", 1, {100_000: 1.0, 200_000: 2.0})
+    (twice / "evals.csv").write_text((twice / "evals.csv").read_text().replace("100000,",
+                                                                               "200000,"))
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=1, 200k")
+    fig4 = table(text, "Fig. 4 data: evaluation return over training, Parking")
+    assert {step: parse(row["DS"])[0] for step, row in fig4.items()} == {"100k": 5.0,
+                                                                         "200k": 7.0}
+    assert (f"warning: {twice / 'evals.csv'}: step=200000 in two rows: expected one evaluation "
+            "a step" in capsys.readouterr().err)
+
+
+def test_report_refuses_a_row_of_a_cell_too_many_or_too_few_naming_its_line(tmp_path, capsys):
+    """A row with a cell too many or too few was dropped without a word; now its run is left out,
+    the warning naming the file and the row's line (blank lines counted, as an editor shows)."""
+    root = tmp_path / "runs"
+    write_run(root, "good", "parking", "ds", 0, {100_000: 5.0})
+    bad = {}
+    for seed, (old, new, line, cells) in enumerate(((",2,7.0,", ",2,7.0,1,", 3, 12),
+                                                    (",2,7.0,1.0,", ",2,7.0,", 4, 10)), 1):
+        run = write_run(root, f"cells{seed}", "parking", "ds", seed, {100_000: 6.0, 200_000: 7.0})
+        text = (run / "evals.csv").read_text().replace(old, new)
+        (run / "evals.csv").write_text(text if line == 3 else text.replace("\n", "\n\n", 1))
+        bad[run / "evals.csv"] = f"line {line} has {cells} cells: expected 11, one a column"
+    assert parse(table(report(root, tmp_path / "out", n_boot=200), "Table II")["DS"]["Parking"]
+                 )[::3] == (5.0, "n=1, 100k")
+    err = capsys.readouterr().err
+    for path, words in bad.items():
+        assert f"warning: {path}: {words}: left out of the report" in err, err
+
+
+def test_report_reads_a_runs_settings_as_the_command_line_does(tmp_path, capsys):
+    """A config.json of b_cut NaN or true is checked as the command line's: the run is left out,
+    named, and not counted in the header; b_cut 30 is the command line's 30.0, not another setting
+    (it split LFF-DS into a one-point b_cut sweep, "LFF-DS (b_cut=30)", out of Table II's tests).
+    """
+    root = tmp_path / "runs"
+    write_run(root, "float", "countryroad", "lffds", 0, {100_000: 5.0}, b_cut=30.0)
+    write_run(root, "whole", "countryroad", "lffds", 1, {100_000: 7.0}, b_cut=30)
+    nan = write_run(root, "nan", "countryroad", "lffds", 2, {100_000: 9.0}, b_cut=math.nan)
+    true = write_run(root, "true", "countryroad", "lffds", 3, {100_000: 9.0}, b_cut=True)
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert text.splitlines()[2].startswith("2 runs.") and "Fig. 6" not in text
+    t2 = table(text, "Table II")
+    assert list(t2) == ["LFF-DS"] and parse(t2["LFF-DS"]["Country Road"])[::3] == (6.0,
+                                                                                   "n=2, 100k")
+    err = capsys.readouterr().err
+    for run, words in ((nan, "b_cut=nan is not accepted: expected a number from"),
+                       (true, "b_cut=True is not accepted: expected a number or None")):
+        assert f"warning: {run / 'config.json'}: {words}" in err, err
+
+
+def test_report_leaves_out_a_run_of_a_step_or_steps_beyond_an_int64_and_reads_steps_exactly(
+        tmp_path, capsys):
+    """steps 10^30 in config.json with a step of 10^25 in evals.csv ended the whole report in an
+    OverflowError (exit 1, a diverged run's code), and a step of 2^53 + 1 was read as 2^53: such a
+    run is left out with a warning naming the file, and a step is read exactly."""
+    root = tmp_path / "runs"
+    exact = write_run(root, "exact", "parking", "ds", 0, {2**53 + 1: 5.0}, steps=2**63 - 1)
+    huge = write_run(root, "huge", "parking", "ds", 1, {10**25: 6.0}, steps=10**30)
+    beyond = {}
+    for seed, step in enumerate(("1e25", str(2**63 + 1)), 2):
+        run = write_run(root, f"beyond{seed}", "parking", "ds", seed, {step: 6.0},
+                        steps=2**63 - 1)
+        beyond[run / "evals.csv"] = f"step={step!r}: expected at most the run's steps={2**63 - 1}"
+    text = report(root, tmp_path / "out", n_boot=200)
+    assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (5.0, f"n=1, {2**53 + 1}")
+    assert load_runs(exact)[0]["evals"]["step"].tolist() == [2**53 + 1]
+    err = capsys.readouterr().err
+    for path, words in ((huge / "config.json",
+                         f"steps={10**30} is not accepted: expected at most 2^63 - 1 steps"),
+                        *beyond.items()):
+        assert f"warning: {path}: {words}" in err, err
+
+
+def test_report_checks_every_output_before_writing_any(tmp_path):
+    """--report R --out O with O/report.md a folder was refused after O/fig4_return.png had been
+    written: each output (report.md, every figure) is checked before any is written. A report
+    made again in its folder replaces the last one's files."""
+    root = tmp_path / "runs"
+    write_run(root, "road", "countryroad", "ds", 0, {100_000: 5.0}, speed=10.0)
+    for blocked in ("report.md", "fig4_return.png", "fig5_countryroad.png"):
+        out = tmp_path / f"out-{blocked}"
+        (out / blocked).mkdir(parents=True)
+        refused(["--report", root, "--out", out, "--n-boot", "100"],
+                f"out='{out}' is not accepted: expected a folder in which the report can write "
+                f"{blocked} ({out / blocked} is a folder)")
+        assert [p.name for p in out.iterdir()] == [blocked]
+    out = tmp_path / "out"
+    for _ in range(2):
+        run_cli("--report", root, "--out", out, "--n-boot", "100")
+    assert sorted(p.name for p in out.iterdir()) == ["fig4_return.png", "fig5_countryroad.png",
+                                                     "report.md"]
 
 
 # --- Fig. 7 ---------------------------------------------------------------------------------
@@ -3987,6 +4429,29 @@ def test_a_reward_weight_whose_return_overflows_float32_is_refused_at_start(tmp_
     assert not (tmp_path / "run").exists()
 
 
+def test_a_car_whose_physics_cannot_stay_finite_is_refused_or_stops_at_that_step():
+    """Through gymnasium, power=1e300 observed an infinite speed, and mass=1e-300 ended in `math
+    domain error` (issue 57). A car whose speed bound, top speed + dt x power / (2 m/s x mass),
+    is beyond float32 once observed is refused by name; one whose pose leaves the finite numbers
+    (here a wheelbase of 5e-324 m turns it by more than 1e308 rad in one step) raises at that
+    step, naming the keywords behind it, before anything non-finite is returned."""
+    for keywords in ({"power": 1e300}, {"mass": 1e-300},
+                     {"power": 1e300, "normalise_state": True}):
+        (name, value), *_ = keywords.items()
+        with pytest.raises(ValueError, match=re.escape(f"{name}={value!r}") + ".*: expected a car "
+                           "whose speed stays a float32 number"):
+            gymnasium.make("lffds/Parking-v0", **keywords)
+    env = parking.ParkingEnv(power=1e40)  # accepted: the car leaves the street at once
+    env.reset(seed=0)
+    for _ in range(20):  # full throttle, stepping on after the end
+        obs, reward, *_ = env.step(np.ones(2, np.float32))
+        assert np.isfinite(obs["state"]).all() and math.isfinite(reward)
+    env = gymnasium.make("lffds/Parking-v0", wheelbase=5e-324)
+    env.reset(seed=0)
+    with pytest.raises(FloatingPointError, match=r"^ParkingEnv: .* step 1 .*wheelbase=5e-324"):
+        env.step(np.ones(2, np.float32))
+
+
 def test_bad_actions_raise_and_out_of_range_is_clipped():
     env = parking.ParkingEnv()
     env.reset(seed=0)
@@ -4594,6 +5059,20 @@ def test_road_keywords_and_reset_options_are_validated():
             env.reset(options=options)
     env.reset(options={})
     env.reset(options=None)
+
+
+def test_road_keywords_whose_physics_cannot_stay_finite_are_refused_or_stop_at_that_step():
+    """Through gymnasium, dt=1e6 and yaw_rate_scale=1e-300 returned NaN and inf observations and
+    rewards (issue 57). A yaw_rate_scale whose bound 2 pi / yaw_rate_scale is beyond float32 is
+    refused by name; a dt too long for the car's explicit Euler sub-steps raises at the first
+    step whose state leaves float32, naming dt, before anything non-finite is returned."""
+    with pytest.raises(ValueError, match=r"^yaw_rate_scale=1e-300: expected at least 1.8"):
+        gymnasium.make("lffds/CountryRoad-v0", yaw_rate_scale=1e-300)
+    assert np.isfinite(CountryRoadEnv(yaw_rate_scale=1e-37).observation_space["state"].high).all()
+    env = gymnasium.make("lffds/CountryRoad-v0", dt=1e6)
+    env.reset(seed=0)
+    with pytest.raises(FloatingPointError, match=r"^CountryRoadEnv: .* dt=1000000.0 s"):
+        env.step(np.zeros(3, np.float32))
 
 
 def test_road_registration_and_the_car():
