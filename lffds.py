@@ -5,19 +5,19 @@ Extractors in Automotive Reinforcement Learning" (ITSC 2023). Parking and Countr
 parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
-The method reads top to bottom in one stretch, each name defined before it is used but three:
-Config.resolved calls env_overrides (just below it), make_env makes HighwayEnv (the appendix),
+The method reads top to bottom in one stretch, each name defined before it is used but two:
+Config.resolved calls check_types and check_values (the settings' checks, just after the method),
 make_learner calls make_sac (after the method, beside the baseline extractors it chooses among).
-    lines 75-281    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 284-358   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3))
-    lines 361-538   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 541-658   the replay buffer: ReplayBuffer
-    lines 661-779   the training loop: Learner, make_learner, Hooks, train_sac
-Then, not needed to follow the method: the baseline extractors (Flat, CNN, Positional, SIREN),
-make_extractor and make_sac; the run folder (Trainer, train_sac's hooks: evaluations, CSV rows,
-checkpoints, signals, finite checks, progress); the command line; the appendix (the highway-env
-adapter, the benchmark, the experiments). DeepSets lifts out with torch alone: its imports and
-mlp, LFF and DeepSets (the README's "The extractor in other projects").
+    lines 75-179    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 182-263   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3)), phi of LFF-DS or DS
+    lines 266-443   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 446-563   the replay buffer: ReplayBuffer
+    lines 566-684   the training loop: Learner, make_learner, Hooks, train_sac
+Then, not needed to follow the method: the settings' checks and make_env; the baseline extractors
+(Flat, CNN, Positional, SIREN), make_extractor and make_sac; the run folder (Trainer, train_sac's
+hooks: evaluations, CSV rows, checkpoints, signals, finite checks, progress); the command line; the
+appendix (the highway-env adapter, the benchmark, the experiments). DeepSets lifts out with torch
+alone: its imports and mlp, LFF and DeepSets (the README's "The extractor in other projects").
 
     python lffds.py --env parking                         # LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -116,52 +116,10 @@ ENV_FACTS = {
                         grid_cell=3.0, grid_max=(0,), grid_nearest=(1, 2, 3, 4, 5), ou=False,
                         eval_episodes=200, final_eval_episodes=500),
 }
-FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _opt(default, help):
     return field(default=default, metadata={"help": help})
-
-
-def _check(name, value, ok, accepted):
-    if not ok:
-        raise ValueError(f"{name}={value!r} is not accepted: expected {accepted}")
-
-
-def _check_choice(name, value, choices):
-    _check(name, value, value in choices, "one of " + ", ".join(choices))
-
-
-TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "True or False",
-              type(None): "None", tuple[int, ...]: "a list of integers",
-              tuple[str, ...]: "a list of strings"}
-
-
-def _check_type(name, value, kind):
-    """Refuse a value not of Config's type `kind` (X, X | None or tuple[X, ...]); an integer is
-    a number, a bool is neither."""
-    def of(value, kind):
-        if typing.get_origin(kind) is tuple:
-            item = typing.get_args(kind)[0]
-            return isinstance(value, (tuple, list)) and all(of(v, item) for v in value)
-        if kind in (int, float):
-            number = numbers.Integral if kind is int else numbers.Real
-            return isinstance(value, number) and not isinstance(value, bool)
-        return isinstance(value, kind)
-    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
-    _check(name, value, any(of(value, k) for k in kinds), " or ".join(map(TYPE_WORDS.get, kinds)))
-
-
-def _check_fits(name, value, nbytes, what):
-    """Refuse a value for which `what` alone would take nbytes, more than this machine's memory:
-    refused at start, not a failed allocation (or the OOM killer) later."""
-    try:
-        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):  # the OS does not tell
-        return
-    _check(name, value, nbytes <= total, f"a value for which {what} fits in this machine's memory "
-           f"({nbytes / 2**30:,.3g} GiB of {total / 2**30:,.1f} GiB)")
 
 
 @dataclass
@@ -202,11 +160,8 @@ class Config:
         """The config with b_cut, ou, eval_episodes, final_eval_episodes left None taken from
         ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and
         values that cannot run or would fail hours in (a crash, non-finite actions, a size that
-        cannot be allocated)."""
-        for f in dataclasses.fields(self):
-            _check_type(f.name, getattr(self, f.name), f.type)
-        for name, choices in CHOICES.items():
-            _check_choice(name, getattr(self, name), choices)
+        cannot be allocated): check_types and check_values, after the method."""
+        check_types(self)  # first: an env not in ENV_FACTS is refused by name, not a KeyError
         facts = ENV_FACTS[self.env]
         eval_episodes = facts.eval_episodes if self.eval_episodes is None else self.eval_episodes
         final_eval_episodes = self.final_eval_episodes
@@ -218,67 +173,10 @@ class Config:
             ou=facts.ou if self.ou is None else self.ou,
             eval_episodes=eval_episodes, final_eval_episodes=final_eval_episodes,
             out=self.out or os.path.join("runs", f"{self.env}-{self.extractor}-s{self.seed}"))
-        _check("grid_cell", cfg.grid_cell, cfg.grid_cell is None or cfg.extractor == "cnn",
-               "only with --extractor cnn")
-        _check("siren_omega", cfg.siren_omega,
-               cfg.siren_omega is None or cfg.extractor == "siren", "only with --extractor siren")
         if cfg.extractor == "siren" and cfg.siren_omega is None:
             cfg = dataclasses.replace(cfg, siren_omega=SIREN_OMEGA)  # config.json names it
-        positive = ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
-                    "final_eval_episodes", "checkpoint_every", "threads")
-        float32_normal = ("b_cut", "grid_cell", "siren_omega", "lr", "ou_sigma", "ou_theta",
-                          "ou_dt", "init_alpha")
-        for names, ok, accepted in (
-                (positive, lambda v: v > 0, "a positive integer"),
-                (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
-                 "at most 1,000,000 episodes"),
-                (("threads",), lambda v: v <= 1024, "at most 1,024 threads"),
-                (("steps",), lambda v: v < 2**63, "at most 2^63 - 1 steps (the report's int64)"),
-                (float32_normal, lambda v: FLOAT32_TINY <= v < FLOAT32_MAX,
-                 f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
-                (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
-                (("learning_starts",), lambda v: v >= 0, "an integer >= 0"),
-                (("seed", "eval_seed"), lambda v: 0 <= v < 2**63,
-                 "an integer from 0 to 2^63 - 1 (torch's seeds)")):
-            for name in names:
-                value = getattr(cfg, name)
-                _check(name, value, value is None or ok(value), accepted)
-        _check("hidden", cfg.hidden, cfg.hidden and min(cfg.hidden) > 0, "positive sizes")
-        # at least: float32 weights of 3 heads (actor, twin critics) with gradients and Adam's 2
-        # moments, and of 2 target heads
-        h = cfg.hidden
-        _check_fits("hidden", h, 4 * 14 * (sum(map(math.prod, zip(h, h[1:]))) + h[0] + h[-1]),
-                    "the networks")
-        env_overrides(cfg)
+        check_values(cfg)
         return cfg
-
-
-def env_overrides(cfg):
-    """`--env-kw KEY=VALUE` strings to keyword arguments (values parsed as JSON where they can)."""
-    overrides = {}
-    for item in cfg.env_kw:
-        key, sep, text = item.partition("=")
-        _check("env_kw", item, sep == "=" and key.isidentifier(), "KEY=VALUE")
-        _check("env_kw", item, key != "render_mode", "an env setting (--video or --render choose "
-               "render_mode)")
-        try:
-            overrides[key] = json.loads(text)
-        except json.JSONDecodeError:
-            overrides[key] = text
-    return overrides
-
-
-def make_env(env_name, render_mode=None, **overrides):
-    """The paper's three tasks as gymnasium envs with the set observation {state, objects}."""
-    _check_choice("env", env_name, ENVS)
-    env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv,
-                 "highway": HighwayEnv}[env_name]
-    # the cone envs' keyword-only arguments; HighwayEnv names the highway-env keys it takes itself
-    keywords = env_class.__init__.__kwdefaults__ or {}
-    for key in overrides if keywords else ():
-        _check("env_kw", key, key in keywords,
-               f"a keyword of {env_name}, one of {', '.join(keywords)}")
-    return env_class(render_mode=render_mode, **overrides)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -323,21 +221,28 @@ class DeepSets(nn.Module):
     only, because zero padding is not neutral for LFF (sin(pi b) != 0 for a zero row).
 
     From plain sizes: phi = LFF(F -> phi_sizes[0]) then FC + ReLU layers phi_sizes[1:] (LFF-DS);
-    `phi` may be any other module from (..., F) to (..., phi_sizes[-1]) (b_cut is then unused).
+    `phi` may be any other module from (..., F) to (..., phi_sizes[-1]) (b_cut is then unused),
+    such as DS's, phi_from_sizes(F, phi_sizes, b_cut, lff=False).
     rho: FC + ReLU layers rho_sizes; state' = FC(state_fc) + ReLU of the state (None: the state).
     """
 
     def __init__(self, n_features, phi_sizes, rho_sizes, state_dim, b_cut=30.0, state_fc=None,
                  phi=None):
         super().__init__()
-        if phi is None:
-            lff = LFF(n_features, phi_sizes[0], b_cut)
-            phi = nn.Sequential(lff, *mlp(phi_sizes[0], tuple(phi_sizes[1:])))
-        self.phi = phi
+        self.phi = self.phi_from_sizes(n_features, phi_sizes, b_cut) if phi is None else phi
         self.rho = mlp(phi_sizes[-1], rho_sizes)
         self.state_net = mlp(state_dim, (state_fc,)) if state_fc else nn.Identity()
         self.features_dim = rho_sizes[-1] + (state_fc or state_dim)  # the name SB3 reads
         self.n_features, self.state_dim = n_features, state_dim
+
+    @staticmethod
+    def phi_from_sizes(in_features, sizes, b_cut, lff=True):
+        """The item encoder phi of LFF-DS, or of DS (lff=False), the one part in which the two
+        differ (Table II; widths `sizes`, Table III): LFF-DS's first layer is LFF(in_features ->
+        sizes[0]), eq. (4)-(5), its others FC + ReLU; DS's are FC + ReLU throughout."""
+        if not lff:
+            return mlp(in_features, sizes)
+        return nn.Sequential(LFF(in_features, sizes[0], b_cut), *mlp(sizes[0], tuple(sizes[1:])))
 
     def forward(self, obs):
         objects = obs["objects"]                                          # (B, N, 1 + F)
@@ -783,6 +688,128 @@ def train_sac(cfg, learner, hooks):
 
 
 # -------------------------------------------------------------------------------------------------
+# The settings' checks: what Config.resolved refuses (check_types, check_values) with the helpers
+# the command line shares; the envs the settings name (env_overrides, make_env)
+# -------------------------------------------------------------------------------------------------
+
+# the networks compute in float32: a float setting outside its normal range under- or overflows
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _check(name, value, ok, accepted):
+    if not ok:
+        raise ValueError(f"{name}={value!r} is not accepted: expected {accepted}")
+
+
+def _check_choice(name, value, choices):
+    _check(name, value, value in choices, "one of " + ", ".join(choices))
+
+
+TYPE_WORDS = {int: "an integer", float: "a number", str: "a string", bool: "True or False",
+              type(None): "None", tuple[int, ...]: "a list of integers",
+              tuple[str, ...]: "a list of strings"}
+
+
+def _check_type(name, value, kind):
+    """Refuse a value not of Config's type `kind` (X, X | None or tuple[X, ...]); an integer is
+    a number, a bool is neither."""
+    def of(value, kind):
+        if typing.get_origin(kind) is tuple:
+            item = typing.get_args(kind)[0]
+            return isinstance(value, (tuple, list)) and all(of(v, item) for v in value)
+        if kind in (int, float):
+            number = numbers.Integral if kind is int else numbers.Real
+            return isinstance(value, number) and not isinstance(value, bool)
+        return isinstance(value, kind)
+    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
+    _check(name, value, any(of(value, k) for k in kinds), " or ".join(map(TYPE_WORDS.get, kinds)))
+
+
+def _check_fits(name, value, nbytes, what):
+    """Refuse a value for which `what` alone would take nbytes, more than this machine's memory:
+    refused at start, not a failed allocation (or the OOM killer) later."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # the OS does not tell
+        return
+    _check(name, value, nbytes <= total, f"a value for which {what} fits in this machine's memory "
+           f"({nbytes / 2**30:,.3g} GiB of {total / 2**30:,.1f} GiB)")
+
+
+def check_types(cfg):
+    """Refuse a setting not of Config's type, and an env, extractor or device not among
+    CHOICES."""
+    for f in dataclasses.fields(cfg):
+        _check_type(f.name, getattr(cfg, f.name), f.type)
+    for name, choices in CHOICES.items():
+        _check_choice(name, getattr(cfg, name), choices)
+
+
+def check_values(cfg):
+    """Refuse a resolved config's values that cannot run or would fail hours in (a crash,
+    non-finite actions, a size that cannot be allocated), and a malformed --env-kw."""
+    _check("grid_cell", cfg.grid_cell, cfg.grid_cell is None or cfg.extractor == "cnn",
+           "only with --extractor cnn")
+    _check("siren_omega", cfg.siren_omega,
+           cfg.siren_omega is None or cfg.extractor == "siren", "only with --extractor siren")
+    positive = ("steps", "batch_size", "buffer_size", "eval_every", "eval_episodes",
+                "final_eval_episodes", "checkpoint_every", "threads")
+    float32_normal = ("b_cut", "grid_cell", "siren_omega", "lr", "ou_sigma", "ou_theta",
+                      "ou_dt", "init_alpha")
+    for names, ok, accepted in (
+            (positive, lambda v: v > 0, "a positive integer"),
+            (("eval_episodes", "final_eval_episodes"), lambda v: v <= 10**6,
+             "at most 1,000,000 episodes"),
+            (("threads",), lambda v: v <= 1024, "at most 1,024 threads"),
+            (("steps",), lambda v: v < 2**63, "at most 2^63 - 1 steps (the report's int64)"),
+            (float32_normal, lambda v: FLOAT32_TINY <= v < FLOAT32_MAX,
+             f"a number from {FLOAT32_TINY:.3g} to {FLOAT32_MAX:.3g}"),
+            (("gamma", "tau"), lambda v: 0 < v <= 1, "a number in (0, 1]"),
+            (("learning_starts",), lambda v: v >= 0, "an integer >= 0"),
+            (("seed", "eval_seed"), lambda v: 0 <= v < 2**63,
+             "an integer from 0 to 2^63 - 1 (torch's seeds)")):
+        for name in names:
+            value = getattr(cfg, name)
+            _check(name, value, value is None or ok(value), accepted)
+    _check("hidden", cfg.hidden, cfg.hidden and min(cfg.hidden) > 0, "positive sizes")
+    # at least: float32 weights of 3 heads (actor, twin critics) with gradients and Adam's 2
+    # moments, and of 2 target heads
+    h = cfg.hidden
+    _check_fits("hidden", h, 4 * 14 * (sum(map(math.prod, zip(h, h[1:]))) + h[0] + h[-1]),
+                "the networks")
+    env_overrides(cfg)  # its KEY=VALUE checks, at start
+
+
+def env_overrides(cfg):
+    """`--env-kw KEY=VALUE` strings to keyword arguments (values parsed as JSON where they can)."""
+    overrides = {}
+    for item in cfg.env_kw:
+        key, sep, text = item.partition("=")
+        _check("env_kw", item, sep == "=" and key.isidentifier(), "KEY=VALUE")
+        _check("env_kw", item, key != "render_mode", "an env setting (--video or --render choose "
+               "render_mode)")
+        try:
+            overrides[key] = json.loads(text)
+        except json.JSONDecodeError:
+            overrides[key] = text
+    return overrides
+
+
+def make_env(env_name, render_mode=None, **overrides):
+    """The paper's three tasks as gymnasium envs with the set observation {state, objects}."""
+    _check_choice("env", env_name, ENVS)
+    env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv,
+                 "highway": HighwayEnv}[env_name]
+    # the cone envs' keyword-only arguments; HighwayEnv names the highway-env keys it takes itself
+    keywords = env_class.__init__.__kwdefaults__ or {}
+    for key in overrides if keywords else ():
+        _check("env_kw", key, key in keywords,
+               f"a keyword of {env_name}, one of {', '.join(keywords)}")
+    return env_class(render_mode=render_mode, **overrides)
+
+
+# -------------------------------------------------------------------------------------------------
 # The baseline extractors (Table II, V): Flat, CNN, Positional+DS, SIREN+DS; make_extractor,
 # make_sac
 # -------------------------------------------------------------------------------------------------
@@ -934,14 +961,14 @@ class SirenLayer(nn.Module):
 
 
 def make_phi(name, in_features, sizes, b_cut, siren_omega=None):
-    """Item encoder phi of a Deep Sets variant other than LFF-DS (DeepSets' own phi; Tables III and
-    V): layers of the widths `sizes`, FC + ReLU (ds), the PositionalEncoding then FC + ReLU
-    (positional), SIREN layers throughout (siren: omega_0 30 in the first, siren_omega in the
-    others, default 30, each initialised by SIREN's rule for its omega_0). b_cut sets the band of
-    the positional encoding."""
+    """Item encoder phi of a Deep Sets variant (Tables II, III and V), layers of the widths
+    `sizes`: LFF-DS's and DS's as DeepSets.phi_from_sizes builds them in the method (lffds, ds),
+    the PositionalEncoding then FC + ReLU (positional), SIREN layers throughout (siren: omega_0 30
+    in the first, siren_omega in the others, default 30, each initialised by SIREN's rule for its
+    omega_0). b_cut sets LFF's initial band (lffds) or the positional encoding's."""
+    if name in ("lffds", "ds"):
+        return DeepSets.phi_from_sizes(in_features, sizes, b_cut, lff=name == "lffds")
     first, rest = sizes[0], tuple(sizes[1:])
-    if name == "ds":
-        return mlp(in_features, sizes)
     if name == "positional":
         return nn.Sequential(PositionalEncoding(in_features, first, b_cut), *mlp(first, rest))
     if name == "siren":
@@ -967,7 +994,7 @@ def make_extractor(name, observation_space, env_name, b_cut=None, grid_cell=None
         return CNNExtractor(observation_space, env_name, grid_cell)
     n_features = observation_space["objects"].shape[1] - 1  # less the presence flag
     b_cut = facts.b_cut if b_cut is None else b_cut
-    phi = None if name == "lffds" else make_phi(name, n_features, arch["phi"], b_cut, siren_omega)
+    phi = make_phi(name, n_features, arch["phi"], b_cut, siren_omega)
     return DeepSets(n_features, arch["phi"], arch["rho"], observation_space["state"].shape[0],
                     b_cut, state_fc=arch["state_fc"], phi=phi)
 

@@ -53,6 +53,22 @@ HERE = Path(__file__).resolve().parent
 torch.set_num_threads(1)  # the suite runs beside other work on 2 cores
 
 
+def results_files():
+    """{path: (size, mtime ns)} of every file and folder under results/."""
+    return {str(p.relative_to(HERE)): (s.st_size, s.st_mtime_ns)
+            for p in (HERE / "results").rglob("*") for s in [p.lstat()]}
+
+
+@pytest.fixture(autouse=True)
+def results_unchanged():
+    """No test changes results/ (the committed runs, reports and figures), bytecode included."""
+    before = results_files()
+    yield
+    after = results_files()
+    changed = sorted(p for p in before.keys() | after.keys() if before.get(p) != after.get(p))
+    assert not changed, f"the test changed results/: {changed}"
+
+
 # The envs' observation shapes (the envs' class docstrings), env: (N slots, S state, F features per
 # object); the env-contract tests hold the envs to them.
 ENV_SHAPES = {"parking": (100, 2, 4), "countryroad": (100, 4, 4), "highway": (99, 5, 5)}
@@ -302,9 +318,21 @@ def test_readme_runs_deepsets_in_plain_pytorch():
 
 def test_readme_drives_a_shipped_actor_through_an_episode(capsys, monkeypatch):
     """The README's snippet that loads the shipped Parking actor and drives evaluation episode 0,
-    as written."""
+    as written, prints the return the actor's run logged for that episode: episode 0 of the
+    evaluation at the actor's step in the run's committed evals.csv. The snippet steps one
+    observation at a time, evaluate() a batch of EVAL_WAVE rows: their matrix products round apart
+    in the last bits, which the closed loop grows (to 1.6e-4 on this project's CPU), so the two
+    agree to the 2 decimals printed."""
     snippet = [block for block in readme_snippets() if "load_agent" in block]
     assert len(snippet) == 1
+    path = HERE / re.search(r'load_agent\("([^"]+)"\)', snippet[0]).group(1)
+    actor = lffds.load_file(path, ("lffds-actor",))
+    config = actor["config"]
+    assert re.search(r"env\.reset\(seed=(\d+)\)", snippet[0]).group(1) == str(config["eval_seed"])
+    run = path.parent / f"{config['env']}-{config['extractor']}-s{config['seed']}"
+    rows = [row for row in read_csv(run / "evals.csv") if int(row["step"]) == actor["step"]]
+    assert len(rows) == 1, (run, actor["step"])
+    episode_0 = float(rows[0]["returns"].split()[0])
     monkeypatch.chdir(HERE)
     namespace = {}
     exec(compile(snippet[0], "README.md", "exec"), namespace)
@@ -313,6 +341,7 @@ def test_readme_drives_a_shipped_actor_through_an_episode(capsys, monkeypatch):
     printed = capsys.readouterr().out
     assert re.fullmatch(r"return -?\d+\.\d\d, r_pose \d\.\d\d\n", printed), printed
     assert float(printed.split()[1].rstrip(",")) == pytest.approx(namespace["total"], abs=0.005)
+    assert namespace["total"] == pytest.approx(episode_0, abs=0.005)
 
 
 @pytest.mark.slow
@@ -587,16 +616,44 @@ def test_update_on_a_fixed_batch_lowers_critic_loss():
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
 
 
-def test_update_touches_each_network_with_its_own_loss():
+def test_update_touches_each_network_with_its_own_loss(monkeypatch):
+    """Each of the update's three backward passes reaches its own network's parameters and no
+    other's (a hook on every parameter records the gradients each computes): the entropy loss
+    log_alpha alone, the critic loss the critic alone, the actor loss the actor alone (SB3's also
+    fills the critic's .grad, which its next step discards); each optimizer steps that network."""
     sac, _ = small_sac()
+    names = {p: n for n, p in sac.named_parameters()}
+    passes = []  # (optimizer, the parameters its loss's backward reached)
+    for p, name in names.items():
+        if p.requires_grad:  # the target critic has no gradient, and no hook
+            p.register_hook(lambda grad, name=name: passes[-1][1].add(name))
+    real_adam_step = lffds.adam_step
+
+    def adam_step(optimizer, loss):
+        passes.append((optimizer, set()))
+        real_adam_step(optimizer, loss)
+
+    monkeypatch.setattr(lffds, "adam_step", adam_step)
     before = {k: v.clone() for k, v in sac.state_dict().items()}
     sac.update(random_batch())
+    own = {"alpha": {"log_alpha"},
+           "critic": {n for n in names.values() if n.startswith("critic.")},
+           "actor": {n for n in names.values() if n.startswith("actor.")}}
+    assert own["critic"] and own["actor"] and not own["critic"] & own["actor"]
+    network_of = {optimizer: network for network, optimizer in sac.optimizers().items()}
+    assert [network_of[optimizer] for optimizer, _ in passes] == ["alpha", "critic", "actor"]
+    for optimizer, reached in passes:  # the parameters reached but not its own, or missed
+        network = network_of[optimizer]
+        assert reached == own[network], (network, sorted(reached ^ own[network]))
+    for network, optimizer in sac.optimizers().items():
+        assert {names[p] for group in optimizer.param_groups for p in group["params"]} == (
+            own[network])
     after = sac.state_dict()
     changed = lambda prefix: any(not torch.equal(before[k], after[k])
                                  for k in after if k.startswith(prefix))
     assert changed("actor.") and changed("critic.q") and changed("critic.extractor.")
     assert changed("critic_target.") and changed("log_alpha")
-    # the critic's parameters never see the actor loss: the graph of q_new excludes them
+    # the critic's heads, frozen for the actor's pass, take gradients again in the next update
     assert all(p.requires_grad for p in sac.critic.parameters())
 
 
@@ -619,11 +676,15 @@ def test_squashed_gaussian_log_prob_matches_change_of_variables():
 
 def load_script(relative):
     """A script of the repository (not a package module) imported from its path, e.g.
-    "results/run_cost.py"."""
+    "results/run_cost.py", without writing its bytecode beside it (a __pycache__ in results/)."""
     path = HERE / relative
     spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.dont_write_bytecode = dont_write
     return module
 
 
@@ -1461,10 +1522,63 @@ def test_eval_checks_the_video_path_before_the_evaluation(finished_run, tmp_path
                 "can be written (/proc)")
 
 
-def test_activations_draws_every_agent_given(finished_run, tmp_path):
+def test_activations_draws_every_agent_given(finished_run, tmp_path, monkeypatch):
+    """One panel per agent given, in their order, each showing that agent's own item encoder, as
+    read back from the PNG: a panel holds the colour of the strongest of phi's first 20 features
+    (tab20) times its magnitude over the panel's largest, for one left cone at each position,
+    x forward up and y (left) to the left. An agent given twice gets a panel each time."""
+    from matplotlib import colormaps
+    from matplotlib.image import imread
+
     agent = finished_run / "agent.pt"
-    _, stdout, _ = run_cli("--activations", agent, agent, "--out", tmp_path / "fig7.png")
-    assert "activations of DS (seed 0), DS (seed 0) #2" in stdout
+    shipped = HERE / "results" / "parking-100k" / "parking-lffds-actor.pt"
+    drawn = []
+    real_plot = lffds.plot_activations
+
+    def plot_activations(grids, extent, out_png):
+        drawn.append(real_plot(grids, extent, out_png))
+        return drawn[-1]
+
+    monkeypatch.setattr(lffds, "plot_activations", plot_activations)
+    out = tmp_path / "fig7.png"
+    _, stdout, _ = run_cli("--activations", agent, shipped, agent, "--out", out)
+    labels = ["DS (seed 0)", "LFF-DS (seed 2)", "DS (seed 0) #3"]
+    assert stdout == f"{out}: item-encoder activations of {', '.join(labels)}\n"
+    (fig,) = drawn
+    png = imread(out)[..., :3]  # (H, W, 3) in [0, 1], top row first
+    height, width = png.shape[:2]
+    assert (width, height) == tuple(round(120 * v) for v in fig.get_size_inches())  # 120 dpi
+    panels = [ax for ax in fig.axes if ax.get_images()]  # the colour bar holds no image
+    assert [ax.get_title() for ax in panels] == labels
+    x_min, x_max, y_min, y_max = ENV_FACTS["parking"].box
+
+    def features(xy):  # one left cone at (x, y) m
+        return np.c_[xy / (x_max, y_max), np.ones(len(xy)), np.zeros(len(xy))]
+
+    def agreement(crop, picture):
+        """The share of a panel's pixels (its frame left out) within 0.05 of the picture's colour
+        at their point: picture [i, j] at (x_i, y_j), the PNG's rows down x, its columns right
+        to left along y."""
+        rows, columns = (((np.arange(n) + 0.5) * len(picture) / n).astype(int)
+                         for n in crop.shape[:2])
+        expected = picture[::-1, ::-1][rows][:, columns]
+        return (np.abs(crop - expected).max(-1) < 0.05)[3:-3, 3:-3].mean()
+
+    crops, pictures = [], []
+    for ax, path in zip(panels, [agent, shipped, agent]):
+        phi = lffds.load_agent(path)[0].actor.extractor.phi
+        index, magnitude = activation_grid(phi, features, (x_min, x_max, y_min, y_max))
+        assert index.max() < 20
+        pictures.append(colormaps["tab20"](index)[..., :3]
+                        * (magnitude / magnitude.max())[..., None])
+        x0, y0, x1, y1 = ax.get_position().extents  # figure fractions, y up
+        crops.append(png[round((1 - y1) * height):round((1 - y0) * height),
+                         round(x0 * width):round(x1 * width)])
+        assert crops[-1][3:-3, 3:-3].std() > 0.05  # not blank
+    # each panel shows its agent's grid, but at the cells' edges and under the two arrows at the
+    # origin (98-99.5 % of the pixels here, 41-78 % in any other orientation), not another's
+    assert [agreement(c, p) > 0.95 for c, p in zip(crops, pictures)] == [True] * 3
+    assert agreement(crops[1], pictures[0]) < 0.9 and agreement(crops[0], pictures[1]) < 0.9
 
 
 def test_activations_write_where_they_say_or_refuse_before_the_work(finished_run, tmp_path,
@@ -2655,6 +2769,24 @@ def trimmed(values):
     return sum(v) / len(v)
 
 
+def percentile_interval(values, n_boot, decimals=2, seed=0):
+    """Independent 95 % percentile bootstrap interval of the IQM, rounded as the report prints it:
+    n_boot resamples of len(values) runs drawn with replacement, the draws
+    bootstrap_ci's (n_boot rows of indices from numpy's default_rng(seed), the values in the
+    order load_runs finds their folders), each resample's trimmed(), and the 2.5 and 97.5 %
+    points of their sorted list, interpolated linearly between its neighbours."""
+    x = list(values)
+    draws = np.random.default_rng(seed).integers(0, len(x), size=(n_boot, len(x)))
+    boot = sorted(trimmed([x[i] for i in row]) for row in draws.tolist())
+
+    def point(p):
+        h = (n_boot - 1) * p
+        k = min(int(h), n_boot - 2)
+        return boot[k] + (h - k) * (boot[k + 1] - boot[k])
+
+    return round(point(0.025), decimals), round(point(0.975), decimals)
+
+
 def make_runs(tmp_path):
     """Parking LFF-DS (one run unfinished) and DS (one run on a finer evaluation grid),
     Country Road LFF-DS with one run not yet evaluated. Returns the folder and the finals."""
@@ -2683,6 +2815,8 @@ def make_runs(tmp_path):
 
 
 def test_report_tables_match_independent_iqm(tmp_path):
+    """Each cell's IQM and 95 % interval as trimmed() and percentile_interval() compute them from
+    the runs' values, which the test knows."""
     root, park = make_runs(tmp_path)
     out = tmp_path / "out"
     text = report(root, out, n_boot=2000)
@@ -2702,24 +2836,29 @@ def test_report_tables_match_independent_iqm(tmp_path):
         point, low, high, got_where = parse(t2[agent][env])
         assert point == pytest.approx(trimmed(finals), abs=0.006)
         assert got_where == where
-        assert min(finals) - 0.006 <= low <= point <= high <= max(finals) + 0.006
-        assert low < high
+        assert (low, high) == percentile_interval(finals, 2000) and low < high
     assert t2["DS"]["Country Road"] == "-"
 
     t4 = table(text, "Table IV")
     failure = "failure rate ↓ (not in the paper's table)"
     assert list(t4) == ["Δx [m] ↓", "Δy [m] ↓", "Δyaw [deg] ↓", "r_pose ↑", failure]
     ds_failures = [float(read_csv(run / "evals.csv")[-1]["failure_rate"])
-                   for run in Path(root).rglob("*") if (run / "config.json").exists() and
+                   for run in sorted(Path(root).rglob("*")) if (run / "config.json").exists() and
                    json.loads((run / "config.json").read_text())["env"] == "parking" and
                    json.loads((run / "config.json").read_text())["extractor"] == "ds"]
     assert len(ds_failures) == 4 and len(set(ds_failures)) > 1  # each DS run's last evaluation
-    assert parse(t4[failure]["DS"])[0] == pytest.approx(trimmed(ds_failures), abs=0.006)
+    point, low, high, _ = parse(t4[failure]["DS"])
+    assert point == pytest.approx(trimmed(ds_failures), abs=0.006)
+    assert (low, high) == percentile_interval(ds_failures, 2000) and low < high
     # the synthetic pose depends on the seed only, so each run's final pose is known
     dx_lffds = [0.1 * (s + 1) for s in range(5)]
-    assert parse(t4["Δx [m] ↓"]["LFF-DS"])[0] == pytest.approx(trimmed(dx_lffds), abs=0.006)
+    point, low, high, _ = parse(t4["Δx [m] ↓"]["LFF-DS"])
+    assert point == pytest.approx(trimmed(dx_lffds), abs=0.006)
+    assert (low, high) == percentile_interval(dx_lffds, 2000)
     r_ds = [0.85 + 0.01 * s for s in range(4)]
-    assert parse(t4["r_pose ↑"]["DS"])[0] == pytest.approx(trimmed(r_ds), abs=0.0006)
+    point, low, high, _ = parse(t4["r_pose ↑"]["DS"])
+    assert point == pytest.approx(trimmed(r_ds), abs=0.0006)
+    assert (low, high) == percentile_interval(r_ds, 2000, decimals=3)
 
     t5 = table(text, "Table V")
     assert list(t5) == ["DS", "LFF-DS"]  # Positional+DS and SIREN+DS have no runs
@@ -2728,15 +2867,19 @@ def test_report_tables_match_independent_iqm(tmp_path):
     # per-step curve: at 300k the unfinished run is absent, at 150k only the 50k-grid DS run
     curve = table(text, "Fig. 4 data: evaluation return over training, Parking")
     lffds_300k = [f for s, f in enumerate(park["lffds"]) if s != 3]
-    point, _, _, where = parse(curve["300k"]["LFF-DS"])
+    point, low, high, where = parse(curve["300k"]["LFF-DS"])
     assert where == "n=4" and point == pytest.approx(trimmed(lffds_300k), abs=0.006)
-    lffds_200k = [f - 0.5 for s, f in enumerate(park["lffds"]) if s != 3] + [park["lffds"][3]]
-    point, _, _, where = parse(curve["200k"]["LFF-DS"])
+    assert (low, high) == percentile_interval(lffds_300k, 2000)
+    lffds_200k = [f if s == 3 else f - 0.5 for s, f in enumerate(park["lffds"])]
+    point, low, high, where = parse(curve["200k"]["LFF-DS"])
     assert where == "n=5" and point == pytest.approx(trimmed(lffds_200k), abs=0.006)
+    assert (low, high) == percentile_interval(lffds_200k, 2000)
     assert parse(curve["150k"]["DS"])[3] == "n=1" and curve["150k"]["LFF-DS"] == "-"
 
     speed = table(text, "Fig. 5 data: mean velocity [m/s] over training, Country Road")
-    assert parse(speed["300k"]["LFF-DS"])[0] == pytest.approx(trimmed([12.0, 13.0, 14.0]))
+    point, low, high, _ = parse(speed["300k"]["LFF-DS"])
+    assert point == pytest.approx(trimmed([12.0, 13.0, 14.0]))
+    assert (low, high) == percentile_interval([12.0, 13.0, 14.0], 2000)
 
 
 
@@ -3084,6 +3227,33 @@ def test_report_checks_every_output_before_writing_any(tmp_path):
         run_cli("--report", root, "--out", out, "--n-boot", "100")
     assert sorted(p.name for p in out.iterdir()) == ["fig4_return.png", "fig5_countryroad.png",
                                                      "report.md"]
+
+
+# Reports made by an earlier commit's report (results/<folder>/README.md says which); today's
+# adds to them (Table IV's failure rate, the probability of improvement).
+HISTORY_REPORTS = {"parking-30k": "7ecbdb2"}
+
+
+@pytest.mark.parametrize("folder", sorted(p.parent.name
+                                          for p in (HERE / "results").glob("*/report.md")))
+def test_each_committed_report_is_what_report_makes_of_the_runs_beside_it(folder, tmp_path):
+    """results/<folder>/report.md is, byte for byte, what report() makes of the committed run
+    folders beside it with the resamples and seed its header names (written under tmp_path:
+    results/ stays as it is). A report of HISTORY_REPORTS is today's less what it adds: its lines
+    are in today's, in their order."""
+    committed = HERE / "results" / folder / "report.md"
+    n_boot, seed = map(int, re.search(r"(\d+) resamples, seed (\d+)\]",
+                                      committed.read_text(encoding="utf-8")).groups())
+    made = report(committed.parent, tmp_path / folder, n_boot=n_boot, seed=seed)
+    assert (tmp_path / folder / "report.md").read_text(encoding="utf-8") == made
+    if folder in HISTORY_REPORTS:
+        lines = iter(made.splitlines())  # each found after the last: from the first not found on
+        missing = [line for line in committed.read_text(encoding="utf-8").splitlines()
+                   if line not in lines]
+        assert not missing, f"not in today's report, or out of order: {missing[0]}"
+    else:
+        assert made == committed.read_text(encoding="utf-8")
+        assert (tmp_path / folder / "report.md").read_bytes() == committed.read_bytes()
 
 
 # --- Fig. 7 ---------------------------------------------------------------------------------
@@ -4002,27 +4172,43 @@ def test_env_replays_the_paper_era_reference_episodes(name, seed):
     assert env.bay_start == {0: -7.0, 1: -11.0}[seed]
 
 
-def test_figures_of_the_note():
-    # Full-lock radius at the reference point: R = L / (cos(beta) tan(delta)),
-    # beta = atan(tan(delta) / 2).
-    delta = math.pi / 6
-    radius = 2.4 / (math.cos(math.atan(math.tan(delta) / 2)) * math.tan(delta))
-    assert radius == pytest.approx(4.3267, abs=1e-4)
-    assert _fresh_car().top_speed() == pytest.approx(18.745212, abs=1e-6)
+def test_parking_figures_follow_closed_forms_and_the_originals_run():
+    """The Parking car's figures, each from a closed form or the original code's run
+    (kinematic_paper_reference.csv); the full-lock circle (4.3267 m) is
+    test_constant_steer_drives_the_closed_form_circle's."""
+    # top speed 18.745212 m/s (18.745 in the docs): the real root of drag v^3 + roll v - P = 0,
+    # by Cardano's formula
+    roll, drag, power = 4 * 0.013 * 800 * 9.81, 1.25 / 2 * 3.0, 20e3  # N, N/(m/s)^2, W
+    p, q = roll / drag, -power / drag
+    root = math.sqrt(q * q / 4 + p ** 3 / 27)
+    v_top = np.cbrt(-q / 2 + root) + np.cbrt(-q / 2 - root)  # m/s
+    assert _fresh_car().top_speed() == pytest.approx(v_top, rel=1e-12)
+    # 6.6495 m/s after 1 s of full throttle from rest, as the original's car
     car = _fresh_car()
     for _ in range(10):
         car.step(0.0, 1.0)
-    assert car.speed == pytest.approx(6.6495, abs=1e-4)
-    # Standing still at seed 0: 151 steps, truncated, return 0.830621.
+    want = [r for r in _reference_rows()["forward_full"] if float(r["t_s"]) == 1.0]
+    assert car.speed == pytest.approx(float(want[0]["speed_mps"]), **CSV_TOL)
+    # Standing still through evaluation episode 0: 151 steps (15 s of 0.1 s on the original's
+    # float clock), truncated, each rewarded c r_pose (eq. (8), (9)) of the start pose, which the
+    # original drew (the reference episode of seed 0, whose bay is G = -7 m): 0.830621
+    start = _reference_rows()["episode_seed0"][0]
+    x, y, yaw = (float(start[k]) for k in ("x_m", "y_m", "yaw_rad"))
+    u, v = -7.0 + 8.0 / 2, 2.5 + 1.48 / 2  # m: mid-bay, half the car's width inside the kerb
+    r_pose = (max(0.0, 1 - abs(x - u) / 20.0) * max(0.0, 1 - abs(y - v) / 5.0)
+              * max(0.0, math.cos(yaw)))
     env = parking.ParkingEnv()
     env.reset(seed=0)
+    assert env.bay_start == -7.0
     total, steps, done = 0.0, 0, False
     while not done:
         _, reward, terminated, truncated, _ = env.step(ZERO)
         total, steps, done = total + reward, steps + 1, terminated or truncated
     assert (steps, terminated, truncated) == (151, False, True)
-    assert total == pytest.approx(0.830621, abs=1e-6)
-    # Seed 1 reversing at full left lock: hits the near-kerb cone (5, 2.5) at step 8.
+    assert total == pytest.approx(151 * 0.05 * r_pose, rel=1e-9)
+    # Seed 1 reversing at full left lock (the original's episode_seed1_hit, whose counts of cones
+    # seen these are): at step 8 the car's box reaches the near-kerb cone (5, 2.5), the one cone
+    # removed.
     env.reset(seed=1)
     assert int(env.step(np.array([1.0, -1.0]))[0]["objects"][:, 0].sum()) == 52
     for step in range(2, 9):
@@ -4032,10 +4218,14 @@ def test_figures_of_the_note():
             assert int(obs["objects"][:, 0].sum()) == 56
     assert reward == -1.0 and info["failure"] is True
     assert int(obs["objects"][:, 0].sum()) == 55 and len(env.cones) == 55
-    assert not np.any(np.all(env.cones == (5.0, 2.5), axis=1))
+    gone = [c for c in parking.build_cones(env.bay_start).tolist() if c not in env.cones.tolist()]
+    assert gone == [[5.0, 2.5]]
+    ex, ey = _ego(types.SimpleNamespace(car=env.car, cones=np.array(gone)))[0]  # m
+    # nearer than its radius to the 3.81 m x 1.48 m box
+    assert math.hypot(max(abs(ex) - 3.81 / 2, 0.0), max(abs(ey) - 1.48 / 2, 0.0)) < 0.3
 
 
-@pytest.mark.parametrize("delta", [0.3, -0.45])
+@pytest.mark.parametrize("delta", [0.3, -0.45, math.pi / 6])  # pi/6, full lock: R = 4.3267 m
 @pytest.mark.parametrize("accel", [0.3, -0.3])
 def test_constant_steer_drives_the_closed_form_circle(delta, accel):
     beta = math.atan(math.tan(delta) / 2)
@@ -4610,33 +4800,58 @@ def test_road_top_speed_normaliser_and_terminal_speed():
     assert car.speed == pytest.approx(v, abs=1e-3) and car.speed < countryroad.TOP_SPEED
 
 
-def test_road_launch_brake_and_creep_figures_of_the_note():
+def _road_creep_speed():
+    """m/s, the zero action's steady speed: both pedals half-way, the front tyre asked for 15 kN
+    (half of 60 kW below 2 m/s) spins, passing its floor 0.35 F_z forward, which balances both
+    axles' brakes (half of 7,500 N, fading as tanh(5 u)) on the rear tyre, its rolling resistance
+    and drag; by bisection."""
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        u = (lo + hi) / 2
+        lo, hi = ((u, hi) if 0.35 * ROAD_F_Z > (0.25 * 7500 + 0.01 * ROAD_F_Z) * math.tanh(5 * u)
+                  + 0.90625 * u * u else (lo, u))
+    return u
+
+
+def test_road_launch_brake_and_creep_follow_the_originals_run():
+    """The car's launch, brake and creep figures as the original's car ran them
+    (simple_reference.csv's launch, throttle_coast_brake and zero_action, a row each 0.1 s), and
+    the creep as the balance of forces _road_creep_speed solves."""
+    runs = _road_reference_runs()
+    at = lambda name, t: next(r for r in runs[name] if abs(r["t_s"] - t) < 1e-9)
     full = countryroad.interpret([0.0, 1.0, -1.0])
     car = countryroad.SimpleModel()
     speeds = []
     for _ in range(20):
         car.step(*full)
         speeds.append(car.speed)
-    assert (speeds[9] == pytest.approx(1.671, abs=5e-4)
-            and speeds[19] == pytest.approx(3.330, abs=5e-4))
+    # 1.671 and 3.330 m/s after 1 and 2 s
+    assert (speeds[9], speeds[19]) == pytest.approx(
+        (at("launch", 1.0)["vx_mps"], at("launch", 2.0)["vx_mps"]), rel=1e-6)
     # throttle 8 s, coast 2 s, then full brake: 21.2 m/s, at rest by 12.2 s, 22.2 m later
     for _ in range(60):
         car.step(*full)
     for _ in range(20):
         car.step(*countryroad.interpret([0.0, -1.0, -1.0]))
-    assert car.speed == pytest.approx(21.2, abs=0.05)
+    assert car.speed == pytest.approx(at("throttle_coast_brake", 10.0)["vx_mps"], rel=1e-6)
     x_brake, speeds = car.x, []
     for _ in range(25):
         car.step(*countryroad.interpret([0.0, -1.0, 1.0]))
         speeds.append(car.speed)
-    assert speeds[20] > 0.05 and speeds[21] < 1e-3  # 2.1 s still moving, 2.2 s stopped
+    braking = [r for r in runs["throttle_coast_brake"] if r["t_s"] > 10.05]
+    stop = next(i for i, r in enumerate(braking) if r["vx_mps"] < 1e-3)  # the original at rest
+    assert braking[stop]["t_s"] == pytest.approx(12.2)
+    assert speeds[stop - 1] > 0.05 and speeds[stop] < 1e-3
     # never reverses
-    assert min(speeds) >= 0.0 and car.x - x_brake == pytest.approx(22.2, abs=0.05)
-    # the zero action presses both pedals half-way: the car creeps, above the idle threshold
+    assert min(speeds) >= 0.0 and car.x - x_brake == pytest.approx(
+        braking[-1]["x_m"] - at("throttle_coast_brake", 10.0)["x_m"], abs=1e-6)
+    # the zero action presses both pedals half-way: the car creeps at 0.148 m/s, above the idle
+    # threshold
     car = countryroad.SimpleModel()
     for _ in range(100):
         car.step(*countryroad.interpret([0.0, 0.0, 0.0]))
-    assert car.speed == pytest.approx(0.148, abs=5e-4)
+    assert car.speed == pytest.approx(at("zero_action", 10.0)["vx_mps"], rel=1e-6)
+    assert car.speed == pytest.approx(_road_creep_speed(), rel=1e-9)
 
 
 def test_road_car_at_rest_stays_at_rest():
@@ -5007,14 +5222,28 @@ def test_road_idle_counts_consecutive_slow_steps():
 
 
 def test_road_zero_action_lasts_600_steps_with_return_089(monkeypatch):
-    for env in (CountryRoadEnv(), _road_env(_road_straight(), monkeypatch)[0]):
+    """The zero action creeps along the road for the whole minute: 600 steps of 0.01 x the speed
+    along the road, the original car's speeds of its first 10 s (zero_action in
+    simple_reference.csv) then 50 s at their steady creep speed, 0.8877 on a straight road; on a
+    random one the road bends away from the car's heading, which only lowers the speed along it
+    (by 0.2 % at seed 0)."""
+    creep = [row["vx_mps"] for row in _road_reference_runs()["zero_action"][1:]]  # 0.1-10 s
+    assert creep[-1] == creep[-2] == pytest.approx(_road_creep_speed(), rel=1e-9)  # steady
+    expected = 0.01 * (sum(creep) + (600 - len(creep)) * creep[-1])
+    returns = []
+    # the random road first: _road_env replaces make_track for the rest of the test
+    for make in (CountryRoadEnv, lambda: _road_env(_road_straight(), monkeypatch)[0]):
+        env = make()
         env.reset(seed=0)
         total = 0.0
         for step in range(1, 601):
             _, reward, terminated, truncated, _ = env.step([0.0, 0.0, 0.0])
             total += reward
             assert not terminated and truncated == (step == 600)
-        assert total == pytest.approx(0.89, abs=0.01)
+        returns.append(total)
+    random_road, straight = returns
+    assert straight == pytest.approx(expected, rel=1e-5)
+    assert 0.99 * expected < random_road < expected
     env = CountryRoadEnv(time_limit=3.0, idle_time=None)
     env.reset(seed=0)
     assert [any(env.step(ROAD_RELEASED)[2:4]) for _ in range(30)] == [False] * 29 + [True]
@@ -5108,24 +5337,110 @@ def test_road_render_rgb_array_and_human():
         warnings.simplefilter("always")
         assert CountryRoadEnv().render() is None
     assert "render_mode" in str(caught[0].message)
-    human = CountryRoadEnv(render_mode="human")
+    # "human": at the reset and every step the window (SDL's dummy driver here) shows the frame
+    # "rgb_array" renders of that state; close() shuts it
+    import pygame
+    human, shown = CountryRoadEnv(render_mode="human"), CountryRoadEnv(render_mode="rgb_array")
     human.reset(seed=0)
-    human.step([0.0, 1.0, -1.0])
+    shown.reset(seed=0)
+    window = pygame.display.get_surface()
+    assert window.get_size() == (600, 600)
+    assert pygame.display.get_caption()[0] == "lffds Country Road"
+    pixels = lambda: np.transpose(pygame.surfarray.array3d(window), (1, 0, 2))
+    seen, frames = [pixels()], [shown.render()]
+    for _ in range(3):
+        human.step([0.3, 1.0, -1.0])
+        shown.step([0.3, 1.0, -1.0])
+        seen.append(pixels())
+        frames.append(shown.render())
+    assert [np.array_equal(a, b) for a, b in zip(seen, frames)] == [True] * 4
+    assert not np.array_equal(frames[0], frames[-1])  # the text (speed) changed at least
+    assert human.render() is None
     human.close()
+    assert not pygame.display.get_init()
 
 
-def test_road_keyboard_play_loop():
-    countryroad.play(max_steps=3)
+def test_road_keyboard_play_loop(monkeypatch, capsys):
+    """play() steps the env, rendered to a window, with the keys held: left and right steer +1 and
+    -1, up presses the throttle, down the brake (a pedal released: -1). An episode's end prints
+    its return, progress and cones hit and starts another; Esc quits, as does max_steps, and the
+    window closes."""
+    import pygame
+    held = [{pygame.K_UP}, {pygame.K_LEFT, pygame.K_DOWN}, {pygame.K_RIGHT, pygame.K_UP,
+                                                           pygame.K_DOWN}]
+    passes = []  # the events play() took in each pass of its loop
+
+    def events():
+        passes.append([pygame.event.Event(pygame.KEYDOWN, key=pygame.K_ESCAPE)]
+                      if len(passes) == len(held) and escape else [])
+        return passes[-1]
+
+    class Keys:  # pygame.key.get_pressed()'s, indexed by key
+        def __getitem__(self, key):
+            return int(key in held[len(passes) - 1])
+
+    steps, resets = [], []
+    real_step, real_reset = CountryRoadEnv.step, CountryRoadEnv.reset
+
+    def step(self, action):  # the second step ends the episode
+        observation, reward, terminated, truncated, info = real_step(self, action)
+        steps.append((list(action), reward, info))
+        return observation, reward, terminated, len(steps) == 2, info
+
+    def reset(self, **kwargs):
+        resets.append(self.render_mode)
+        return real_reset(self, **kwargs)
+
+    monkeypatch.setattr(pygame.event, "get", events)
+    monkeypatch.setattr(pygame.key, "get_pressed", Keys)
+    monkeypatch.setattr(CountryRoadEnv, "step", step)
+    monkeypatch.setattr(CountryRoadEnv, "reset", reset)
+    escape = True
+    countryroad.play(max_steps=10)
+    assert [action for action, _, _ in steps] == [[0, 1, -1], [1, -1, 1], [-1, 1, 1]]
+    assert len(passes) == 4 and resets == ["human", "human"]  # the start, the episode's end
+    (_, first, _), (_, second, info), _ = steps
+    assert capsys.readouterr().out == (f"return {first + second:.2f}, {info['progress']:.0f} m, "
+                                       f"{info['cones_hit']} cones hit\n")
+    assert not pygame.display.get_init()
+    passes.clear()
+    escape = False
+    countryroad.play(max_steps=2)
+    assert len(passes) == 2 and len(steps) == 5 and not pygame.display.get_init()
 
 
 @pytest.mark.slow
-def test_road_command_line_bench_and_tracks():
+def test_road_command_line_bench_and_tracks(monkeypatch, capsys):
+    """bench() counts the steps the env took and the episodes that ended, times them apart from
+    its 50 make_track calls, and the command line prints its figures and their rate."""
+    ends = []  # per env step: whether it ended an episode
+    real_step = CountryRoadEnv.step
+
+    def step(self, action):
+        result = real_step(self, action)
+        ends.append(any(result[2:4]))
+        return result
+
+    monkeypatch.setattr(CountryRoadEnv, "step", step)
+    start = time.perf_counter()
     steps, episodes, wall, track_ms = countryroad.bench(seconds=0.2)
-    assert steps >= 1000 and wall >= 0.2 and track_ms > 0
+    elapsed = time.perf_counter() - start  # s
+    assert (steps, episodes) == (len(ends), sum(ends)) and episodes > 0
+    # the steps' time and the tracks' (the mean ms of 50) lie within the call, one after the other
+    assert 0.2 <= wall and 0 < wall + 50 * track_ms / 1000 <= elapsed
+    monkeypatch.setattr(countryroad, "bench", lambda seconds, seed: (12_345, 6, 2.5, 3.14))
+    countryroad.main(["--bench", "--seconds", "0.2"])
+    assert capsys.readouterr().out == ("12345 steps, 6 episodes in 2.50 s; make_track 3.1 ms\n"
+                                       "bench: steps_per_s=4938\n")
     result = subprocess.run([sys.executable, countryroad.__file__, "--bench", "--seconds", "0.2"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert re.fullmatch(r"bench: steps_per_s=\d+", result.stdout.strip().splitlines()[-1])
+    figures, rate = result.stdout.strip().splitlines()[-2:]
+    steps, wall = re.fullmatch(r"(\d+) steps, \d+ episodes in ([\d.]+) s; make_track [\d.]+ ms",
+                               figures).groups()
+    # the rate of the unrounded wall time, within the 0.005 s to which it is printed
+    assert abs(int(re.fullmatch(r"bench: steps_per_s=(\d+)", rate)[1]) - int(steps) / float(wall)
+               ) <= int(steps) / float(wall) ** 2 * 0.005 + 0.5
     with tempfile.TemporaryDirectory() as folder:
         out = os.path.join(folder, "tracks.png")
         with contextlib.redirect_stdout(io.StringIO()):
