@@ -45,6 +45,8 @@ def restore(path):
     state = lffds.load_file(path, ("lffds-checkpoint",))
     if "data" not in state["buffer"]:
         raise SystemExit(f"{path}: its replay buffer was not saved (a run without --save-buffer)")
+    if not state["step"]:
+        raise SystemExit(f"{path}: the checkpoint of step 0, whose buffer is empty")
     cfg = lffds.config_from_dict(state["config"], path).resolved()
     env = lffds.make_env(cfg.env)
     agent = lffds.make_sac(cfg, env.observation_space, state["action_dim"])
