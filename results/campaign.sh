@@ -107,16 +107,16 @@ kept() { echo "$REPO/results/${1%%-*}-$((STEPS_OF[$1] / 1000))k/$1"; }
 # started
 state() {  # RUN [its folder, default $CAMPAIGN/RUN]
   local dir=${2:-$CAMPAIGN/$1}
+  local held=${HELD[$1]:+${HELD[$1]}: }  # a held run's state says so first
   if [ -f "$dir/agent.pt" ] || [ -f "$(kept "$1")/agent.pt" ]; then echo done
-  elif [ -n "${HELD[$1]:-}" ]; then echo "${HELD[$1]}"
   elif [ -f "$dir/evals.csv" ]; then
     local step= ev
     if [ -f "$dir/train.csv" ]; then
       step=$(tail -n +2 "$dir/train.csv" | tail -1 | cut -d, -f1)
     fi
     ev=$(tail -n +2 "$dir/evals.csv" | tail -1 | cut -d, -f1,3)
-    echo "at step ${step:-0} (last episode end); last evaluation (step,return): ${ev:-none}"
-  else echo "not started"; fi
+    echo "${held}at step ${step:-0} (last episode end); last evaluation (step,return): ${ev:-none}"
+  else echo "${held}not started"; fi
 }
 
 # FOLDER KEY...: those settings of a run folder's config.json, joined by " | " ("?" where missing;
