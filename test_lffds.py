@@ -2021,8 +2021,8 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
     held = {run for run, state in states.items() if state.startswith("held for issue ")}
     assert all((state == "done") == done(run) and (state in ("done", "not started") or run in held)
                for run, state in states.items())
-    assert held == {f"{env}-siren-s{seed}" for env in ("parking", "countryroad")
-                    for seed in range(4)} - {run for run in held if done(run)}
+    assert held == {f"{env}-siren-s{seed}" for env in ("parking", "countryroad", "highway")
+                    for seed in range(4)}
     partial = next((run for run in states if not done(run) and run not in held), None)
     if partial:  # one the campaign has not finished yet
         (tmp_path / partial).mkdir()

@@ -73,7 +73,8 @@ done
 # 53's measurement and its 50k runs of both readings of SIREN, which choose its default (and its
 # commit)
 declare -A HELD=()
-for seed in 0 1 2 3; do for env in parking countryroad; do
+for seed in 0 1 2 3; do add "highway-siren-s$seed" ca74016 20000; done  # Table V's Highway cell
+for seed in 0 1 2 3; do for env in parking countryroad highway; do
   HELD[$env-siren-s$seed]="held for issue 53 (which reading of SIREN)"
 done; done
 # Issue 53's choice of SIREN's reading (results/parking-50k): Parking SIREN+DS seeds 1 and 2 of
