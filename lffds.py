@@ -6,18 +6,18 @@ parking.py and countryroad.py; importing lffds registers `lffds/Parking-v0` and
 `lffds/CountryRoad-v0`.
 
 The method reads top to bottom in one stretch, each name defined before it is used but two:
-Config.resolved calls check_types and check_values (the settings' checks, just after the method),
+Config.resolved calls with_defaults, check_types and check_values (just after the method),
 make_learner calls make_sac (after the method, beside the baseline extractors it chooses among).
-    lines 75-179    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
-    lines 182-263   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3)), phi of LFF-DS or DS
-    lines 266-443   SAC: Actor, Critic, SAC.update, OUNoise
-    lines 446-563   the replay buffer: ReplayBuffer
-    lines 566-684   the training loop: Learner, make_learner, Hooks, train_sac
+    lines 75-168    the settings: Config (every hyper-parameter), ENV_FACTS (per task)
+    lines 171-252   the extractor: LFF (eq. (4)-(5)), DeepSets (eq. (3)), phi of LFF-DS or DS
+    lines 255-432   SAC: Actor, Critic, SAC.update, OUNoise
+    lines 435-552   the replay buffer: ReplayBuffer
+    lines 555-673   the training loop: Learner, make_learner, Hooks, train_sac
 Then, not needed to follow the method: the settings' checks and make_env; the baseline extractors
 (Flat, CNN, Positional, SIREN), make_extractor and make_sac; the run folder (Trainer, train_sac's
 hooks: evaluations, CSV rows, checkpoints, signals, finite checks, progress); the command line; the
 appendix (the highway-env adapter, the benchmark, the experiments). DeepSets lifts out with torch
-alone: its imports and mlp, LFF and DeepSets (the README's "The extractor in other projects").
+alone: its imports and LFF, mlp and DeepSets (the README's "The extractor in other projects").
 
     python lffds.py --env parking                         # LFF-DS on Parking, the paper's settings
     python lffds.py --env countryroad --extractor ds --steps 200000
@@ -158,23 +158,12 @@ class Config:
 
     def resolved(self):
         """The config with b_cut, ou, eval_episodes, final_eval_episodes left None taken from
-        ENV_FACTS (final_eval_episodes: the env's, else eval_episodes). Refuses unknown names, and
-        values that cannot run or would fail hours in (a crash, non-finite actions, a size that
-        cannot be allocated): check_types and check_values, after the method."""
+        ENV_FACTS (final_eval_episodes: the env's, else eval_episodes), siren_omega from
+        SIREN_OMEGA (with_defaults). Refuses unknown names, and values that cannot run or would
+        fail hours in (a crash, non-finite actions, a size that cannot be allocated): check_types
+        and check_values. All three follow the method."""
         check_types(self)  # first: an env not in ENV_FACTS is refused by name, not a KeyError
-        facts = ENV_FACTS[self.env]
-        eval_episodes = facts.eval_episodes if self.eval_episodes is None else self.eval_episodes
-        final_eval_episodes = self.final_eval_episodes
-        if final_eval_episodes is None:
-            final_eval_episodes = facts.final_eval_episodes or eval_episodes
-        cfg = dataclasses.replace(
-            self, hidden=tuple(self.hidden), env_kw=tuple(self.env_kw),
-            b_cut=facts.b_cut if self.b_cut is None else self.b_cut,
-            ou=facts.ou if self.ou is None else self.ou,
-            eval_episodes=eval_episodes, final_eval_episodes=final_eval_episodes,
-            out=self.out or os.path.join("runs", f"{self.env}-{self.extractor}-s{self.seed}"))
-        if cfg.extractor == "siren" and cfg.siren_omega is None:
-            cfg = dataclasses.replace(cfg, siren_omega=SIREN_OMEGA)  # config.json names it
+        cfg = with_defaults(self)
         check_values(cfg)
         return cfg
 
@@ -182,15 +171,6 @@ class Config:
 # -------------------------------------------------------------------------------------------------
 # The extractor: LFF (eq. (4)-(5)) as phi's first layer, Deep Sets (eq. (3)); torch alone
 # -------------------------------------------------------------------------------------------------
-
-def mlp(in_features, sizes):
-    """FC + ReLU layers of the given widths (Table III: every layer but LFF uses ReLU)."""
-    layers = []
-    for n in sizes:
-        layers += [nn.Linear(in_features, n), nn.ReLU(inplace=True)]  # in place: one copy less
-        in_features = n
-    return nn.Sequential(*layers)
-
 
 class LFF(nn.Module):
     """Learned Fourier features, eq. (4): LFF(x)_j = sin(pi sum_i W_ji x_i + pi b_j)."""
@@ -208,6 +188,15 @@ class LFF(nn.Module):
         weight = math.pi * self.linear.weight                             # (out, in)
         bias = math.pi * self.linear.bias                                 # (out,)
         return torch.sin(F.linear(x, weight, bias))                       # (..., out_features)
+
+
+def mlp(in_features, sizes):
+    """FC + ReLU layers of the given widths (Table III: every layer but LFF uses ReLU)."""
+    layers = []
+    for n in sizes:
+        layers += [nn.Linear(in_features, n), nn.ReLU(inplace=True)]  # in place: one copy less
+        in_features = n
+    return nn.Sequential(*layers)
 
 
 class DeepSets(nn.Module):
@@ -688,8 +677,9 @@ def train_sac(cfg, learner, hooks):
 
 
 # -------------------------------------------------------------------------------------------------
-# The settings' checks: what Config.resolved refuses (check_types, check_values) with the helpers
-# the command line shares; the envs the settings name (env_overrides, make_env)
+# The settings' defaults and checks: what Config.resolved fills in (with_defaults) and refuses
+# (check_types, check_values), with the helpers the command line shares; the envs the settings
+# name (env_overrides, make_env)
 # -------------------------------------------------------------------------------------------------
 
 # the networks compute in float32: a float setting outside its normal range under- or overflows
@@ -735,6 +725,25 @@ def _check_fits(name, value, nbytes, what):
         return
     _check(name, value, nbytes <= total, f"a value for which {what} fits in this machine's memory "
            f"({nbytes / 2**30:,.3g} GiB of {total / 2**30:,.1f} GiB)")
+
+
+def with_defaults(cfg):
+    """Config.resolved's config: the None settings of cfg given their defaults (ENV_FACTS'
+    per-env ones; siren_omega SIREN_OMEGA with --extractor siren, so that config.json names it)."""
+    facts = ENV_FACTS[cfg.env]
+    eval_episodes = facts.eval_episodes if cfg.eval_episodes is None else cfg.eval_episodes
+    final_eval_episodes = cfg.final_eval_episodes
+    if final_eval_episodes is None:
+        final_eval_episodes = facts.final_eval_episodes or eval_episodes
+    siren_omega = cfg.siren_omega
+    if cfg.extractor == "siren" and siren_omega is None:
+        siren_omega = SIREN_OMEGA
+    return dataclasses.replace(
+        cfg, hidden=tuple(cfg.hidden), env_kw=tuple(cfg.env_kw),
+        b_cut=facts.b_cut if cfg.b_cut is None else cfg.b_cut,
+        ou=facts.ou if cfg.ou is None else cfg.ou, siren_omega=siren_omega,
+        eval_episodes=eval_episodes, final_eval_episodes=final_eval_episodes,
+        out=cfg.out or os.path.join("runs", f"{cfg.env}-{cfg.extractor}-s{cfg.seed}"))
 
 
 def check_types(cfg):

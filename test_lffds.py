@@ -290,7 +290,9 @@ def test_deepsets_lifts_out_as_the_readme_says(tmp_path):
     items = re.findall(r"`([^`]+)`", recipe)[1:]  # after `lffds.py`
     imports, names = ([i for i in items if i.startswith("import ")],
                       [i for i in items if not i.startswith("import ")])
-    assert imports and names == ["mlp", "LFF", "DeepSets"]
+    # the three, in the order lffds.py defines them
+    assert imports and sorted(names) == ["DeepSets", "LFF", "mlp"]
+    assert names == sorted(names, key=lambda n: inspect.getsourcelines(getattr(lffds, n))[1])
     source_lines = inspect.getsource(lffds).split("\n")
     assert all(line in source_lines for line in imports)  # copied as lffds.py writes them
     module = ("\n".join(imports) + "\n\n\n"
@@ -414,6 +416,8 @@ def test_docstring_gives_the_reading_path():
     path = [(int(m[1]), int(m[2]), m[3]) for m in path if m]
     end = next(i + 1 for i, line in enumerate(lines) if line.startswith("# === End of the method"))
     assert path[0][0] < path[-1][1] < end and len(path) == 5
+    # a reader meets LFF within 100 lines of the settings' start (the checks follow the method)
+    assert inspect.getsourcelines(lffds.LFF)[1] - path[0][0] <= 100
     for (first, last, _), (following, _, _) in zip(path, path[1:] + [(end, 0, "")]):
         # a section banner
         assert lines[first - 1].startswith("# ---") and lines[first].startswith("# ")
