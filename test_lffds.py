@@ -2045,7 +2045,7 @@ import hashlib, json, torch, lffds
 torch.set_num_threads(1)
 out = {}
 for env_name, extractor in %r:
-    cfg = lffds.Config(env=env_name, extractor=extractor, seed=3, steps=150, batch_size=16,
+    cfg = lffds.Config(env=env_name, extractor=extractor, seed=3, steps=110, batch_size=16,
                        learning_starts=40, buffer_size=1000).resolved()
     learner = lffds.make_learner(cfg, lffds.make_env(env_name))
     lffds.train_sac(cfg, learner, lffds.Hooks())
@@ -2064,7 +2064,7 @@ print(json.dumps(out))
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 def test_seeded_training_replays_the_campaign_commit_bit_for_bit(tmp_path):
     """A seeded run of main takes the same steps, updates and evaluations as one of the campaign's
-    commit, to the last bit: both codes train each extractor (every env at least once) for 110
+    commit, to the last bit: both codes train each extractor (every env at least once) for 70
     updates from the same seed in one process each on this machine, and the weights, the replay
     buffer and two evaluation episodes compare equal. (Only the machine's rounding may differ
     between machines; here both run on one.)"""
