@@ -811,10 +811,11 @@ def make_env(env_name, render_mode=None, **overrides):
     env_class = {"parking": parking.ParkingEnv, "countryroad": countryroad.CountryRoadEnv,
                  "highway": HighwayEnv}[env_name]
     # the cone envs' keyword-only arguments; HighwayEnv names the highway-env keys it takes itself
-    keywords = env_class.__init__.__kwdefaults__ or {}
-    for key in overrides if keywords else ():
-        _check("env_kw", key, key in keywords,
-               f"a keyword of {env_name}, one of {', '.join(keywords)}")
+    keywords = env_class.__init__.__kwdefaults__
+    if keywords:
+        for key in overrides:
+            _check("env_kw", key, key in keywords,
+                   f"a keyword of {env_name}, one of {', '.join(keywords)}")
     return env_class(render_mode=render_mode, **overrides)
 
 
@@ -1232,8 +1233,9 @@ def config_dict(cfg):
 
 
 def config_from_dict(values, source=None):
-    """The Config of config_dict's values (lists back to tuples). Those of a file (`source`: its
-    path) are checked at once (Config.resolved), and a one-line ValueError names the file."""
+    """The Config of config_dict's values (lists back to tuples, whole numbers of number settings
+    to floats). Those of a file (`source`: its path) are checked at once (Config.resolved), and a
+    one-line ValueError names the file."""
     if values.get("extractor") == "siren" and "siren_omega" not in values:
         # written before the setting: every sine layer had omega_0 30, whatever the default is now
         values = {**values, "siren_omega": 30.0}
@@ -1247,7 +1249,11 @@ def config_from_dict(values, source=None):
             cfg.resolved()
         except ValueError as e:
             raise ValueError(f"{source}: {e}") from None
-    return cfg
+    # a whole number of a number setting as the command line reads it (b_cut 30 as 30.0): one
+    # value, one type, one group in the report, whoever wrote the file
+    return dataclasses.replace(cfg, **{
+        f.name: float(value) for f in dataclasses.fields(cfg) for value in [getattr(cfg, f.name)]
+        if type(value) is int and float in (f.type, *typing.get_args(f.type))})
 
 
 def write_atomic(path, *chunks):
@@ -2746,11 +2752,6 @@ def _load_run(folder):
     # (a file of an earlier lffds), so that runs group by what they ran
     settings = config_dict(config_from_dict(
         {k: v for k, v in config.items() if k not in PROVENANCE}, path).resolved())
-    # a whole number of a number setting as the command line reads it (b_cut 30 as 30.0): one
-    # value, one group
-    settings.update((f.name, float(settings[f.name])) for f in dataclasses.fields(Config)
-                    if float in (f.type, *typing.get_args(f.type))
-                    and isinstance(settings[f.name], int))
     path = folder / "evals.csv"
     if not path.is_file():
         raise ValueError(f"{path}: missing, an incomplete run")

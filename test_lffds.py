@@ -2017,8 +2017,8 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
     status = lambda: subprocess.run(["bash", str(script), "status"],
                                     env={**os.environ, "CAMPAIGN": str(tmp_path)},
                                     capture_output=True, text=True, timeout=60)
-    done = lambda run: (HERE / "results" / f"{run.split('-')[0]}-100k" / run
-                        / "agent.pt").is_file()
+    # committed under results/<task>-<steps>k/, whatever its steps
+    done = lambda run: any((HERE / "results").glob(f"{run.split('-')[0]}-*k/{run}/agent.pt"))
     proc = status()
     states = dict(line.split(None, 1) for line in proc.stdout.splitlines())
     assert proc.returncode == 0 and not proc.stderr and any(map(done, states)), proc.stderr
@@ -2221,9 +2221,10 @@ def test_campaign_collect_copies_only_whole_runs_of_the_queue_and_never_replaces
 
 
 def test_every_finished_campaign_run_has_its_agent_committed():
-    """A campaign run folder (results/*-100k/<run>/) whose last evaluation is at its target step
-    has its agent.pt tracked by git (`campaign.sh start` trains a run without one again), and
-    .gitignore lets a run's agent.pt and the shipped actors through, but no checkpoint."""
+    """A campaign run folder (results/<task>-<steps>k/<run>/, the folders whose README collect
+    writes) whose last evaluation is at its target step has its agent.pt tracked by git
+    (`campaign.sh start` trains a run without one again), and .gitignore lets a run's agent.pt
+    and the shipped actors through, but no checkpoint."""
     try:
         tracked = subprocess.run(["git", "-C", str(HERE), "ls-files", "-z", "--", "results"],
                                  capture_output=True, check=True, timeout=60)
@@ -2231,7 +2232,10 @@ def test_every_finished_campaign_run_has_its_agent_committed():
         pytest.skip("not a git checkout")
     tracked = set(tracked.stdout.decode().split("\0"))
     finished = []
-    for config in sorted(HERE.glob("results/*-100k/*/config.json")):
+    campaign = {readme.parent for readme in HERE.glob("results/*-*k/README.md")
+                if "<!-- the runs' states: collect writes from here -->" in readme.read_text()}
+    for config in sorted(c for c in HERE.glob("results/*-*k/*/config.json")
+                         if c.parent.parent in campaign):
         rows = read_csv(config.parent / "evals.csv")
         if rows and float(rows[-1]["step"]) >= json.loads(config.read_text())["steps"]:
             finished.append(config.parent.relative_to(HERE).as_posix())

@@ -202,14 +202,15 @@ status)
 collect)
   refused=$(mktemp)  # what could not be copied, a line each
   trap 'rm -f "$refused"' EXIT
-  # each results folder (results/<task>-<steps>k) of the queue, in its order
-  mapfile -t folders < <(for run in "${RUNS[@]}"; do dirname "$(kept "$run")"; done |
-                           awk '!seen[$0]++')
+  # each results folder (results/<task>-<steps>k) of the queue, in its order, with its runs
+  folders=() declare -A runs_in=()
+  for run in "${RUNS[@]}"; do
+    folder=$(dirname "$(kept "$run")")
+    [ -n "${runs_in[$folder]:-}" ] || folders+=("$folder")
+    runs_in[$folder]+="$run "
+  done
   for folder in "${folders[@]}"; do
-    mine=()  # its runs
-    for run in "${RUNS[@]}"; do
-      [ "$(dirname "$(kept "$run")")" != "$folder" ] || mine+=("$run")
-    done
+    read -ra mine <<< "${runs_in[$folder]}"
     started=
     for run in "${mine[@]}"; do [ ! -f "$CAMPAIGN/$run/config.json" ] || started=1; done
     [ -n "$started" ] || continue  # no run of this folder has started
@@ -223,7 +224,7 @@ collect)
       echo "| run | state | commit | hardware | rate of its last progress line |"
       echo "|---|---|---|---|---|"
       for run in "${mine[@]}"; do
-        src=$CAMPAIGN/$run; dst=$(kept "$run") from= again=
+        src=$CAMPAIGN/$run; dst=$(kept "$run") again=
         if [ -f "$src/config.json" ] && ! why=$(foreign "$run" "$src"); then
           echo "campaign.sh collect: $src not copied: $why" >> "$refused"
         elif [ -f "$dst/agent.pt" ] && [ -f "$src/config.json" ]; then

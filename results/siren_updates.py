@@ -60,6 +60,13 @@ def restore(path):
     return cfg, agent, buffer, state["step"]
 
 
+def fixed_transitions(buffer, n, seed):
+    """n of the buffer's stored transitions (all when fewer), drawn without replacement with
+    `seed`: the same for every update and every run of the script."""
+    valid = np.flatnonzero(buffer.valid[:buffer.filled])
+    return np.random.default_rng(seed).choice(valid, min(n, valid.size), replace=False)
+
+
 def summed_phi(extractor, objects):
     """(B, D): eq. (3)'s sum over each sample's present objects of phi(x_i), as DeepSets.forward
     computes it before rho."""
@@ -93,8 +100,7 @@ def relative(new, old):
 
 def measure(path, updates, n_probe, seed):
     cfg, agent, buffer, step = restore(path)
-    valid = np.flatnonzero(buffer.valid[:buffer.filled])
-    idx = np.random.default_rng(seed).choice(valid, min(n_probe, valid.size), replace=False)
+    idx = fixed_transitions(buffer, n_probe, seed)
     obs, action, *_ = buffer.get(idx)
     obs, action = lffds.to_torch(obs, "cpu"), lffds.to_torch(action, "cpu")
     first = last = probe(agent, obs, action)
@@ -120,8 +126,7 @@ def measure(path, updates, n_probe, seed):
 @torch.no_grad()
 def median_q(path, n, seed):
     cfg, agent, buffer, step = restore(path)
-    valid = np.flatnonzero(buffer.valid[:buffer.filled])
-    idx = np.random.default_rng(seed).choice(valid, min(n, valid.size), replace=False)
+    idx = fixed_transitions(buffer, n, seed)
     q = []
     for chunk in np.array_split(idx, max(1, len(idx) // 512)):
         obs = lffds.to_torch(buffer.get(chunk)[0], "cpu")
