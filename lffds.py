@@ -2644,9 +2644,10 @@ REPORT_AGENTS.update((name, name) for name in EXTRACTORS if name not in REPORT_A
 OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 # (X, Y) of P(X > Y): the pairs the paper compares in Tables II and V
+# (Table II's claims: CNN below LFF-DS and DS on Highway and Country Road, below Flat on Parking)
 IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"),
-                     ("ds", "cnn"), ("positional", "ds"), ("lffds", "positional"), ("siren", "ds"),
-                     ("lffds", "siren"))
+                     ("ds", "cnn"), ("flat", "cnn"), ("positional", "ds"), ("lffds", "positional"),
+                     ("siren", "ds"), ("lffds", "siren"))
 # runs an agent needs for a significance test: one run's bootstrap interval is its value alone
 MIN_RUNS_TESTED = 2
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2),
@@ -2695,16 +2696,20 @@ def improvement_ci(x, y, n_boot=50_000, ci=0.95, seed=0):
     return float(probability_of_improvement(x, y)), float(low), float(high)
 
 
-RUN_IDENTITY = tuple(k for k in SETTINGS
-                     if k not in ("out", "device", "threads", "checkpoint_every", "save_buffer"))
+# the settings that make a run: all but where and how fast it ran, and how far it is planned to go
+# (training to a step does not depend on the plan, so a 100k run continued to 200k is one run)
+RUN_IDENTITY = tuple(k for k in SETTINGS if k not in ("out", "device", "threads", "checkpoint_every",
+                                                      "save_buffer", "steps"))
 
 
 def load_runs(paths):
     """The runs in `paths` (run folders, or folders searched for them): dicts of path, config, env,
-    extractor, seed, steps, b_cut and evals (evals.csv's columns, empty cells NaN). A run that
-    cannot be read (foreign, incomplete, a bad number) is left out with a warning naming the file.
-    A copy of a run (every setting of RUN_IDENTITY equal: those but where and how fast it ran;
-    other --steps make another run) counts once, as the furthest evaluated, with a warning."""
+    extractor, seed, steps, b_cut, evals (evals.csv's columns, empty cells NaN) and counted_once. A
+    run that cannot be read (foreign, incomplete, a bad number) is left out with a warning naming
+    the file. Runs of one seed and the same settings (RUN_IDENTITY) count once, as the furthest
+    evaluated: a copy, or a 100k run and its continuation to 200k; each other one is in that run's
+    counted_once, (path, None) where its evaluations are the kept run's first, else (path, the
+    step of the first that differs), with a warning."""
     folders = {}
     for root in map(Path, [paths] if isinstance(paths, (str, os.PathLike)) else paths):
         configs = ([root / "config.json"] if (root / "config.json").is_file()
@@ -2726,15 +2731,29 @@ def load_runs(paths):
                          "(the warnings say why)")
     kept = []
     for same in by_key.values():
-        kept.append(max(same, key=lambda r: (r["evals"]["step"][-1] if r["evals"]["step"].size
-                                             else -1)))
-        if len(same) > 1:
-            r = kept[-1]
-            print(f"warning: {len(same)} runs of {r['env']}/{r['extractor']} seed {r['seed']} "
-                  f"(b_cut {r['b_cut']}) with the same settings: "
-                  f"{', '.join(str(r['path']) for r in same)}; counted once, as {r['path']}",
+        run, *others = sorted(same, key=lambda r: -r["evals"]["step"][-1] if r["evals"]["step"].size
+                              else 1)  # stable: the first found of the furthest evaluated
+        run["counted_once"] = [(r["path"], _first_difference(r["evals"], run["evals"]))
+                               for r in others]
+        kept.append(run)
+        for path, step in run["counted_once"]:
+            how = (f"its evaluations are {run['path']}'s first" if step is None else
+                   f"its evaluations differ from {run['path']}'s at step {step}")
+            print(f"warning: {path}: {run['env']}/{run['extractor']} seed {run['seed']} with the "
+                  f"same settings as {run['path']}, {how}: counted once, as {run['path']}",
                   file=sys.stderr)
     return kept
+
+
+def _first_difference(evals, further):
+    """None where the evaluations `evals` are the first rows of `further`, else the step of the
+    first row that differs (NaN equal to NaN: an env without a measure)."""
+    for i, step in enumerate(evals["step"]):
+        if i >= further["step"].size or not all(
+                np.array_equal(values[i], further[c][i], equal_nan=True)
+                for c, values in evals.items()):
+            return int(step)
+    return None
 
 
 def _load_run(folder):
@@ -2788,6 +2807,10 @@ def _load_run(folder):
              for c, values in evals.items()}
     return {"path": folder, "config": settings, "env": env, "extractor": extractor, "seed": seed,
             "steps": steps, "b_cut": settings["b_cut"], "evals": evals}
+
+
+def _run_name(path):  # results/parking-100k/parking-ds-s0 -> parking-100k/parking-ds-s0
+    return f"{path.parent.name}/{path.name}"
 
 
 def _setting_text(value):
@@ -2972,6 +2995,14 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
     skipped = [r for r in runs if not r["evals"]["step"].size]
     if skipped:
         text += ["", "Left out, no evaluation yet: " + ", ".join(r["path"].name for r in skipped)]
+    twice = [(r, path, step) for r in runs for path, step in r["counted_once"]]
+    if twice:  # a copy, or a run's beginning beside its continuation (a 100k run's to 200k)
+        text += ["", "Counted once, as the furthest evaluated (one seed with the same settings "
+                 "found twice): " + "; ".join(
+                     f"{_run_name(path)} as {_run_name(r['path'])} ("
+                     + ("its first evaluations" if step is None else
+                        f"which differs from it at {_steps_label(step)}") + ")"
+                     for r, path, step in twice)]
     text += _agent_table(groups, TABLE2_ROWS, "Table II: final evaluation return")
     pose_agents = [g for g in groups if g["env"] == "parking" and g["final"]["dx"]]
     if pose_agents:

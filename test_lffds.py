@@ -2220,6 +2220,27 @@ def test_campaign_collect_copies_only_whole_runs_of_the_queue_and_never_replaces
     assert row(done) == done_row and row("parking-ds-s1") == "| parking-ds-s1 | not started | | | |"
 
 
+CONTINUED_RUNS = sorted(HERE.glob("results/*-200k/*-200k/evals.csv"))
+
+
+@pytest.mark.parametrize("evals", CONTINUED_RUNS, ids=lambda p: p.parent.name)
+def test_a_committed_200k_run_begins_with_its_100k_run(evals):
+    """Issue 55: a 200k run trains at its 100k run's commit (resumed from its checkpoint, or again
+    from step 0), so its first evaluations and episodes are that run's rows to 100k, line for
+    line; the report counts the two once."""
+    name = evals.parent.name.removesuffix("-200k")
+    first = HERE / "results" / f"{name.split('-')[0]}-100k" / name
+    for csv_name in ("evals.csv", "train.csv"):
+        mine, theirs = ((folder / csv_name).read_text().splitlines()
+                        for folder in (first, evals.parent))
+        assert mine[0] == theirs[0]  # the header
+        step = lambda line: int(line.split(",")[0])  # noqa: E731
+        end = min(step(rows[-1]) if len(rows) > 1 else 0 for rows in (mine, theirs))  # both
+        assert ([line for line in theirs[1:] if step(line) <= end]
+                == [line for line in mine[1:] if step(line) <= end]), (
+            f"{evals.parent / csv_name} parts from {first / csv_name}")
+
+
 def test_every_finished_campaign_run_has_its_agent_committed():
     """A campaign run folder (results/<task>-<steps>k/<run>/, the folders whose README collect
     writes) whose last evaluation is at its target step has its agent.pt tracked by git
@@ -3055,14 +3076,9 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
     (foreign / "config.json").write_text(json.dumps({"name": "another tool's run"}))
     incomplete = write_run(root, "incomplete", "parking", "ds", 3, {100_000: 5.0})
     (incomplete / "evals.csv").unlink()
-    # good's seed, other steps
-    longer = write_run(root, "longer", "parking", "ds", 0, {100_000: 7.0}, steps=600_000)
     text = report(root, tmp_path / "out", n_boot=200)
-    # good and longer, each its own agent: a run of other planned steps is another setting
     t2 = table(text, "Table II")
-    assert list(t2) == ["DS (steps=300000)", "DS (steps=600000)"]
-    assert parse(t2["DS (steps=300000)"]["Parking"])[::3] == (6.0, "n=1, 200k")
-    assert parse(t2["DS (steps=600000)"]["Parking"])[::3] == (7.0, "n=1, 100k")
+    assert list(t2) == ["DS"] and parse(t2["DS"]["Parking"])[::3] == (6.0, "n=1, 200k")
     err = capsys.readouterr().err
     for words in (f"{number / 'evals.csv'}: return_mean='five' in the row of step 100000: "
                   "expected a finite number",
@@ -3070,7 +3086,7 @@ def test_report_leaves_out_a_run_it_cannot_read_naming_the_file(tmp_path, capsys
                   f"{foreign / 'config.json'}: env=None",
                   f"{incomplete / 'evals.csv'}: missing"):
         assert f"warning: {words}" in err and err.count(words) == 1, (words, err)
-    assert len(err.strip().splitlines()) == 4 and str(good) not in err and str(longer) not in err
+    assert len(err.strip().splitlines()) == 4 and str(good) not in err
 
 
 def test_report_leaves_a_run_with_a_bad_step_or_a_non_finite_number_out_of_every_table(tmp_path,
@@ -3104,13 +3120,48 @@ def test_report_counts_a_run_found_twice_once(tmp_path, capsys):
     root = tmp_path / "runs"
     first = write_run(root / "a", "parking-ds-s0", "parking", "ds", 0,
                       {100_000: 5.0, 200_000: 6.0})
-    write_run(root / "b", "parking-ds-s0", "parking", "ds", 0, {100_000: 5.0})  # a stale copy
+    stale = write_run(root / "b", "parking-ds-s0", "parking", "ds", 0, {100_000: 5.0})  # a copy
     write_run(root / "b", "parking-ds-s1", "parking", "ds", 1, {100_000: 7.0, 200_000: 8.0})
     text = report(root, tmp_path / "out", n_boot=200)
     assert parse(table(text, "Table II")["DS"]["Parking"])[::3] == (7.0, "n=2, 200k")
-    assert ("2 runs of parking/ds seed 0 (b_cut 30.0) with the same settings: "
+    assert (f"warning: {stale.resolve()}: parking/ds seed 0 with the same settings as "
+            f"{first.resolve()}, its evaluations are {first.resolve()}'s first: counted once, as "
             in capsys.readouterr().err)
+    assert ("Counted once, as the furthest evaluated (one seed with the same settings found "
+            "twice): b/parking-ds-s0 as a/parking-ds-s0 (its first evaluations)\n") in text
     assert [run["path"] for run in load_runs(root)][0] == first.resolve()
+
+
+def test_report_counts_a_100k_run_and_its_continuation_to_200k_once(tmp_path, capsys):
+    """Issue 55's 200k runs beside the 100k runs they continue (`--report results/parking-100k
+    results/parking-200k`): one run each, its Table II cell and curve to 200k, not a second agent
+    split by the planned steps; a run whose first evaluations differ (another machine's rounding)
+    is counted once too, the report saying at which step they part."""
+    root = tmp_path / "results"
+    r100 = {s * 10_000: 1.0 + 0.1 * s for s in range(1, 11)}
+    r200 = r100 | {s * 10_000: 3.0 + 0.1 * s for s in range(11, 21)}
+    for seed in range(3):
+        write_run(root / "parking-100k", f"parking-lffds-s{seed}", "parking", "lffds", seed,
+                  {k: v + seed for k, v in r100.items()}, steps=100_000)
+        write_run(root / "parking-200k", f"parking-lffds-s{seed}-200k", "parking", "lffds", seed,
+                  {k: v + seed + 0.5 * (seed == 2 and k >= 30_000) for k, v in r200.items()},
+                  steps=200_000)
+    write_run(root / "parking-100k", "parking-ds-s0", "parking", "ds", 0, r100, steps=100_000)
+    text = report(root, tmp_path / "out", n_boot=200)
+    cell = parse(table(text, "Table II")["LFF-DS"]["Parking"])
+    # 200k's returns 5, 6, 7.5 (three runs: the IQM trims none)
+    assert cell[0] == round((5.0 + 6.0 + 7.5) / 3, 2) and cell[3] == "n=3, 200k"
+    assert parse(table(text, "Table II")["DS"]["Parking"])[3] == "n=1, 100k"
+    curve = table(text, "Fig. 4 data: evaluation return over training, Parking")
+    assert list(curve)[-1] == "200k" and curve["200k"]["DS"] == "-"
+    assert "(n=3)" in curve["150k"]["LFF-DS"] and "(n=1)" in curve["100k"]["DS"]
+    assert ("parking-100k/parking-lffds-s0 as parking-200k/parking-lffds-s0-200k (its first "
+            "evaluations); ") in text
+    assert ("parking-100k/parking-lffds-s2 as parking-200k/parking-lffds-s2-200k (which differs "
+            "from it at 30k)") in text
+    err = capsys.readouterr().err
+    assert "its evaluations differ from" in err and "'s at step 30000: counted once" in err
+    assert len(err.strip().splitlines()) == 3
 
 
 def test_report_reads_evals_columns_by_name_and_refuses_other_columns(tmp_path, capsys):
