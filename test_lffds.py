@@ -2204,6 +2204,8 @@ def test_campaign_collect_copies_only_whole_runs_of_the_queue_and_never_replaces
     # the queue's own settings, but other evaluations than the committed finished run's
     shutil.copy(results / done / "config.json", campaign / done)
     (campaign / done / "evals.csv").write_text(HEADER + "\n")
+    measure = "step,median_q,max_q,alpha\n10058,0.5,1.2,0.001\n"  # issue 53's, not copied here
+    (campaign / done / "median_q.csv").write_text(measure)
     proc = collect()
     assert proc.returncode == 1 and "its evals.csv differs from that of the finished run" in (
         proc.stderr), proc.stderr
@@ -2218,6 +2220,14 @@ def test_campaign_collect_copies_only_whole_runs_of_the_queue_and_never_replaces
                .read_bytes() for f in os.listdir(results / "parking-ds-s0"))
     assert row("parking-ds-s0").startswith("| parking-ds-s0 | done | 8033e5c |")
     assert row(done) == done_row and row("parking-ds-s1") == "| parking-ds-s1 | not started | | | |"
+    # the finished run's own files again: its collapse measure (taken on its checkpoints, also
+    # after it finished) is copied beside them, nothing else changes
+    shutil.copytree(results / done, campaign / done)
+    (campaign / done / "median_q.csv").write_text(measure)
+    proc = collect()
+    assert proc.returncode == 0 and not proc.stderr, proc.stderr
+    assert (kept / done / "median_q.csv").read_text() == measure
+    assert {f: (kept / done / f).read_bytes() for f in before} == before
 
 
 CONTINUED_RUNS = sorted(HERE.glob("results/*-200k/*-200k/evals.csv"))
@@ -2618,6 +2628,65 @@ def test_siren_omega_sets_the_later_layers_by_sirens_formulas(omega):
     agent = lffds.make_sac(cfg, space("parking"), 2)
     for net in (agent.actor, agent.critic, agent.critic_target):
         assert [layer.omega_0 for layer in net.extractor.phi] == [30.0, omega, omega]
+
+
+def test_siren_verdict_applies_issue_53s_collapse_rule_and_chooses_the_default(tmp_path, capsys):
+    """results/siren_updates.py --verdict: collapsed when an evaluation after 20k fails in more
+    than 90 % of its episodes or the median Q at a checkpoint exceeds 100; a reading holds when
+    each of its seeds finished without; the default is the reading that holds (30 when both do),
+    none when neither does or a reading is undecided."""
+    script = load_script("results/siren_updates.py")
+
+    def run(root, omega, seed, failures, medians, steps=50_000):
+        folder = write_run(root, f"s{seed}-omega{omega:g}", "parking", "siren", seed,
+                           {10_000 * (i + 1): 1.0 for i in range(len(failures))}, steps=steps)
+        config = json.loads((folder / "config.json").read_text())
+        (folder / "config.json").write_text(json.dumps({**config, "siren_omega": omega}))
+        lines = (folder / "evals.csv").read_text().splitlines()
+        (folder / "evals.csv").write_text("\n".join(
+            [lines[0]] + [",".join(c if k != 4 else str(f) for k, c in enumerate(line.split(",")))
+                          for line, f in zip(lines[1:], failures)]) + "\n")
+        for i, m in enumerate(medians):
+            script.append_row(folder / "median_q.csv", (10_000 * (i + 1), m, 2 * m, 0.01))
+        return folder
+
+    healthy, q = [0.0] * 5, [0.5] * 5
+    both = tmp_path / "both"
+    for omega in (30.0, 1.0):
+        for seed in (1, 2):
+            run(both, omega, seed, healthy, q)
+    lines, choice = script.verdicts([str(both)])
+    assert choice == 30.0 and "siren_omega 30: 2 runs, holds; siren_omega 1: 2 runs, holds" in (
+        "\n".join(lines))
+    # the same checkpoint measured twice gives one row
+    script.append_row(both / "s1-omega1" / "median_q.csv", (10_000, 0.5, 1.0, 0.01))
+    assert len((both / "s1-omega1" / "median_q.csv").read_text().splitlines()) == 6
+
+    one = tmp_path / "one"
+    run(one, 30.0, 1, healthy, [0.5, 0.5, 133.0])  # collapses by its critic, still running
+    run(one, 30.0, 2, healthy, q)
+    run(one, 1.0, 1, [0.0, 0.95, 0.0, 0.0, 0.0], q)  # 95 % failed at 20k: not after 20k
+    run(one, 1.0, 2, healthy, q)
+    lines, choice = script.verdicts([str(one)])
+    text = "\n".join(lines)
+    assert choice == 1.0, text
+    assert "| s1-omega30 | 30 |" in text and "collapsed at step 30,000 (median Q 133)" in text
+    assert "Default: siren_omega 1, the reading whose runs do not collapse." in text
+
+    (one / "s2-omega1" / "evals.csv").write_text(  # 30k: 95 % failed
+        (one / "s2-omega1" / "evals.csv").read_text().replace("30000,2,1.0,1.0,0.0,",
+                                                              "30000,2,1.0,1.0,0.95,"))
+    lines, choice = script.verdicts([str(one)])
+    assert choice is None and "collapsed at step 30,000 (95 % of its evaluation episodes failed)" \
+        in "\n".join(lines) and "Neither reading holds" in lines[-1]
+
+    partial = tmp_path / "partial"  # seed 2 of omega 1 not yet finished
+    run(partial, 30.0, 1, healthy, q), run(partial, 30.0, 2, healthy, q)
+    run(partial, 1.0, 1, healthy, q), run(partial, 1.0, 2, healthy[:3], q[:3])
+    lines, choice = script.verdicts([str(partial)])
+    assert choice is None and lines[-1].startswith("No decision yet")
+    assert [line for line in lines if line.startswith("| s2-omega1 | 1 |")][0].endswith(
+        "| running, holds so far |")
 
 
 def test_siren_omega_setting_is_checked_recorded_and_read_back(tmp_path, capsys):

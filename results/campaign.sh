@@ -229,13 +229,17 @@ collect)
           echo "campaign.sh collect: $src not copied: $why" >> "$refused"
         elif [ -f "$dst/agent.pt" ] && [ -f "$src/config.json" ]; then
           # committed and finished: kept as it is
+          same=1
           for f in "${SMALL[@]}" agent.pt; do
             if ! cmp -s "$src/$f" "$dst/$f"; then
               echo "campaign.sh collect: $src not copied: its $f differs from that of the" \
                 "finished run committed in $dst, which is never replaced" >> "$refused"
+              same=
               break
             fi
           done
+          # issue 53's collapse measure, taken on its checkpoints after they were written
+          if [ -n "$same" ] && [ -f "$src/median_q.csv" ]; then cp "$src/median_q.csv" "$dst/"; fi
         elif [ -f "$src/config.json" ] && [ -f "$dst/evals.csv" ] &&
              [ "$(wc -l < "$src/evals.csv")" -lt "$(wc -l < "$dst/evals.csv")" ]; then
           # a run started again on a new machine leaves a further-evaluated committed copy as it
@@ -247,6 +251,7 @@ collect)
           (cd "$src" && cp "${SMALL[@]}" "$dst/")
           # its rate lines, which results/run_cost.py splits into training and evaluation time
           if [ -f "$src/log.txt" ]; then cp "$src/log.txt" "$dst/"; fi
+          if [ -f "$src/median_q.csv" ]; then cp "$src/median_q.csv" "$dst/"; fi
           if [ -f "$src/agent.pt" ]; then cp "$src/agent.pt" "$dst/"; fi
         fi
         # the row: what is committed now (copied or not)

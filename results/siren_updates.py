@@ -2,7 +2,8 @@
 checkpoints (issue 53, part 1: why Parking SIREN+DS seed 0 diverged between 30k and 40k steps).
 
     python results/siren_updates.py CHECKPOINT.pt [more] [--updates 300] [--layers]
-    python results/siren_updates.py --median-q CHECKPOINT.pt [more]
+    python results/siren_updates.py --median-q CHECKPOINT.pt [more] [--append RUN/median_q.csv]
+    python results/siren_updates.py --verdict results/parking-50k
 
 Each checkpoint must hold its replay buffer (a run with --save-buffer). From it the agent, its
 optimisers, its buffer and its RNG go on exactly as the run would have gone on, but with no new
@@ -25,11 +26,22 @@ update, fastest first.
 --median-q prints, per checkpoint, the median and maximum over its buffer's observations of
 min_j Q_j(s, a) at a ~ pi(. | s) (4,096 of them drawn with --seed, all when fewer), and the entropy
 temperature alpha: issue 53's collapse criterion is a median above 100 (healthy runs: about 0.5).
+With --append, each checkpoint's row also goes to that CSV (step,median_q,max_q,alpha), the file
+`campaign.sh collect` copies beside the run's evals.csv.
+
+--verdict applies issue 53's rule to the runs in the folders given (each run's evals.csv and, where
+measured, its median_q.csv): a run has collapsed when an evaluation after 20k steps fails in more
+than 90 % of its episodes or its critic's median Q exceeds 100 at a checkpoint. A reading of SIREN
+(its siren_omega) holds when it has runs and none of them collapsed at any step; the default is
+the reading that holds, omega_0 30 (SIREN's own) when both do, and none when neither does (then
+part 1's measurement chooses, and both readings' runs are reported). It prints each run's
+evaluations, its median Q at each checkpoint and its verdict, then the decision.
 
 Run from the repository root; the checkpoint's own settings build its agent with this checkout's
 lffds.py (a run of an earlier commit loads if its modules are the same).
 """
 import argparse
+import csv
 import os
 import sys
 
@@ -135,30 +147,142 @@ def median_q(path, n, seed):
     return step, cfg, float(q.median()), float(q.max()), float(agent.log_alpha.exp())
 
 
+# issue 53's rule: collapsed when an evaluation after COLLAPSE_AFTER steps fails in more than
+# COLLAPSE_FAILURE of its episodes, or the critic's median Q exceeds COLLAPSE_Q at a checkpoint
+COLLAPSE_AFTER, COLLAPSE_FAILURE, COLLAPSE_Q = 20_000, 0.9, 100.0
+MEDIAN_Q_HEADER = ("step", "median_q", "max_q", "alpha")
+
+
+def append_row(path, row):
+    """row (MEDIAN_Q_HEADER's values) at the end of the CSV `path`, its header first if new;
+    nothing if the file has a row of its step (the measure is seeded: the same checkpoint measured
+    again gives the same row)."""
+    new = not os.path.exists(path) or os.path.getsize(path) == 0
+    if not new and any(r["step"] == str(row[0])
+                       for r in lffds.csv_records(path, MEDIAN_Q_HEADER)):
+        return
+    with open(path, "a", newline="", encoding="utf-8") as f:
+        if new:
+            f.write(",".join(MEDIAN_Q_HEADER) + "\n")
+        f.write(",".join(map(str, row)) + "\n")
+
+
+def run_verdict(folder):
+    """{name, omega, evals: [(step, return, failure)], q: [(step, median, max)], collapsed: (step,
+    why) or None, done: bool} of one run folder (lffds's evals.csv, this script's median_q.csv)."""
+    cfg = lffds.read_config(os.path.join(folder, "config.json"))
+    if cfg.get("extractor") != "siren":
+        raise SystemExit(f"{folder}: extractor={cfg.get('extractor')!r}: expected a SIREN+DS run")
+    rows = lffds.csv_records(os.path.join(folder, "evals.csv"), lffds.EVAL_HEADER)
+    evals = sorted((lffds.csv_step(folder, r["step"]), float(r["return_mean"]),
+                    float(r["failure_rate"])) for r in rows)
+    q_path = os.path.join(folder, "median_q.csv")
+    q = sorted((lffds.csv_step(q_path, r["step"]), float(r["median_q"]), float(r["max_q"]))
+               for r in lffds.csv_records(q_path, MEDIAN_Q_HEADER)) if os.path.exists(q_path) else []
+    events = ([(step, f"{100 * failure:.0f} % of its evaluation episodes failed")
+               for step, _, failure in evals if step > COLLAPSE_AFTER and failure > COLLAPSE_FAILURE]
+              + [(step, f"median Q {med:.4g}") for step, med, _ in q if med > COLLAPSE_Q])
+    # a run written before siren_omega had 30 in every sine layer (lffds.config_from_dict)
+    omega = cfg.get("siren_omega", lffds.SIREN_OMEGA)
+    return {"name": os.path.basename(os.path.normpath(folder)), "omega": omega,
+            "seed": cfg.get("seed"), "evals": evals,
+            "q": q, "collapsed": min(events) if events else None,
+            "done": bool(evals) and evals[-1][0] >= cfg["steps"]}
+
+
+def verdicts(folders, seeds=(1, 2)):
+    """(Markdown lines, the chosen siren_omega or None) of the SIREN+DS runs in `folders`; a
+    reading is decided once it has a collapsed run or a finished run of each of `seeds`."""
+    configs = [path for root in folders for path in sorted(glob_configs(root))]
+    runs = sorted(map(run_verdict, map(os.path.dirname, configs)),
+                  key=lambda r: (-r["omega"], r["name"]))  # today's reading first
+    if not runs:
+        raise SystemExit(f"no SIREN+DS run in {', '.join(folders)}")
+    lines = ["| run | siren_omega | evaluations (step: return; failure rate) | median Q at its "
+             "checkpoints (step: median, max) | verdict |", "|---|---|---|---|---|"]
+    for r in runs:
+        ev = ", ".join(f"{s // 1000}k: {ret:.2f}; {f:.2f}" for s, ret, f in r["evals"]) or "none"
+        q = ", ".join(f"{s:,}: {m:.3g}, {t:.3g}" for s, m, t in r["q"]) or "not measured"
+        if r["collapsed"]:
+            verdict = f"collapsed at step {r['collapsed'][0]:,} ({r['collapsed'][1]})"
+        elif r["done"]:
+            verdict = "holds" + (" (median Q not measured)" if not r["q"] else "")
+        else:
+            verdict = "running, holds so far"
+        lines.append(f"| {r['name']} | {r['omega']:g} | {ev} | {q} | {verdict} |")
+    readings = {}
+    for r in runs:
+        readings.setdefault(r["omega"], []).append(r)
+    state = {omega: ("collapses" if any(r["collapsed"] for r in rs)
+                     else "holds" if set(seeds) <= {r["seed"] for r in rs if r["done"]}
+                     else "undecided")
+             for omega, rs in readings.items()}
+    lines += ["", "Readings (seeds " + ", ".join(map(str, seeds)) + "): " + "; ".join(
+        f"siren_omega {o:g}: {len(readings[o])} run{'s' * (len(readings[o]) > 1)}, {v}"
+        for o, v in state.items()) + "."]
+    holding = [o for o, v in state.items() if v == "holds"]
+    if "undecided" in state.values():
+        choice, text = None, ("No decision yet: a reading has neither a collapsed run nor a "
+                              "finished run of each seed.")
+    elif len(holding) == len(state) and lffds.SIREN_OMEGA in holding:
+        choice = lffds.SIREN_OMEGA
+        text = f"Every reading holds: the default stays siren_omega {choice:g} (SIREN's own)."
+    elif len(holding) == 1:
+        choice = holding[0]
+        text = f"Default: siren_omega {choice:g}, the reading whose runs do not collapse."
+    elif not holding:
+        choice, text = None, ("Neither reading holds: part 1's measurement chooses, and both "
+                              "readings' runs go in Table V's row.")
+    else:
+        choice, text = None, "Several readings hold, none of them SIREN's own: no rule chooses."
+    return lines + ["", text], choice
+
+
+def glob_configs(root):
+    """The config.json files in root or below it."""
+    if os.path.isfile(os.path.join(root, "config.json")):
+        return [os.path.join(root, "config.json")]
+    return [os.path.join(d, "config.json") for d, _, files in os.walk(root)
+            if "config.json" in files]
+
+
 TRACKED = ("Q", "critic summed phi", "critic rho", "actor summed phi", "actor rho",
            "actor action")
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoints", nargs="+")
+    parser.add_argument("checkpoints", nargs="+", help="checkpoints; with --verdict, folders")
     parser.add_argument("--updates", type=int, default=300)
     parser.add_argument("--probe", type=int, default=256, help="transitions in the probe batch")
     parser.add_argument("--seed", type=int, default=0, help="of the probe batch")
     parser.add_argument("--layers", action="store_true", help="a table of every weight matrix")
     parser.add_argument("--median-q", action="store_true", help="the collapse criterion only")
+    parser.add_argument("--append", metavar="CSV", help="with --median-q: also append its rows")
+    parser.add_argument("--verdict", action="store_true",
+                        help="issue 53's rule over the run folders given")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2],
+                        help="with --verdict: the seeds each reading needs")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     for name in ("updates", "probe", "threads"):
         if getattr(args, name) < 1:
             parser.error(f"--{name}={getattr(args, name)}: expected a positive integer")
+    if args.append and not args.median_q:
+        parser.error("--append is --median-q's: expected --median-q with it")
     torch.set_num_threads(args.threads)
+    if args.verdict:
+        lines, _ = verdicts(args.checkpoints, args.seeds)
+        print("\n".join(lines))
+        return
     if args.median_q:
         print("| checkpoint | run | step | median Q | max Q | alpha |\n|---|---|---|---|---|---|")
         for path in args.checkpoints:
             step, cfg, med, top, alpha = median_q(path, 4096, args.seed)
             print(f"| {path} | {cfg.env} {cfg.extractor} s{cfg.seed} | {step:,} | {med:.4g} | "
                   f"{top:.4g} | {alpha:.3g} |")
+            if args.append:
+                append_row(args.append, (step, f"{med:.6g}", f"{top:.6g}", f"{alpha:.6g}"))
         return
     results = [measure(p, args.updates, args.probe, args.seed) for p in args.checkpoints]
     print(f"Median relative change per update, in % (over {args.updates} updates from the "
