@@ -2900,50 +2900,68 @@ def _agent_table(groups, extractors, title):
              _markdown_table(["Agent"] + [REPORT_ENVS[e] for e in envs], rows)] if rows else [])
 
 
-def _improvement_table(groups, n_boot, seed):
-    """P(X > Y) of the final returns [95 % CI] for each pair of IMPROVEMENT_PAIRS an env has runs
-    of; [] if none."""
-    finals = {(g["env"], g["extractor"]): [(r["evals"]["step"][-1], r["evals"]["return_mean"][-1])
+# the Fig. 5 measures compared like the return (Country Road's claim "from 200 000 training steps
+# onwards LFF-DS exceeds all other tested architectures in both objectives"): title, +1 where
+# higher is better, -1 where lower is
+FIG5_IMPROVEMENT = {"failure_rate": ("failure rate", -1), "speed_mean": ("mean speed", 1)}
+
+
+def _improvement_table(groups, n_boot, seed, metric="return_mean"):
+    """P(X better than Y) in the final `metric` [95 % CI] for each pair of IMPROVEMENT_PAIRS an env
+    has runs of (the return's on every env, a Fig. 5 measure's on FAILURE_TITLES' envs); [] if
+    none."""
+    title, sense = FIG5_IMPROVEMENT.get(metric, ("evaluation return", 1))
+    words = (("above", "below") if metric == "return_mean"
+             else ("better", "worse") if sense > 0 else ("worse", "better"))
+    chosen = [g for g in groups if not g["split"] and metric in g["curve"]]
+    finals = {(g["env"], g["extractor"]): [(r["evals"]["step"][-1], r["evals"][metric][-1])
                                            for r in g["runs"]
-                                           if math.isfinite(r["evals"]["return_mean"][-1])]
-              for g in groups if not g["split"]}  # each run's last evaluation
-    curves = {(g["env"], g["extractor"]): dict(g["curve"]["return_mean"])
-              for g in groups if not g["split"]}
+                                           if math.isfinite(r["evals"][metric][-1])]
+              for g in chosen}  # each run's last evaluation
+    curves = {(g["env"], g["extractor"]): dict(g["curve"][metric]) for g in chosen}
     rows = []
     for env in REPORT_ENVS:
         for x, y in IMPROVEMENT_PAIRS:
             if finals.get((env, x)) and finals.get((env, y)):
-                (x_steps, x_returns), (y_steps, y_returns) = (zip(*finals[env, x]),
-                                                              zip(*finals[env, y]))
-                point, low, high = improvement_ci(x_returns, y_returns, n_boot, seed=seed)
+                (x_steps, x_values), (y_steps, y_values) = (zip(*finals[env, x]),
+                                                            zip(*finals[env, y]))
+                point, low, high = improvement_ci(sense * np.array(x_values),
+                                                  sense * np.array(y_values), n_boot, seed=seed)
                 steps = x_steps + y_steps
-                where = (f"n={len(x_returns)} vs {len(y_returns)}, "
+                where = (f"n={len(x_values)} vs {len(y_values)}, "
                          f"{_steps_label(min(steps), max(steps))}")
-                single = [REPORT_AGENTS[a] for a, r in ((x, x_returns), (y, y_returns))
+                single = [REPORT_AGENTS[a] for a, r in ((x, x_values), (y, y_values))
                           if len(r) < MIN_RUNS_TESTED]
                 rows.append([REPORT_ENVS[env], f"{REPORT_AGENTS[x]} > {REPORT_AGENTS[y]}",
                              f"{point:.2f} [{low:.2f}, {high:.2f}] ({where})",
                              f"no test: one run of {' and '.join(single)}" if single
                              else "yes" if low > 0.5 else "no",
-                             _intervals_apart(curves[env, x], curves[env, y])])
+                             _intervals_apart(curves[env, x], curves[env, y], words)])
     if not rows:
         return []
-    return ["", "## Probability of improvement, final evaluation return", "",
-            "P(X > Y): the chance that a run of X ends above a run of Y, ties counting half "
-            "(Agarwal et al. 2021), [95 % percentile interval, X's and Y's runs resampled "
-            f"independently, {n_boot} resamples, seed {seed}]. "
-            "X is significantly better than Y where the interval lies above 0.5. The last column "
-            "is the weaker test, over training: the evaluations at which the two IQM intervals "
-            "of the return (Fig. 4's data) do not overlap. Neither test is made with a single run "
-            "of an agent, whose interval is its value alone.", "",
+    if metric == "return_mean":
+        text = ("P(X > Y): the chance that a run of X ends above a run of Y, ties counting half "
+                 "(Agarwal et al. 2021), [95 % percentile interval, X's and Y's runs resampled "
+                 f"independently, {n_boot} resamples, seed {seed}]. "
+                 "X is significantly better than Y where the interval lies above 0.5. The last "
+                 "column is the weaker test, over training: the evaluations at which the two IQM "
+                 "intervals of the return (Fig. 4's data) do not overlap. Neither test is made "
+                 "with a single run of an agent, whose interval is its value alone.")
+    else:
+        lower = "lower" if sense < 0 else "higher"
+        text = (f"As for the return, on the {title} of each run's last evaluation, {lower} being "
+                f"better: X > Y is the chance that a run of X ends with a {lower} {title} than a "
+                f"run of Y; the last column, where the {title}'s IQM intervals (Fig. 5's data) "
+                "are apart, X better or worse.")
+    return ["", f"## Probability of improvement, final {title}", "", text, "",
             _markdown_table(["Env", "X > Y", "P(X > Y) [95 % CI]", "interval above 0.5",
                              "IQM intervals apart"], rows)]
 
 
-def _intervals_apart(x, y):
+def _intervals_apart(x, y, words=("above", "below")):
     """Where two curves' ({step: cell}) IQM intervals do not overlap: 'X above at 30k, 60k; below
     at none (of 10 evaluations)', over the steps both have with MIN_RUNS_TESTED runs or more
-    each."""
+    each; `words` for X's interval higher and lower ("worse", "better" where lower is better)."""
     both = set(x) & set(y)
     shared = sorted(s for s in both if min(x[s]["n"], y[s]["n"]) >= MIN_RUNS_TESTED)
     if not shared:
@@ -2952,8 +2970,8 @@ def _intervals_apart(x, y):
     below = [_steps_label(s) for s in shared if x[s]["high"] < y[s]["low"]]
     untested = (f"; {len(both) - len(shared)} with one run untested" if len(shared) < len(both)
                 else "")
-    return (f"X above at {', '.join(above) or 'none'}; below at {', '.join(below) or 'none'} "
-            f"(of {len(shared)} evaluations{untested})")
+    return (f"X {words[0]} at {', '.join(above) or 'none'}; {words[1]} at "
+            f"{', '.join(below) or 'none'} (of {len(shared)} evaluations{untested})")
 
 
 def _curve_table(groups, metric, decimals):
@@ -3011,7 +3029,8 @@ def report(paths, out_dir, n_boot=50_000, seed=0):
         text += ["", "## Table IV: final pose on Parking", "",
                  _markdown_table(["Metric"] + [g["label"] for g in pose_agents], rows)]
     text += _agent_table(groups, TABLE5_ROWS, "Table V: Fourier variants, final evaluation return")
-    text += _improvement_table(groups, n_boot, seed)
+    for metric in ("return_mean", *FIG5_IMPROVEMENT):
+        text += _improvement_table(groups, n_boot, seed, metric)
 
     panels = []
     for env in [e for e in REPORT_ENVS if any(g["env"] == e for g in groups)]:

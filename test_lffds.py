@@ -3032,6 +3032,37 @@ def test_report_names_the_evaluations_where_two_agents_intervals_are_apart(tmp_p
     assert parse(rows["LFF-DS > DS"]["P(X > Y) [95 % CI]"])[0] == 0.0  # every final below
 
 
+def test_report_compares_the_failure_rate_lower_better_and_the_speed_higher_better(tmp_path):
+    """Country Road's 200k claim is in Fig. 5's two objectives: the report's P(X > Y) of the final
+    failure rate is the chance that a run of X fails less often (a count over the run pairs), of
+    the mean speed that it drives faster, and the intervals column says better or worse; Parking,
+    without Fig. 5, gets neither table."""
+    root = tmp_path / "runs"
+    failure = {"lffds": [0.1, 0.15, 0.2, 0.25], "ds": [0.7, 0.8, 0.9, 1.0]}
+    for ex, rates in failure.items():
+        for seed, rate in enumerate(rates):
+            run = write_run(root, f"{ex}_{seed}", "countryroad", ex, seed,
+                            {100_000: 10.0 + seed, 200_000: 20.0 + seed},
+                            speed=15.0 if ex == "ds" else 10.0 + 2 * seed)  # one LFF-DS faster
+            lines = (run / "evals.csv").read_text().splitlines()
+            (run / "evals.csv").write_text("\n".join(
+                [lines[0]] + [",".join(c if k != 4 else str(rate) for k, c in
+                                       enumerate(line.split(","))) for line in lines[1:]]) + "\n")
+        write_run(root, f"park_{ex}", "parking", ex, 0, {100_000: 1.0})
+    text = report(root, tmp_path / "out", n_boot=2000)
+    fail = table(text, "Probability of improvement, final failure rate", key=1)["LFF-DS > DS"]
+    assert parse(fail["P(X > Y) [95 % CI]"])[:3] == (1.0, 1.0, 1.0)  # every LFF-DS fails less
+    assert fail["Env"] == "Country Road" and fail["interval above 0.5"] == "yes"
+    assert fail["IQM intervals apart"] == "X worse at none; better at 100k, 200k (of 2 evaluations)"
+    speed = table(text, "Probability of improvement, final mean speed", key=1)["LFF-DS > DS"]
+    # speeds 10, 12, 14, 16 (+1 at 200k) against 15 (16): a count over the run pairs
+    assert parse(speed["P(X > Y) [95 % CI]"])[0] == pytest.approx(1 / 4, abs=0.006)
+    assert speed["interval above 0.5"] == "no"
+    assert speed["IQM intervals apart"] == "X better at none; worse at none (of 2 evaluations)"
+    ret = table(text, "Probability of improvement, final evaluation return", key=0)
+    assert set(ret) == {"Parking", "Country Road"}  # one row each (key: the env)
+
+
 def test_report_probability_of_improvement_counts_run_pairs(tmp_path):
     """The report's P(X > Y) of each pair the paper compares, against a count over every pair of
     final returns."""
