@@ -2644,10 +2644,11 @@ REPORT_AGENTS.update((name, name) for name in EXTRACTORS if name not in REPORT_A
 OPTIONAL_COLUMNS = ("speed_mean", "dx", "dy", "dyaw", "r_pose")
 TABLE2_ROWS, TABLE5_ROWS = ("cnn", "flat", "ds", "lffds"), ("ds", "positional", "siren", "lffds")
 # (X, Y) of P(X > Y): the pairs the paper compares in Tables II and V
-# (Table II's claims: CNN below LFF-DS and DS on Highway and Country Road, below Flat on Parking)
+# (Table II's claims: CNN below LFF-DS and DS on Highway and Country Road, below Flat on Parking;
+# Table V's: SIREN+DS below LFF-DS everywhere, "especially low" on Highway, below every other)
 IMPROVEMENT_PAIRS = (("lffds", "ds"), ("lffds", "flat"), ("ds", "flat"), ("lffds", "cnn"),
                      ("ds", "cnn"), ("flat", "cnn"), ("positional", "ds"), ("lffds", "positional"),
-                     ("siren", "ds"), ("lffds", "siren"))
+                     ("siren", "ds"), ("lffds", "siren"), ("positional", "siren"))
 # runs an agent needs for a significance test: one run's bootstrap interval is its value alone
 MIN_RUNS_TESTED = 2
 TABLE4_METRICS = (("dx", "Δx [m] ↓", 2), ("dy", "Δy [m] ↓", 2),
