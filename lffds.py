@@ -1134,8 +1134,13 @@ class RunFolder:
         for path, header, last_step in ((self.train, TRAIN_HEADER, step),
                                         (self.evals, EVAL_HEADER, eval_step)):
             records = csv_records(path, header) if os.path.exists(path) else []
-            kept[path] = [header, *([r[c] for c in header] for r in records
-                                    if csv_step(path, r["step"]) <= last_step)]
+            steps = [csv_step(path, r["step"]) for r in records]
+            for before, after in zip(steps, steps[1:]):  # the report refuses a step twice
+                if after <= before:
+                    raise ValueError(f"{path}: a row of step {after} after one of step {before}: "
+                                     "expected one row a step, in order, as lffds writes them")
+            kept[path] = [header, *([r[c] for c in header] for r, s in zip(records, steps)
+                                    if s <= last_step)]
         write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
         for path, rows in kept.items():
             text = io.StringIO()

@@ -1940,8 +1940,10 @@ def test_resume_refuses_a_row_it_cannot_read_naming_its_line_and_deletes_nothing
                                                                                 finished_run):
     """A row with a cell too many or too few was deleted from its CSV for good when --resume
     rewrote it (exit 0), and a header of other columns was replaced by lffds's: each is refused,
-    naming the file and the row's line or the columns, and no file changes."""
+    naming the file and the row's line or the columns, and no file changes; so are a row twice
+    and rows out of order, which the report refuses."""
     train = (finished_run / "train.csv").read_text().splitlines()
+    assert len(train) >= 3
     for name, edit, words in (
             ("evals.csv", lambda lines: [lines[0], lines[1] + ",1", *lines[2:]],
              "line 2 has 12 cells: expected 11, one a column"),
@@ -1949,7 +1951,12 @@ def test_resume_refuses_a_row_it_cannot_read_naming_its_line_and_deletes_nothing
              f"line {len(train) + 1} has 3 cells: expected 5, one a column"),
             ("train.csv", lambda lines: [line.rpartition(",")[0] for line in lines],
              "columns step,episode,return,length: expected step,episode,return,length,failure, "
-             "each once, in any order")):
+             "each once, in any order"),
+            # a row twice, or rows out of order: kept, the report then left the run out
+            ("evals.csv", lambda lines: [*lines, lines[-1]], "a row of step "),
+            ("train.csv", lambda lines: [lines[0], lines[2], lines[1], *lines[3:]],
+             f"a row of step {train[1].split(',')[0]} after one of step {train[2].split(',')[0]}: "
+             "expected one row a step, in order, as lffds writes them")):
         run = tmp_path / f"run-{len(list(tmp_path.iterdir()))}"
         shutil.copytree(finished_run, run)
         (run / name).write_text("\n".join(edit((run / name).read_text().splitlines())) + "\n")
