@@ -4500,7 +4500,8 @@ def test_cones_follow_the_original_array_order():
     env = parking.ParkingEnv()
     env.reset(seed=0)
     cones = env.cones
-    assert env.bay_start == -7.0  # the note's example indices for G = -7
+    # G = -7: the original's cone array (CarEnv 1a3a083, ParallelParkingProblem.py:116-120)
+    assert env.bay_start == -7.0
     assert (np.all(cones[0:26, 1] == -2.5) and cones[0].tolist() == [-25, -2.5]
             and cones[25].tolist() == [25, -2.5])
     assert np.all(cones[26:36, 1] == 2.5) and cones[35].tolist() == [-7, 2.5]
@@ -4620,7 +4621,8 @@ def test_truncation_at_step_151_by_the_float_clock():
     clock = 0.0
     for _ in range(150):
         clock += 0.1
-    assert clock < 15.0 and clock + 0.1 >= 15.0  # the note: 14.999999999999963, then 15.09...
+    # the original's running float sum of time (CarEnv 1a3a083, Env.py:209-210)
+    assert clock < 15.0 and clock + 0.1 >= 15.0  # 14.999999999999963, then 15.09...
     env = parking.ParkingEnv()
     env.reset(seed=0)
     assert env.max_steps == parking.episode_steps(15.0, 0.1) == 151
@@ -4671,7 +4673,9 @@ def test_objects_are_the_seen_cones_in_array_order_then_zero_rows():
     env = parking.ParkingEnv()
     obs, _ = env.reset(seed=0)
     ego = _ego(env)
-    index = list(range(2, 26)) + list(range(28, 56))  # the note: seed 0's start sees these 52
+    # seed 0's start sees these 52, in the original's cone-array order (CarEnv 1a3a083,
+    # SensorConeMap.py:50-64)
+    index = list(range(2, 26)) + list(range(28, 56))
     assert obs["objects"][:52, 1:3] == pytest.approx(ego[index] / 30.0, abs=1e-7)
     assert np.all(obs["objects"][52:] == 0.0)
     rng = np.random.default_rng(5)
@@ -4959,7 +4963,9 @@ def test_road_top_speed_normaliser_and_terminal_speed():
         v = (lo + hi) / 2
         lo, hi = ((v, hi) if 60e3 / v > 0.90625 * v * v + 2 * 0.01 * ROAD_F_Z * math.tanh(5 * v)
                   else (lo, v))
-    assert round(v, 2) == 39.83  # the note's figure
+    # the terminal speed at full throttle, drag and rolling resistance (CarEnv 1a3a083,
+    # SimpleModel.py:90-106)
+    assert round(v, 2) == 39.83
     car = countryroad.SimpleModel()
     for _ in range(1200):  # 120 s of full throttle
         car.step(*countryroad.interpret([0.0, 1.0, -1.0]))
