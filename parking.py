@@ -168,6 +168,9 @@ class ParkingEnv(gymnasium.Env):
     | objects | i, 3-4 | is_left, is_right: 1 and 0 for every cone          | {1}, {0}      |
 
     normalise_state=True: state = (speed / top speed, steering angle / steer_max), in [-1, 1].
+    The speed ranges are the defaults' car's; another car's bound is its ceil(top speed) / 10 m/s
+    (1 normalised) where a step cannot carry it past its top speed, else top speed + dt x power /
+    (2 m/s x mass), the most one step from below can add (the observation space says which).
     Ego frame: origin at the reference point, x forward, y left. Rows: the cones whose ego x and y
     both lie strictly inside (-obs_range, obs_range), in the cone array's order (far kerb, near
     kerb before the bay, side wall at G, back wall, side wall at G + 8, near kerb after), then zero
@@ -267,12 +270,20 @@ class ParkingEnv(gymnasium.Env):
                              "speed stays a float32 number once observed (at most top speed + dt "
                              f"x power / (2 m/s x mass) = {speed_bound:.3g} m/s, divided by "
                              f"{speed_scale:.3g} m/s)")
+        # Where v + dt a(v) at full throttle rises with v up to the top speed (dt (P / (2 m/s)^2 +
+        # 2 drag x top speed) <= mass) and the first step from rest, dt P / (2 m/s x mass), stays
+        # below it, as for the defaults, no step passes the top speed; else only speed_bound holds
+        rises = car.dt * (car.power / Car.MIN_ENGINE_SPEED ** 2
+                          + 2 * car.drag_coeff * top_speed) <= car.mass
+        from_rest = car.dt * car.power / (Car.MIN_ENGINE_SPEED * car.mass)  # m/s
+        reach = top_speed if rises and from_rest <= top_speed else speed_bound  # m/s
         if normalise_state:
             # the text: "normalized by division with the maximum observable values"
-            self._state_scale, bound = (top_speed, car.steer_max), np.ones(2, np.float32)
+            self._state_scale = (top_speed, car.steer_max)
+            bound = np.array((max(1.0, reach / top_speed), 1.0), np.float32)
         else:  # the original: speed / 10 m/s (up to 1.87), steering in rad; finite, true bounds
             self._state_scale = (SPEED_SCALE, 1.0)
-            bound = np.array((math.ceil(top_speed) / SPEED_SCALE, car.steer_max), np.float32)
+            bound = np.array((math.ceil(reach) / SPEED_SCALE, car.steer_max), np.float32)
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = gymnasium.spaces.Dict({
             "state": gymnasium.spaces.Box(-bound, bound, dtype=np.float32),

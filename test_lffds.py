@@ -4338,6 +4338,27 @@ def test_env_replays_the_paper_era_reference_episodes(name, seed):
     assert env.bay_start == {0: -7.0, 1: -11.0}[seed]
 
 
+@pytest.mark.parametrize("normalise_state", [False, True])
+def test_parking_speed_stays_within_its_observation_bound_for_any_car(normalise_state):
+    """The observed speed's bound was ceil(top speed) / 10 m/s: a light car (20 kg) passed it in
+    its first steps of full throttle from rest (5.0 against 2.3), out of the observation space.
+    Now the bound holds for every car, and the defaults' stays 1.9 (1 normalised)."""
+    cars = ({}, {"mass": 20.0}, {"mass": 100.0, "dt": 0.5}, {"power": 2e5}, {"mass": 5e4},
+            {"mass": 300.0, "power": 1e5, "dt": 0.3})
+    for kw in cars:
+        env = parking.ParkingEnv(normalise_state=normalise_state, **kw)
+        bound, scale = env.observation_space["state"].high[0], env._state_scale[0]
+        if not kw:
+            assert bound == np.float32(1.0 if normalise_state else 1.9)
+        car, fastest = env.car, 0.0
+        for command in [1.0] * 600 + [-1.0] * 300 + [-1.0] * 600:  # on, braking, reversing
+            car.step(0.0, command)
+            fastest = max(fastest, abs(car.speed))
+        assert np.float32(fastest / scale) <= bound, (kw, fastest, bound)
+        if kw == {"mass": 20.0}:  # the old bound, ceil(top speed) / 10, fails
+            assert fastest > math.ceil(car.top_speed()) + 2
+
+
 def test_parking_figures_follow_closed_forms_and_the_originals_run():
     """The Parking car's figures, each from a closed form or the original code's run
     (kinematic_paper_reference.csv); the full-lock circle (4.3267 m) is
