@@ -2737,8 +2737,9 @@ def load_runs(paths):
                          "(the warnings say why)")
     kept = []
     for same in by_key.values():
-        run, *others = sorted(same, key=lambda r: -r["evals"]["step"][-1] if r["evals"]["step"].size
-                              else 1)  # stable: the first found of the furthest evaluated
+        # the furthest evaluated (the first found of them: sorted is stable), then the others
+        run, *others = sorted(same, key=lambda r: -r["evals"]["step"][-1]
+                              if r["evals"]["step"].size else 1)
         run["counted_once"] = [(r["path"], _first_difference(r["evals"], run["evals"]))
                                for r in others]
         kept.append(run)
@@ -2947,12 +2948,12 @@ def _improvement_table(groups, n_boot, seed, metric="return_mean"):
         return []
     if metric == "return_mean":
         text = ("P(X > Y): the chance that a run of X ends above a run of Y, ties counting half "
-                 "(Agarwal et al. 2021), [95 % percentile interval, X's and Y's runs resampled "
-                 f"independently, {n_boot} resamples, seed {seed}]. "
-                 "X is significantly better than Y where the interval lies above 0.5. The last "
-                 "column is the weaker test, over training: the evaluations at which the two IQM "
-                 "intervals of the return (Fig. 4's data) do not overlap. Neither test is made "
-                 "with a single run of an agent, whose interval is its value alone.")
+                "(Agarwal et al. 2021), [95 % percentile interval, X's and Y's runs resampled "
+                f"independently, {n_boot} resamples, seed {seed}]. "
+                "X is significantly better than Y where the interval lies above 0.5. The last "
+                "column is the weaker test, over training: the evaluations at which the two IQM "
+                "intervals of the return (Fig. 4's data) do not overlap. Neither test is made "
+                "with a single run of an agent, whose interval is its value alone.")
     else:
         lower = "lower" if sense < 0 else "higher"
         text = (f"As for the return, on the {title} of each run's last evaluation, {lower} being "
