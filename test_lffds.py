@@ -2118,6 +2118,46 @@ def test_campaign_start_refuses_a_python_without_the_requirements(tmp_path):
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_start_runs_each_queued_run_once_with_its_own_options(tmp_path):
+    """xargs -L joins a line that ends in a blank with the next: every run without options ended
+    its line so, and took the following runs' lines as its options (a resumed run ignored them,
+    a new one failed on them), so that those runs never ran and the next run with options came
+    after the first. Each unfinished, unheld run of the queue now starts once, alone, with its
+    own options (stub python and git record what would run)."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "calls.txt"
+    bin_dir.mkdir()
+    (bin_dir / "python").write_text(  # the import check passes; a run records its arguments
+        f'#!/bin/sh\n[ "$1" = -c ] && exit 0\necho "$*" >> {calls}\n')
+    (bin_dir / "git").write_text(  # `git worktree add --detach DIR COMMIT`: an empty DIR
+        '#!/bin/sh\n[ "$3" = worktree ] && mkdir -p "$6"\nexit 0\n')
+    for name in ("python", "git"):
+        (bin_dir / name).chmod(0o755)
+    env = {**os.environ, "CAMPAIGN": str(tmp_path / "campaign"), "PARALLEL": "2",
+           "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    script = str(HERE / "results" / "campaign.sh")
+    status = subprocess.run(["bash", script, "status"], env=env, capture_output=True, text=True,
+                            timeout=120, check=True).stdout.splitlines()
+    queued = [line.split()[0] for line in status
+              if not line.split(None, 1)[1].startswith(("done", "held"))]
+    assert len(queued) > 20  # Highway's runs, issue 53's and 55's, the CNN's
+    proc = subprocess.run(["bash", script, "start"], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    ran = {}
+    for line in calls.read_text().splitlines():
+        args = line.split()
+        ran[Path(args[args.index("--out") + 1]).name] = args
+    assert sorted(ran) == sorted(queued)
+    for run, args in ran.items():
+        env_name, extractor, seed = run.split("-")[:3]
+        steps = 200_000 if run.endswith("-200k") else 50_000 if "-omega" in run else 100_000
+        options = ["--siren-omega", run.split("omega")[1]] if "-omega" in run else []
+        assert args[:9] == ["lffds.py", "--env", env_name, "--extractor", extractor, "--seed",
+                            seed[1:], "--steps", str(steps)], args
+        assert args[9:9 + len(options)] == options and args[9 + len(options)] == "--eval-every"
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_collect_keeps_a_further_committed_copy_and_describes_that_copy(tmp_path):
     """A run started again from step 0 on a new machine (another CPU) leaves the committed copy,
     evaluated further, as it is; its state row named the new copy's hardware and progress beside

@@ -181,8 +181,12 @@ start)
   done
   for run in "${RUNS[@]}"; do
     [[ $run =~ ${ONLY:-.} ]] || continue  # ONLY=REGEX: the runs whose names match it alone
-    [ -f "$CAMPAIGN/$run/agent.pt" ] || [ -n "${HELD[$run]:-}" ] ||
-      echo "$run ${COMMIT[$run]} ${EVERY[$run]} ${STEPS_OF[$run]} ${OPTIONS[$run]}"
+    # no blank at the end of a line: xargs -L joins such a line with the next (a run without
+    # options then took the following runs' lines as its options, and they never ran)
+    if [ ! -f "$CAMPAIGN/$run/agent.pt" ] && [ -z "${HELD[$run]:-}" ]; then
+      options=${OPTIONS[$run]}
+      echo "$run ${COMMIT[$run]} ${EVERY[$run]} ${STEPS_OF[$run]}${options:+ $options}"
+    fi
   done |
   xargs -P "$PARALLEL" -L 1 sh -c '
     run=$0; every=$2; steps=$3; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"
