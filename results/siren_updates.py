@@ -150,6 +150,7 @@ def median_q(path, n, seed):
 # issue 53's rule: collapsed when an evaluation after COLLAPSE_AFTER steps fails in more than
 # COLLAPSE_FAILURE of its episodes, or the critic's median Q exceeds COLLAPSE_Q at a checkpoint
 COLLAPSE_AFTER, COLLAPSE_FAILURE, COLLAPSE_Q = 20_000, 0.9, 100.0
+SIRENS_OWN = 30.0  # omega_0 of every sine layer in SIREN's reference (vsitzmann/siren, modules.py)
 MEDIAN_Q_HEADER = ("step", "median_q", "max_q", "alpha")
 
 
@@ -173,9 +174,10 @@ def run_verdict(folder):
     cfg = lffds.read_config(os.path.join(folder, "config.json"))
     if cfg.get("extractor") != "siren":
         raise SystemExit(f"{folder}: extractor={cfg.get('extractor')!r}: expected a SIREN+DS run")
-    rows = lffds.csv_records(os.path.join(folder, "evals.csv"), lffds.EVAL_HEADER)
-    evals = sorted((lffds.csv_step(folder, r["step"]), float(r["return_mean"]),
-                    float(r["failure_rate"])) for r in rows)
+    evals_path = os.path.join(folder, "evals.csv")
+    evals = sorted((lffds.csv_step(evals_path, r["step"]), float(r["return_mean"]),
+                    float(r["failure_rate"]))
+                   for r in lffds.csv_records(evals_path, lffds.EVAL_HEADER))
     q_path = os.path.join(folder, "median_q.csv")
     q = sorted((lffds.csv_step(q_path, r["step"]), float(r["median_q"]), float(r["max_q"]))
                for r in lffds.csv_records(q_path, MEDIAN_Q_HEADER)) if os.path.exists(q_path) else []
@@ -183,7 +185,7 @@ def run_verdict(folder):
                for step, _, failure in evals if step > COLLAPSE_AFTER and failure > COLLAPSE_FAILURE]
               + [(step, f"median Q {med:.4g}") for step, med, _ in q if med > COLLAPSE_Q])
     # a run written before siren_omega had 30 in every sine layer (lffds.config_from_dict)
-    omega = cfg.get("siren_omega", lffds.SIREN_OMEGA)
+    omega = cfg.get("siren_omega", SIRENS_OWN)
     return {"name": os.path.basename(os.path.normpath(folder)), "omega": omega,
             "seed": cfg.get("seed"), "evals": evals,
             "q": q, "collapsed": min(events) if events else None,
@@ -224,9 +226,9 @@ def verdicts(folders, seeds=(1, 2)):
     if "undecided" in state.values():
         choice, text = None, ("No decision yet: a reading has neither a collapsed run nor a "
                               "finished run of each seed.")
-    elif len(holding) == len(state) and lffds.SIREN_OMEGA in holding:
-        choice = lffds.SIREN_OMEGA
-        text = f"Every reading holds: the default stays siren_omega {choice:g} (SIREN's own)."
+    elif len(holding) == len(state) and SIRENS_OWN in holding:
+        choice = SIRENS_OWN
+        text = f"Every reading holds: the default is siren_omega {choice:g} (SIREN's own)."
     elif len(holding) == 1:
         choice = holding[0]
         text = f"Default: siren_omega {choice:g}, the reading whose runs do not collapse."
