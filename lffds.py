@@ -1134,13 +1134,13 @@ class RunFolder:
         for path, header, last_step in ((self.train, TRAIN_HEADER, step),
                                         (self.evals, EVAL_HEADER, eval_step)):
             records = csv_records(path, header) if os.path.exists(path) else []
-            steps = [csv_step(path, r["step"]) for r in records]
-            for before, after in zip(steps, steps[1:]):  # the report refuses a step twice
+            records = [(csv_step(path, r["step"]), r) for r in records]
+            records = [(s, r) for s, r in records if s <= last_step]  # those the checkpoint saw
+            for (before, _), (after, _) in zip(records, records[1:]):  # the report refuses these
                 if after <= before:
                     raise ValueError(f"{path}: a row of step {after} after one of step {before}: "
                                      "expected one row a step, in order, as lffds writes them")
-            kept[path] = [header, *([r[c] for c in header] for r, s in zip(records, steps)
-                                    if s <= last_step)]
+            kept[path] = [header, *([r[c] for c in header] for _, r in records)]
         write_atomic(self.config, json.dumps({**config_dict(cfg), **origin}, indent=2).encode())
         for path, rows in kept.items():
             text = io.StringIO()
