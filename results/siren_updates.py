@@ -41,7 +41,6 @@ Run from the repository root; the checkpoint's own settings build its agent with
 lffds.py (a run of an earlier commit loads if its modules are the same).
 """
 import argparse
-import csv
 import os
 import sys
 
@@ -168,38 +167,32 @@ def append_row(path, row):
         f.write(",".join(map(str, row)) + "\n")
 
 
-def run_verdict(folder):
-    """{name, omega, evals: [(step, return, failure)], q: [(step, median, max)], collapsed: (step,
-    why) or None, done: bool} of one run folder (lffds's evals.csv, this script's median_q.csv)."""
-    cfg = lffds.read_config(os.path.join(folder, "config.json"))
-    if cfg.get("extractor") != "siren":
-        raise SystemExit(f"{folder}: extractor={cfg.get('extractor')!r}: expected a SIREN+DS run")
-    evals_path = os.path.join(folder, "evals.csv")
-    evals = sorted((lffds.csv_step(evals_path, r["step"]), float(r["return_mean"]),
-                    float(r["failure_rate"]))
-                   for r in lffds.csv_records(evals_path, lffds.EVAL_HEADER))
-    q_path = os.path.join(folder, "median_q.csv")
+def run_verdict(run):
+    """{name, omega, seed, evals: [(step, return, failure)], q: [(step, median, max)], collapsed:
+    (step, why) or None, done: bool} of one SIREN+DS run of lffds.load_runs (which read its
+    evals.csv), with this script's median_q.csv beside it."""
+    folder = run["path"]
+    if run["extractor"] != "siren":
+        raise SystemExit(f"{folder}: extractor={run['extractor']!r}: expected a SIREN+DS run")
+    ev = run["evals"]
+    evals = list(zip(ev["step"].tolist(), ev["return_mean"].tolist(), ev["failure_rate"].tolist()))
+    q_path = folder / "median_q.csv"
     q = sorted((lffds.csv_step(q_path, r["step"]), float(r["median_q"]), float(r["max_q"]))
-               for r in lffds.csv_records(q_path, MEDIAN_Q_HEADER)) if os.path.exists(q_path) else []
+               for r in lffds.csv_records(q_path, MEDIAN_Q_HEADER)) if q_path.exists() else []
     events = ([(step, f"{100 * failure:.0f} % of its evaluation episodes failed")
                for step, _, failure in evals if step > COLLAPSE_AFTER and failure > COLLAPSE_FAILURE]
               + [(step, f"median Q {med:.4g}") for step, med, _ in q if med > COLLAPSE_Q])
-    # a run written before siren_omega had 30 in every sine layer (lffds.config_from_dict)
-    omega = cfg.get("siren_omega", SIRENS_OWN)
-    return {"name": os.path.basename(os.path.normpath(folder)), "omega": omega,
-            "seed": cfg.get("seed"), "evals": evals,
-            "q": q, "collapsed": min(events) if events else None,
-            "done": bool(evals) and evals[-1][0] >= cfg["steps"]}
+    # load_runs reads a run written before siren_omega as SIREN's own 30 in every sine layer
+    return {"name": folder.name, "omega": run["config"]["siren_omega"], "seed": run["seed"],
+            "evals": evals, "q": q, "collapsed": min(events) if events else None,
+            "done": bool(evals) and evals[-1][0] >= run["steps"]}
 
 
 def verdicts(folders, seeds=(1, 2)):
     """(Markdown lines, the chosen siren_omega or None) of the SIREN+DS runs in `folders`; a
     reading is decided once it has a collapsed run or a finished run of each of `seeds`."""
-    configs = [path for root in folders for path in sorted(glob_configs(root))]
-    runs = sorted(map(run_verdict, map(os.path.dirname, configs)),
+    runs = sorted(map(run_verdict, lffds.load_runs(folders)),
                   key=lambda r: (-r["omega"], r["name"]))  # today's reading first
-    if not runs:
-        raise SystemExit(f"no SIREN+DS run in {', '.join(folders)}")
     lines = ["| run | siren_omega | evaluations (step: return; failure rate) | median Q at its "
              "checkpoints (step: median, max) | verdict |", "|---|---|---|---|---|"]
     for r in runs:
@@ -238,14 +231,6 @@ def verdicts(folders, seeds=(1, 2)):
     else:
         choice, text = None, "Several readings hold, none of them SIREN's own: no rule chooses."
     return lines + ["", text], choice
-
-
-def glob_configs(root):
-    """The config.json files in root or below it."""
-    if os.path.isfile(os.path.join(root, "config.json")):
-        return [os.path.join(root, "config.json")]
-    return [os.path.join(d, "config.json") for d, _, files in os.walk(root)
-            if "config.json" in files]
 
 
 TRACKED = ("Q", "critic summed phi", "critic rho", "actor summed phi", "actor rho",
