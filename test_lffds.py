@@ -2686,13 +2686,10 @@ def test_siren_verdict_applies_issue_53s_collapse_rule_and_chooses_the_default(t
 
     def run(root, omega, seed, failures, medians, steps=50_000):
         folder = write_run(root, f"s{seed}-omega{omega:g}", "parking", "siren", seed,
-                           {10_000 * (i + 1): 1.0 for i in range(len(failures))}, steps=steps)
+                           {10_000 * (i + 1): 1.0 for i in range(len(failures))}, steps=steps,
+                           failure=failures.__getitem__)
         config = json.loads((folder / "config.json").read_text())
         (folder / "config.json").write_text(json.dumps({**config, "siren_omega": omega}))
-        lines = (folder / "evals.csv").read_text().splitlines()
-        (folder / "evals.csv").write_text("\n".join(
-            [lines[0]] + [",".join(c if k != 4 else str(f) for k, c in enumerate(line.split(",")))
-                          for line, f in zip(lines[1:], failures)]) + "\n")
         for i, m in enumerate(medians):
             script.append_row(folder / "median_q.csv", (10_000 * (i + 1), m, 2 * m, 0.01))
         return folder
@@ -2871,8 +2868,9 @@ HEADER = "step,episodes,return_mean,return_std,failure_rate,speed_mean,dx,dy,dya
 
 
 def write_run(root, name, env, extractor, seed, returns_by_step, steps=300_000, b_cut=None,
-              speed=None, pose=None):
-    """One run folder; returns_by_step: {step: mean return}, written as two episodes m -+ 1."""
+              speed=None, pose=None, failure=None):
+    """One run folder; returns_by_step: {step: mean return}, written as two episodes m -+ 1;
+    failure(i): the failure rate of row i (default 0.5 / (i + 1))."""
     run = Path(root) / name
     run.mkdir(parents=True)
     (run / "config.json").write_text(json.dumps(
@@ -2882,7 +2880,8 @@ def write_run(root, name, env, extractor, seed, returns_by_step, steps=300_000, 
     for i, (step, mean) in enumerate(returns_by_step.items()):
         v = "" if speed is None else f"{speed + i}"
         dx, dy, dyaw, r_pose = ("", "", "", "") if pose is None else pose(i)
-        lines.append(f"{step},2,{mean},1.0,{0.5 / (i + 1)},{v},{dx},{dy},{dyaw},{r_pose},"
+        rate = 0.5 / (i + 1) if failure is None else failure(i)
+        lines.append(f"{step},2,{mean},1.0,{rate},{v},{dx},{dy},{dyaw},{r_pose},"
                      f"{mean - 1} {mean + 1}")
     (run / "evals.csv").write_text("\n".join(lines) + "\n")
     (run / "train.csv").write_text("step,loss\n")
@@ -3088,13 +3087,10 @@ def test_report_compares_the_failure_rate_lower_better_and_the_speed_higher_bett
     failure = {"lffds": [0.1, 0.15, 0.2, 0.25], "ds": [0.7, 0.8, 0.9, 1.0]}
     for ex, rates in failure.items():
         for seed, rate in enumerate(rates):
-            run = write_run(root, f"{ex}_{seed}", "countryroad", ex, seed,
-                            {100_000: 10.0 + seed, 200_000: 20.0 + seed},
-                            speed=15.0 if ex == "ds" else 10.0 + 2 * seed)  # one LFF-DS faster
-            lines = (run / "evals.csv").read_text().splitlines()
-            (run / "evals.csv").write_text("\n".join(
-                [lines[0]] + [",".join(c if k != 4 else str(rate) for k, c in
-                                       enumerate(line.split(","))) for line in lines[1:]]) + "\n")
+            write_run(root, f"{ex}_{seed}", "countryroad", ex, seed,
+                      {100_000: 10.0 + seed, 200_000: 20.0 + seed},
+                      speed=15.0 if ex == "ds" else 10.0 + 2 * seed,  # one LFF-DS faster
+                      failure=lambda i, rate=rate: rate)
         write_run(root, f"park_{ex}", "parking", ex, 0, {100_000: 1.0})
     text = report(root, tmp_path / "out", n_boot=2000)
     fail = table(text, "Probability of improvement, final failure rate", key=1)["LFF-DS > DS"]
