@@ -2018,8 +2018,8 @@ def test_env_kw_refuses_render_mode_by_name(tmp_path, finished_run):
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_train_csv(tmp_path):
     """`campaign.sh status` with an empty CAMPAIGN called the committed runs "not started", and a
-    run with evals.csv but no train.csv printed a tail: error. The SIREN+DS runs wait, held, for
-    issue 53's choice of SIREN's reading."""
+    run with evals.csv but no train.csv printed a tail: error. The SIREN+DS runs waited, held, for
+    issue 53's choice of SIREN's reading; it is made, and no run waits now."""
     script = HERE / "results" / "campaign.sh"
     status = lambda: subprocess.run(["bash", str(script), "status"],
                                     env={**os.environ, "CAMPAIGN": str(tmp_path)},
@@ -2032,8 +2032,8 @@ def test_campaign_status_counts_committed_agents_done_and_reads_a_run_without_tr
     held = {run for run, state in states.items() if state.startswith("held for issue ")}
     assert all((state == "done") == done(run) and (state in ("done", "not started") or run in held)
                for run, state in states.items())
-    assert held == {f"{env}-siren-s{seed}" for env in ("parking", "countryroad", "highway")
-                    for seed in range(4)}
+    assert not held and {f"{env}-siren-s{seed}" for env in ("parking", "countryroad", "highway")
+                         for seed in range(4)} <= set(states)
     partial = next((run for run in states if not done(run) and run not in held), None)
     if partial:  # one the campaign has not finished yet
         (tmp_path / partial).mkdir()

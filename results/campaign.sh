@@ -1,11 +1,10 @@
 #!/usr/bin/env bash
 # The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then
 # on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
-# then Flat and Positional+DS on Highway, alternating with SIREN+DS on Parking and Country Road;
-# each run 100k steps, checkpointed (with its replay buffer) every 10k and evaluated every 10k
-# (Highway: 20k); then issue 53's four 50k SIREN+DS runs on Parking (results/parking-50k) and
-# issue 55's 200k LFF-DS and DS runs on Parking and Country Road (results/<task>-200k); then
-# issue 54's CNN on the three tasks.
+# then Flat and Positional+DS on Highway; each run 100k steps, checkpointed (with its replay
+# buffer) every 10k and evaluated every 10k (Highway: 20k); then issue 53's four 50k SIREN+DS runs
+# on Parking (results/parking-50k); then issue 55's 200k LFF-DS and DS runs on Parking and Country
+# Road (results/<task>-200k), alternating with SIREN+DS on the three tasks; then issue 54's CNN.
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time
 #                                      # (PARALLEL=1: one; ONLY=REGEX: those whose names match),
@@ -43,9 +42,9 @@ BEGIN="<!-- the runs' states: collect writes from here -->" END="<!-- to here --
 # present rows alone, alternating tasks seed by seed; Highway's LFF-DS and DS from 3128db9, whose
 # simulator is highway-env's at 2.5x its speed, evaluated every 20k steps (200 episodes; 500 at
 # 100k). The Tables' runs and Highway's alternate: one of each queue, then the next. Then Highway's
-# Flat and Positional+DS (Tables II and V) and SIREN+DS on Parking and Country Road (Table V), from
-# ca74016 (training as at 93df418: Parking's and Country Road's Positional+DS s2 replayed there
-# the same first train.csv rows; its config.json names the CPU's family and model), alternating.
+# Flat and Positional+DS (Tables II and V), from ca74016 (training as at 93df418: Parking's and
+# Country Road's Positional+DS s2 replayed there the same first train.csv rows; its config.json
+# names the CPU's family and model), alternating.
 # task-extractor-seed, in the order they start: extractors alternate, so partial results pair up
 RUNS=()
 # each run's commit, evaluation interval, steps (default STEPS) and further lffds.py options
@@ -66,21 +65,15 @@ for k in "${!tables[@]}"; do
   if [ "$k" -lt ${#highway[@]} ]; then add "${highway[k]}" 3128db9 20000; fi
 done
 for seed in 0 1 2 3; do
-  add "highway-flat-s$seed" ca74016 20000; add "parking-siren-s$seed" ca74016 10000
-  add "highway-positional-s$seed" ca74016 20000; add "countryroad-siren-s$seed" ca74016 10000
+  add "highway-flat-s$seed" ca74016 20000; add "highway-positional-s$seed" ca74016 20000
 done
-# Runs that `start` leaves out until their issue decides how they run: SIREN+DS waits for issue
-# 53's measurement and its 50k runs of both readings of SIREN, which choose its default (and its
-# commit)
+# Runs that `start` leaves out until their issue decides how they run ("held for ...": none now)
 declare -A HELD=()
-for seed in 0 1 2 3; do add "highway-siren-s$seed" ca74016 20000; done  # Table V's Highway cell
-for seed in 0 1 2 3; do for env in parking countryroad highway; do
-  HELD[$env-siren-s$seed]="held for issue 53 (which reading of SIREN)"
-done; done
 # Issue 53's choice of SIREN's reading (results/parking-50k): Parking SIREN+DS seeds 1 and 2 of
-# omega_0 30 in every sine layer (SIREN's own, the default so far) and of omega_0 1 after the
-# first, 50k steps each, from 92fe2a2 (the first commit with --siren-omega; its training replays
-# ca74016's bit for bit, test_seeded_training_replays_the_campaign_commit_bit_for_bit).
+# omega_0 30 in every sine layer (SIREN's own) and of omega_0 1 after the first, 50k steps each,
+# from 92fe2a2 (the first commit with --siren-omega; its training replays ca74016's bit for bit,
+# test_seeded_training_replays_the_campaign_commit_bit_for_bit). Both readings held on both seeds,
+# so the default stays omega_0 30 (`python results/siren_updates.py --verdict results/parking-50k`).
 # task-extractor-seed-reading: the reading's options follow the seed
 for seed in 1 2; do for omega in 30 1; do
   add "parking-siren-s$seed-omega$omega" 92fe2a2 10000 50000 "--siren-omega $omega"
@@ -90,10 +83,22 @@ done; done
 # 100k runs' checkpoints were lost with the machine that trained them (2026-12-24), so each is
 # trained again from step 0; a machine that still holds one's 100k checkpoint.pt can put it in
 # the 200k run's folder first, and `start` resumes it. Extractors alternate, then tasks, seed by
-# seed.
-for seed in 0 1 2 3; do for env in parking countryroad; do for ex in lffds ds; do
-  add "$env-$ex-s$seed-200k" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000 200000
-done; done; done
+# seed. They alternate with Table V's SIREN+DS of the default reading (issue 53: omega_0 30, at
+# ca74016 as Highway's Flat and Positional+DS; Parking's seed 0, which diverged at 30-40k and
+# stopped at 59k, is trained again from step 0 to 100k), tasks alternating seed by seed.
+long=() siren=()
+for seed in 0 1 2 3; do
+  for env in parking countryroad; do for ex in lffds ds; do long+=("$env-$ex-s$seed-200k"); done; done
+  for env in parking countryroad highway; do siren+=("$env-siren-s$seed"); done
+done
+for k in "${!long[@]}"; do
+  env=${long[k]%%-*}
+  add "${long[k]}" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000 200000
+  if [ "$k" -lt ${#siren[@]} ]; then
+    env=${siren[k]%%-*}
+    add "${siren[k]}" ca74016 "$([ $env = highway ] && echo 20000 || echo 10000)"
+  fi
+done
 # Issue 54's CNN (Table II's first row) on the three tasks, seeds 0-3, from ca74016 as Highway's
 # Flat and Positional+DS (Table III's convolutions, grid cells 1 m on the cone tasks, 3 m on
 # Highway), tasks alternating seed by seed
@@ -290,7 +295,7 @@ open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
   done
   if [ -s "$refused" ]; then cat "$refused" >&2; exit 1; fi ;;
 *)
-  sed -n '2,23p' "$0"; exit 2 ;;
+  sed -n '2,22p' "$0"; exit 2 ;;
 esac
 }
 # one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
