@@ -2278,24 +2278,36 @@ def test_campaign_collect_copies_only_whole_runs_of_the_queue_and_never_replaces
 
 
 CONTINUED_RUNS = sorted(HERE.glob("results/*-200k/*-200k/evals.csv"))
+# the 200k runs that part from their 100k run, with the last train.csv step the two share and why
+PARTED = {row["run"]: int(row["equal_until"]) for path in HERE.glob("results/*-200k/parted.csv")
+          for row in csv.DictReader(path.open(encoding="utf-8"))}
 
 
 @pytest.mark.parametrize("evals", CONTINUED_RUNS, ids=lambda p: p.parent.name)
 def test_a_committed_200k_run_begins_with_its_100k_run(evals):
     """Issue 55: a 200k run trains at its 100k run's commit (resumed from its checkpoint, or again
     from step 0), so its first evaluations and episodes are that run's rows to 100k, line for
-    line; the report counts the two once."""
-    name = evals.parent.name.removesuffix("-200k")
-    first = HERE / "results" / f"{name.split('-')[0]}-100k" / name
+    line; the report counts the two once. Where the 100k run was stopped mid-episode and resumed,
+    it went on as another run, and one trained again from step 0 shares its rows only to there:
+    results/<task>-200k/parted.csv names that step, and the rows must part exactly there."""
+    run = evals.parent.name
+    first = HERE / "results" / f"{run.split('-')[0]}-100k" / run.removesuffix("-200k")
+    step = lambda line: int(line.split(",")[0])  # noqa: E731
+    rows = {}
     for csv_name in ("evals.csv", "train.csv"):
         mine, theirs = ((folder / csv_name).read_text().splitlines()
                         for folder in (first, evals.parent))
         assert mine[0] == theirs[0]  # the header
-        step = lambda line: int(line.split(",")[0])  # noqa: E731
         end = min(step(rows[-1]) if len(rows) > 1 else 0 for rows in (mine, theirs))  # both
-        assert ([line for line in theirs[1:] if step(line) <= end]
-                == [line for line in mine[1:] if step(line) <= end]), (
-            f"{evals.parent / csv_name} parts from {first / csv_name}")
+        until = min(end, PARTED.get(run, end))
+        assert ([line for line in theirs[1:] if step(line) <= until]
+                == [line for line in mine[1:] if step(line) <= until]), (
+            f"{evals.parent / csv_name} parts from {first / csv_name} before step {until}")
+        rows[csv_name] = mine, theirs, end
+    mine, theirs, end = rows["train.csv"]
+    if run in PARTED and end > PARTED[run]:  # the next episode differs: they part where recorded
+        after = lambda lines: next(line for line in lines[1:] if step(line) > PARTED[run])  # noqa
+        assert after(mine) != after(theirs), f"{run} does not part at step {PARTED[run]}"
 
 
 def test_every_finished_campaign_run_has_its_agent_committed():
