@@ -2293,7 +2293,6 @@ def test_a_committed_200k_run_begins_with_its_100k_run(evals):
     run = evals.parent.name
     first = HERE / "results" / f"{run.split('-')[0]}-100k" / run.removesuffix("-200k")
     step = lambda line: int(line.split(",")[0])  # noqa: E731
-    rows = {}
     for csv_name in ("evals.csv", "train.csv"):
         mine, theirs = ((folder / csv_name).read_text().splitlines()
                         for folder in (first, evals.parent))
@@ -2303,8 +2302,7 @@ def test_a_committed_200k_run_begins_with_its_100k_run(evals):
         assert ([line for line in theirs[1:] if step(line) <= until]
                 == [line for line in mine[1:] if step(line) <= until]), (
             f"{evals.parent / csv_name} parts from {first / csv_name} before step {until}")
-        rows[csv_name] = mine, theirs, end
-    mine, theirs, end = rows["train.csv"]
+    # mine, theirs and end are train.csv's now, the last file read
     if run in PARTED and end > PARTED[run]:  # the next episode differs: they part where recorded
         after = lambda lines: next(line for line in lines[1:] if step(line) > PARTED[run])  # noqa
         assert after(mine) != after(theirs), f"{run} does not part at step {PARTED[run]}"

@@ -92,8 +92,7 @@ for seed in 0 1 2 3; do
   for env in parking countryroad highway; do siren+=("$env-siren-s$seed"); done
 done
 for k in "${!long[@]}"; do
-  env=${long[k]%%-*}
-  add "${long[k]}" "$([ $env = parking ] && echo 8033e5c || echo 36c2038)" 10000 200000
+  add "${long[k]}" "${COMMIT[${long[k]%-200k}]}" 10000 200000  # its 100k run's commit
   if [ "$k" -lt ${#siren[@]} ]; then
     env=${siren[k]%%-*}
     add "${siren[k]}" ca74016 "$([ $env = highway ] && echo 20000 || echo 10000)"
@@ -295,7 +294,7 @@ open(path, "w", encoding="utf-8").write(head + block + rest.split(end, 1)[1])' \
   done
   if [ -s "$refused" ]; then cat "$refused" >&2; exit 1; fi ;;
 *)
-  sed -n '2,22p' "$0"; exit 2 ;;
+  sed -n '2,/^[^#]/{/^#/p}' "$0"; exit 2 ;;  # the comment at the top
 esac
 }
 # one line, read whole before it runs: a file edited in place while a campaign runs cannot run on
