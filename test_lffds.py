@@ -2337,6 +2337,47 @@ def test_every_finished_campaign_run_has_its_agent_committed():
     assert ignored == probe[2:]
 
 
+def test_episode0_replays_the_logged_evaluation_episodes_alone_and_in_their_wave(capsys):
+    """results/episode0.py (the READMEs' looks at an agent) replays the committed Parking
+    Positional+DS seed 0 agent's evaluation episodes 0 and 3 (at 93df418, whose batch keeps
+    EVAL_WAVE rows, as today's) to the returns its evals.csv logged at 100k, alone and, episode 3,
+    recorded in the whole first wave of 100 envs, where the recorded env must be the one reset
+    with seed eval_seed + 3. Its trajectory's last pose error is that episode's final one."""
+    script = load_script("results/episode0.py")
+    threads = torch.get_num_threads()  # main() sets the run's own (1), as its evaluations had it
+    try:
+        check_episode0(script, capsys)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def check_episode0(script, capsys):
+    folder = HERE / "results" / "parking-100k" / "parking-positional-s0"
+    logged = [float(r) for r in list(csv.DictReader(open(folder / "evals.csv")))[-1]["returns"]
+              .split()]
+    for args, episode in (([], 0), (["--episode", "3"], 3), (["--episode", "3", "--wave"], 3)):
+        total = script.main([str(folder / "agent.pt"), "--every", "1000", *args])
+        out = capsys.readouterr().out.splitlines()
+        assert total == pytest.approx(logged[episode], rel=1e-5), (args, out)
+        assert out[-1] == f"evals.csv at step 100,000: {logged[episode]:.6g}, the same", args
+        assert out[0].endswith(f"evaluation episode {episode} (env seed {episode})")
+        ending = out[-3]  # the last step's line, then the return's
+        agent, cfg, env = lffds.load_agent(folder / "agent.pt")
+        assert f"R {total:8.3f}" in ending and "r_pose" in ending
+    alone = lffds.evaluate(agent, [env], 1, 3, "cpu")
+    assert float(alone["returns"]) == pytest.approx(total, rel=1e-6)
+    dx, dy = (float(v) for v in re.search(r"dx ([-+.\d]+) m dy ([-+.\d]+) m", ending).groups())
+    assert (abs(dx), abs(dy)) == (pytest.approx(alone["dx"], abs=0.006),
+                                  pytest.approx(alone["dy"], abs=0.006))
+    with pytest.raises(SystemExit) as refused:
+        script.main([str(folder / "agent.pt"), "--episode", "100", "--wave"])
+    assert refused.value.code == 2
+    assert "expected one of the first wave's 100 episodes (0-99)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main([str(folder / "config.json")])
+    assert "not an lffds checkpoint or agent file" in capsys.readouterr().err
+
+
 def test_run_cost_finds_the_evaluations_of_a_log_of_known_times(tmp_path):
     """results/run_cost.py on a made-up log.txt written as Progress writes it (a line a minute,
     the rate since the segment's start rounded to 0.1), whose training rate and evaluation
