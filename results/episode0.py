@@ -16,19 +16,23 @@ Then how the episode ended and, on Highway, the vehicles within 15 m of the ego 
 I is the evaluations' episode I (seed eval_seed + I). Where the agent's folder holds an evals.csv
 row of the agent's step, the replayed return is checked against that row's return of episode I.
 
-Run it from the run's commit (its config.json's "commit"; the campaign's worktree
-~/lffds-campaign/code-COMMIT) with PYTHONPATH=. there, so that the code is the one that trained and
-evaluated it; on another commit the printed check says whether the return still matches.
+It imports the lffds.py of the working directory: run it in a checkout of the run's commit (its
+config.json's "commit"; the campaign's worktree ~/lffds-campaign/code-COMMIT), so that the code is
+the one that trained and evaluated it; on another commit the printed check says whether the return
+still matches.
 """
 import argparse
 import csv
 import math
 import os
 
+import sys
+
 import gymnasium
 import numpy as np
 
-import lffds
+sys.path.insert(0, os.getcwd())  # the working directory's lffds, not this file's checkout's
+import lffds  # noqa: E402
 
 
 class Recorder(gymnasium.Wrapper):
