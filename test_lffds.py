@@ -2353,8 +2353,8 @@ def test_episode0_replays_the_logged_evaluation_episodes_alone_and_in_their_wave
 
 def check_episode0(script, capsys):
     folder = HERE / "results" / "parking-100k" / "parking-positional-s0"
-    logged = [float(r) for r in list(csv.DictReader(open(folder / "evals.csv")))[-1]["returns"]
-              .split()]
+    rows = list(csv.DictReader(io.StringIO((folder / "evals.csv").read_text(encoding="utf-8"))))
+    logged = [float(r) for r in rows[-1]["returns"].split()]
     for args, episode in (([], 0), (["--episode", "3"], 3), (["--episode", "3", "--wave"], 3)):
         total = script.main([str(folder / "agent.pt"), "--every", "1000", *args])
         out = capsys.readouterr().out.splitlines()
@@ -2362,8 +2362,8 @@ def check_episode0(script, capsys):
         assert out[-1] == f"evals.csv at step 100,000: {logged[episode]:.6g}, the same", args
         assert out[0].endswith(f"evaluation episode {episode} (env seed {episode})")
         ending = out[-3]  # the last step's line, then the return's
-        agent, cfg, env = lffds.load_agent(folder / "agent.pt")
         assert f"R {total:8.3f}" in ending and "r_pose" in ending
+    agent, _, env = lffds.load_agent(folder / "agent.pt")
     alone = lffds.evaluate(agent, [env], 1, 3, "cpu")
     assert float(alone["returns"]) == pytest.approx(total, rel=1e-6)
     dx, dy = (float(v) for v in re.search(r"dx ([-+.\d]+) m dy ([-+.\d]+) m", ending).groups())
