@@ -25,7 +25,6 @@ import argparse
 import csv
 import math
 import os
-
 import sys
 
 import gymnasium
@@ -129,10 +128,15 @@ def main(argv=None):
         if t % args.every == 0 or t == last:
             print(f"t {t * dt:5.1f} s  {words}  action {np.array2string(action, precision=2)}  "
                   f"R {total:8.3f}  {task_info(info)}".rstrip())
-    info = recorder.steps[-1][2]
-    end = ("failure" + (": collision" if info.get("crashed") else ": off the road"
-                        if info.get("offroad") else "") if info["failure"]
-           else "time limit" if recorder.steps[-1][5] else "terminated")
+    _, _, info, _, _, truncated = recorder.steps[-1]
+    if info["failure"] and info.get("crashed"):
+        end = "failure: collision"
+    elif info["failure"] and info.get("offroad"):
+        end = "failure: off the road"
+    elif info["failure"]:
+        end = "failure"
+    else:
+        end = "time limit" if truncated else "terminated"
     print(f"return {total:.4f} over {last} steps ({last * dt:.1f} s), ended by {end}")
     logged = logged_return(args.agent, step, args.episode)
     if logged is not None:  # evals.csv keeps 6 significant digits
