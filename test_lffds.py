@@ -3485,19 +3485,24 @@ def test_report_checks_every_output_before_writing_any(tmp_path):
 # Reports made by an earlier commit's report (results/<folder>/README.md says which); today's
 # adds to them (Table IV's failure rate, the probability of improvement).
 HISTORY_REPORTS = {"parking-30k": "7ecbdb2"}
+# Reports made of several folders (their README.md gives the command): a 200k run beside its 100k
+# run and the other agents at 100k; any other report is made of its own folder alone.
+REPORT_INPUTS = {f"{task}-200k": (f"{task}-100k", f"{task}-200k")
+                 for task in ("parking", "countryroad")}
 
 
 @pytest.mark.parametrize("folder", sorted(p.parent.name
                                           for p in (HERE / "results").glob("*/report.md")))
 def test_each_committed_report_is_what_report_makes_of_the_runs_beside_it(folder, tmp_path):
     """results/<folder>/report.md is, byte for byte, what report() makes of the committed run
-    folders beside it with the resamples and seed its header names (written under tmp_path:
-    results/ stays as it is). A report of HISTORY_REPORTS is today's less what it adds: its lines
-    are in today's, in their order."""
+    folders beside it (or of REPORT_INPUTS's) with the resamples and seed its header names
+    (written under tmp_path: results/ stays as it is). A report of HISTORY_REPORTS is today's less
+    what it adds: its lines are in today's, in their order."""
     committed = HERE / "results" / folder / "report.md"
     n_boot, seed = map(int, re.search(r"(\d+) resamples, seed (\d+)\]",
                                       committed.read_text(encoding="utf-8")).groups())
-    made = report(committed.parent, tmp_path / folder, n_boot=n_boot, seed=seed)
+    inputs = [HERE / "results" / name for name in REPORT_INPUTS.get(folder, (folder,))]
+    made = report(inputs, tmp_path / folder, n_boot=n_boot, seed=seed)
     assert (tmp_path / folder / "report.md").read_text(encoding="utf-8") == made
     if folder in HISTORY_REPORTS:
         lines = iter(made.splitlines())  # each found after the last: from the first not found on
