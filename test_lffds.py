@@ -24,6 +24,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 import types
@@ -2453,6 +2454,100 @@ def test_run_cost_takes_the_logged_evaluations_and_leaves_a_pause_out(tmp_path, 
     cost = run_cost.cost(tmp_path)
     assert cost["train_rate"] == pytest.approx(12.0, rel=0.01)
     assert cost["evals"] == {20000: (300.0, 0.0), 40000: (1000.0, 0.0)}
+
+
+# A stand-in for a campaign commit's lffds.py in results/device.py's tests: Parking's run ends at
+# once as a finished run, Country Road's reaches step 10 and would take days for the rest.
+DEVICE_STUB = '''import json, pathlib, sys, time
+args = dict(zip(sys.argv[1::2], sys.argv[2::2]))
+out = pathlib.Path(args["--out"])
+(out / "argv.json").write_text(json.dumps(sys.argv[1:]))
+(out / "train.csv").write_text("step,episode,return,length,failure\\n10,1,0.5,10,0\\n")
+if args["--env"] == "countryroad":
+    time.sleep(600)
+config = {"env": args["--env"], "extractor": args["--extractor"], "seed": int(args["--seed"]),
+          "steps": int(args["--steps"]), "commit": "ca74016" + "0" * 33, "hardware": "cuda: stub"}
+(out / "config.json").write_text(json.dumps(config))
+(out / "evals.csv").write_text("step,episodes,return_mean\\n")
+(out / "agent.pt").write_bytes(b"agent")
+print("step 100,000/100,000 | done")
+'''
+
+
+def test_device_train_returns_the_finished_runs_and_stops_one_that_cannot_end_in_time(
+        tmp_path, monkeypatch):
+    """results/device.py train starts each run as campaign.sh queues it, on the GPU; the run
+    whose rate says it cannot end within the call is stopped (its process killed) and left out;
+    a finished one comes back as RUN.tar with exactly the files `import` takes."""
+    device = load_script("results/device.py")
+    code, out = tmp_path / "code", tmp_path / "out"
+    code.mkdir()
+    (code / "lffds.py").write_text(DEVICE_STUB)
+    monkeypatch.setattr(device, "CAMPAIGN", tmp_path / "campaign")
+    monkeypatch.setattr(device, "STAGE", tmp_path / "stage")  # nothing prepared
+    with pytest.raises(SystemExit, match="is not a git checkout of ca74016 here"):
+        device.train(100, ["parking-cnn-s0"], out)
+    monkeypatch.setattr(device, "code_folder", lambda commit: code)
+    t0 = time.monotonic()
+    device.train(40, ["countryroad-cnn-s0", "parking-cnn-s0"], out, tick=0.2, settle=1.0,
+                 reserve=35.0)
+    assert time.monotonic() - t0 < 30  # the slow run was stopped, not waited for
+    assert sorted(p.name for p in out.iterdir()) == ["device.txt", "parking-cnn-s0.tar"]
+    with tarfile.open(out / "parking-cnn-s0.tar") as tar:
+        assert sorted(tar.getnames()) == sorted(device.RETURNED)
+    argv = json.loads((tmp_path / "campaign" / "parking-cnn-s0" / "argv.json").read_text())
+    assert argv == ["--env", "parking", "--extractor", "cnn", "--seed", "0", "--steps", "100000",
+                    "--eval-every", "10000", "--checkpoint-every", "10000", "--device", "cuda",
+                    "--threads", "1", "--out", str(tmp_path / "campaign" / "parking-cnn-s0")]
+    report = (out / "device.txt").read_text()
+    assert "parking-cnn-s0: finished" in report
+    assert "countryroad-cnn-s0: stopped after" in report and "at step 10" in report
+    for runs, accepted in ((["countryroad-lffds-s0-200k"], "Parking's or Country Road's"),
+                           (["highway-cnn-s0"], "Parking's or Country Road's"),
+                           (["parking-cnn-s9"], "expected one run of the queue"),
+                           (["parking-cnn-s1"] * 2, "at most 7 different runs")):
+        with pytest.raises(SystemExit, match=re.escape(accepted)):
+            device.train(100, runs, out)
+
+
+def test_device_import_takes_a_returned_run_and_refuses_a_foreign_or_started_one(tmp_path,
+                                                                                 monkeypatch):
+    """results/device.py import unpacks RUN.tar into $CAMPAIGN/RUN, where campaign.sh counts it
+    done; a tar of other files, of another run's settings or commit, or of a run started here is
+    refused in one line that names it, and nothing of it is written."""
+    device = load_script("results/device.py")
+    monkeypatch.setattr(device, "CAMPAIGN", tmp_path / "campaign")
+    good = {"env": "parking", "extractor": "siren", "seed": 2, "steps": 100000,
+            "commit": "ca74016" + "0" * 33, "hardware": "cuda: NVIDIA H100 80GB HBM3"}
+
+    def returned(run, config=good, extra=None):
+        folder = tmp_path / f"files-{len(list(tmp_path.glob('files-*')))}"
+        (folder / run).mkdir(parents=True)
+        for name in device.RETURNED:
+            (folder / run / name).write_text(json.dumps(config) if name == "config.json" else "x")
+        with tarfile.open(folder / f"{run}.tar", "w") as tar:
+            for name in device.RETURNED:
+                tar.add(folder / run / name, arcname=name)
+            if extra:
+                tar.add(folder / run / "agent.pt", arcname=extra)
+        return folder
+
+    for folder, why in ((returned("parking-siren-s2", extra="../evil.py"), "expected the files"),
+                        (returned("parking-siren-s2", {**good, "seed": 1}),
+                         "seed 1 (queued: 2)"),
+                        (returned("parking-siren-s2", {**good, "commit": "8033e5c"}),
+                         "commit '8033e5c' (queued: ca74016)")):
+        with pytest.raises(SystemExit, match=re.escape(why)) as e:
+            device.import_runs(folder)
+        assert str(e.value).count("\n") == 0 and "parking-siren-s2.tar is not imported" in str(
+            e.value)
+        assert not (tmp_path / "campaign").exists() and not (tmp_path / "evil.py").exists()
+    device.import_runs(returned("parking-siren-s2"))
+    run = tmp_path / "campaign" / "parking-siren-s2"
+    assert sorted(p.name for p in run.iterdir()) == sorted(device.RETURNED)
+    assert json.loads((run / "config.json").read_text()) == good
+    with pytest.raises(SystemExit, match="holds a run started here"):
+        device.import_runs(returned("parking-siren-s2"))
 
 
 # =============================================================================================

@@ -12,6 +12,7 @@
 #   bash results/campaign.sh status    # each run's state: done, at step N, not started
 #   bash results/campaign.sh collect   # copy the runs' small files and logs into
 #                                      # results/<task>-<steps>k/ (then commit them)
+#   bash results/campaign.sh command RUN  # RUN's commit, evaluation interval, steps, options
 #
 # Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
 # a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
@@ -205,6 +206,14 @@ start)
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-26s %s\n' "$run" "$(state "$run")"; done ;;
+# RUN's commit, evaluation interval, steps and further lffds.py options, as `start` runs it
+# (results/device.py runs it so on a GPU)
+command)
+  if [ $# -ne 2 ] || [ -z "${COMMIT[$2]:-}" ]; then
+    echo "campaign.sh command: ${2:+$2 is not accepted: }expected one run of the queue" \
+      "(campaign.sh status lists them)" >&2; exit 2
+  fi
+  echo "${COMMIT[$2]} ${EVERY[$2]} ${STEPS_OF[$2]}${OPTIONS[$2]:+ ${OPTIONS[$2]}}" ;;
 # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
 # its marks
 collect)
