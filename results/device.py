@@ -4,9 +4,10 @@ Issue 53's SIREN+DS and issue 54's CNN runs are new runs, so they may train on a
 its campaign commit (COMMIT in results/campaign.sh) with `--device cuda`, its config.json naming
 the commit and the GPU. The 200k runs may not: each must replay its 100k run's first rows, which
 a CPU trained. Highway's do not fit: highway-env simulates on the CPU, and a Highway run's
-evaluations alone take 25-30 min of a core (results/run_cost.py). The device returns at most 8 files of 16 MiB, so a finished run comes back as
-RUN.tar (config.json, evals.csv, train.csv, log.txt, agent.pt), and a run that did not finish is
-lost: its checkpoint with its buffer is 85-170 MB, so the device runs train without --save-buffer.
+evaluations alone take 9-22 min of a core (results/run_cost.py). The device returns at most 8
+files of 16 MiB, so a finished run comes back as RUN.tar (config.json, evals.csv, train.csv,
+log.txt, agent.pt), and a run that did not finish is lost: its checkpoint with its buffer is
+85-170 MB, so the device runs train without --save-buffer.
 
 Here, before the call (it needs the network and this repository's history):
     python results/device.py prepare RUN...      # .device/: each run's commit as a sparse git
@@ -69,7 +70,7 @@ def check_runs(runs):
                  "CPU; expected Parking's or Country Road's SIREN+DS or CNN runs")
         if run.startswith("highway-"):
             fail(f"{run} is not accepted: highway-env's simulator runs on the CPU, and a Highway "
-                 "run's evaluations alone take 25-30 min of a core; expected Parking's or "
+                 "run's evaluations alone take 9-22 min of a core; expected Parking's or "
                  "Country Road's SIREN+DS or CNN runs")
     if len(set(runs)) != len(runs) or len(runs) > MAX_RUNS:
         fail(f"{len(runs)} runs ({len(set(runs))} different) are not accepted: expected at most "
@@ -218,7 +219,7 @@ def train(seconds, runs, out, python=sys.executable, device="cuda", tick=15.0, s
             state = "finished: RUN.tar"
         else:
             state = stopped.get(run, f"failed, exit status {proc.returncode}")
-        tail = (folder / "log.txt").read_text(errors="replace").splitlines()[-3:]
+        tail = (folder / "log.txt").read_text(errors="replace").splitlines()[-5:]
         report += [f"{run}: {state}, at step {step:,}", *(f"    {t}" for t in tail)]
     gpu = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True).stdout.strip() \
         if shutil.which("nvidia-smi") else "no nvidia-smi"
