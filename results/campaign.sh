@@ -13,6 +13,7 @@
 #   bash results/campaign.sh collect   # copy the runs' small files and logs into
 #                                      # results/<task>-<steps>k/ (then commit them)
 #   bash results/campaign.sh command RUN  # RUN's commit, evaluation interval, steps, options
+#   bash results/campaign.sh check RUN FOLDER  # whether FOLDER holds a whole run of RUN as queued
 #
 # Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
 # a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
@@ -214,6 +215,16 @@ command)
       "(campaign.sh status lists them)" >&2; exit 2
   fi
   echo "${COMMIT[$2]} ${EVERY[$2]} ${STEPS_OF[$2]}${OPTIONS[$2]:+ ${OPTIONS[$2]}}" ;;
+# nothing if FOLDER holds a whole run of RUN as queued (foreign), else why not, one line, status 1
+# (results/device.py import checks a run trained elsewhere so)
+check)
+  if [ $# -ne 3 ]; then
+    echo "campaign.sh check: expected RUN FOLDER, RUN one run of the queue" >&2; exit 2
+  elif [ -z "${COMMIT[$2]:-}" ]; then
+    echo "campaign.sh check: $2 is not accepted: expected one run of the queue" \
+      "(campaign.sh status lists them)" >&2; exit 2
+  fi
+  if ! why=$(foreign "$2" "$3"); then echo "$why" >&2; exit 1; fi ;;
 # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
 # its marks
 collect)

@@ -32,6 +32,7 @@ import signal
 import subprocess
 import sys
 import tarfile
+import tempfile
 import time
 from pathlib import Path
 
@@ -191,13 +192,13 @@ def train(seconds, runs, out, python=sys.executable, device="cuda", tick=15.0, s
     while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
         time.sleep(tick)
         now = time.monotonic()
-        alive = [r for r in runs if procs[r].poll() is None]
-        line = ", ".join(f"{r} {last_step(CAMPAIGN / r):,}" for r in alive)
+        done = {r: last_step(CAMPAIGN / r) for r in runs if procs[r].poll() is None}
+        line = ", ".join(f"{r} {step:,}" for r, step in done.items())
         print(f"{now - start:.0f} s: {line or 'all ended'}", flush=True)
-        if now - start < settle or not alive:
+        if now - start < settle:
             continue
-        late = [r for r in alive
-                if ends_at(start, now, last_step(CAMPAIGN / r), settings[r][2]) > deadline]
+        late = [r for r, step in done.items()
+                if ends_at(start, now, step, settings[r][2]) > deadline]
         if late:
             os.killpg(procs[late[-1]].pid, signal.SIGKILL)
             procs[late[-1]].wait()
@@ -230,39 +231,37 @@ def train(seconds, runs, out, python=sys.executable, device="cuda", tick=15.0, s
 
 def import_runs(folder):
     """Each RUN.tar in folder into $CAMPAIGN/RUN, after checking that it holds RETURNED alone, of
-    a queued run (its config.json's env, extractor, seed, steps, commit and options), not started
-    here."""
+    a queued run (its config.json's env, extractor, seed, steps, commit and options, by
+    `campaign.sh check`, as collect checks a folder), not started here."""
     tars = sorted(Path(folder).glob("*.tar"))
     if not tars:
         fail(f"no RUN.tar in {folder}: expected the device call's files_at")
     for path in tars:
         run = path.name.removesuffix(".tar")
-        commit, _, steps, options = check_runs([run])[run]
+        check_runs([run])
         target = CAMPAIGN / run
         if (target / "config.json").exists():
             fail(f"{path} is not imported: {target} holds a run started here (a run trains once)")
-        try:
-            with tarfile.open(path) as tar:
-                members = tar.getmembers()
-                names = sorted(m.name for m in members)
-                if names != sorted(RETURNED) or not all(m.isfile() for m in members):
-                    raise ValueError(f"holds {names}: expected the files {sorted(RETURNED)}")
-                config = json.load(tar.extractfile("config.json"))
-                task, extractor, seed = run.split("-")[:3]
-                want = {"env": task, "extractor": extractor, "seed": int(seed[1:]),
-                        "steps": steps, **{k[2:].replace("-", "_"): float(v)
-                                           for k, v in zip(options[::2], options[1::2])}}
-                differ = [f"{k} {config.get(k)!r} (queued: {v!r})" for k, v in want.items()
-                          if config.get(k) != v]
-                if not str(config.get("commit")).startswith(commit):
-                    differ.append(f"commit {config.get('commit')!r} (queued: {commit})")
-                if differ:
-                    raise ValueError("is not the queued run: " + ", ".join(differ))
-                target.mkdir(parents=True, exist_ok=True)
-                tar.extractall(target, filter="data")
-        except (OSError, ValueError, tarfile.TarError, KeyError) as e:
-            fail(f"{path} is not imported: {e}")
-        print(f"{run}: imported into {target} ({config.get('hardware')})")
+        with tempfile.TemporaryDirectory() as unpacked:
+            try:
+                with tarfile.open(path) as tar:
+                    members = tar.getmembers()
+                    names = sorted(m.name for m in members)
+                    if names != sorted(RETURNED) or not all(m.isfile() for m in members):
+                        raise ValueError(f"holds {names}: expected the files {sorted(RETURNED)}")
+                    tar.extractall(unpacked, filter="data")
+            except (OSError, ValueError, tarfile.TarError) as e:
+                fail(f"{path} is not imported: {e}")
+            # the queued run's settings and commit, as collect checks a run folder
+            proc = subprocess.run(["bash", str(REPO / "results" / "campaign.sh"), "check", run,
+                                   unpacked], capture_output=True, text=True)
+            if proc.returncode:
+                fail(f"{path} is not imported: {proc.stderr.strip()}")
+            hardware = json.loads(Path(unpacked, "config.json").read_text()).get("hardware")
+            target.mkdir(parents=True, exist_ok=True)
+            for name in RETURNED:
+                shutil.move(Path(unpacked, name), target / name)
+        print(f"{run}: imported into {target} ({hardware})")
 
 
 def main(argv):
