@@ -2159,6 +2159,52 @@ def test_campaign_start_runs_each_queued_run_once_with_its_own_options(tmp_path)
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_start_measures_each_checkpoint_of_a_siren_run_and_of_no_other(tmp_path):
+    """Issue 53's collapse measure (median Q) must be taken on each checkpoint of a SIREN+DS run
+    before the next replaces it; a watcher started by hand was lost with a machine. `start` now
+    runs `campaign.sh watch` beside each SIREN+DS run: the run's checkpoint is measured once, from
+    a hard link that holds its bytes, into the run's median_q.csv, after the run has ended too,
+    and no other agent's run is measured (stub python: a run writes a checkpoint and ends)."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "calls.txt"
+    bin_dir.mkdir()
+    (bin_dir / "python").write_text(f"""#!/bin/sh
+[ "$1" = -c ] && exit 0
+echo "$*" >> {calls}
+if [ "$1" = lffds.py ]; then
+  while [ "$1" != --out ]; do shift; done
+  echo "checkpoint of $2" > "$2/checkpoint.pt"; sleep 1
+elif cmp -s "$3" "$(dirname "$3")/checkpoint.pt"; then echo "linked $3" >> {calls}
+fi
+""")
+    (bin_dir / "git").write_text('#!/bin/sh\n[ "$3" = worktree ] && mkdir -p "$6"\nexit 0\n')
+    for name in ("python", "git"):
+        (bin_dir / name).chmod(0o755)
+    campaign = tmp_path / "campaign"
+    env = {**os.environ, "CAMPAIGN": str(campaign), "PARALLEL": "2", "ONLY": "-(siren|cnn)-s1",
+           "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "start"], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    started = {Path(line.split("--out ")[1].split()[0]).name
+               for line in calls.read_text().splitlines() if line.startswith("lffds.py")}
+    sirens = {run for run in started if "-siren-" in run}
+    assert sirens and started - sirens  # both kinds ran
+    want = {f"linked {campaign / run / 'q-probe.pt'}" for run in sirens}
+    for _ in range(120):  # each watcher's last look follows its run's end by up to 5 s
+        lines = calls.read_text().splitlines()
+        if want <= set(lines) and not list(campaign.glob("*/q-probe.pt")):
+            break
+        time.sleep(0.5)
+    measured = [line.split("--median-q ")[1] for line in lines if "--median-q" in line]
+    assert sorted(measured) == sorted(f"{campaign / run / 'q-probe.pt'} --append "
+                                      f"{campaign / run / 'median_q.csv'}" for run in sirens)
+    assert want <= set(lines)  # the link it measured held the checkpoint's bytes
+    for run in started:
+        assert (campaign / run / "checkpoint.pt").is_file()
+        assert not (campaign / run / "q-probe.pt").exists()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_collect_keeps_a_further_committed_copy_and_describes_that_copy(tmp_path):
     """A run started again from step 0 on a new machine (another CPU) leaves the committed copy,
     evaluated further, as it is; its state row named the new copy's hardware and progress beside

@@ -14,6 +14,9 @@
 #                                      # results/<task>-<steps>k/ (then commit them)
 #   bash results/campaign.sh command RUN  # RUN's commit, evaluation interval, steps, options
 #   bash results/campaign.sh check RUN FOLDER  # whether FOLDER holds a whole run of RUN as queued
+#   bash results/campaign.sh watch FOLDER PID  # issue 53's collapse measure on each checkpoint
+#                                      # the run in FOLDER (process PID) writes; `start` runs it
+#                                      # beside each SIREN+DS run
 #
 # Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
 # a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
@@ -198,6 +201,11 @@ start)
     run=$0; every=$2; steps=$3; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"
     cd '"$CAMPAIGN"'/code-$1; shift 3; options=$*
     set -- $(echo "$run" | tr - " ")
+    # a SIREN+DS run: its watcher measures each checkpoint before the next one replaces it ($$ is
+    # this shell, which exec makes the run)
+    if [ "$2" = siren ]; then
+      bash '"$REPO"'/results/campaign.sh watch "$dir" $$ >> "$dir/watch.txt" 2>&1 < /dev/null &
+    fi
     if [ -f "$dir/checkpoint.pt" ]; then
       exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
     fi
@@ -225,6 +233,30 @@ check)
       "(campaign.sh status lists them)" >&2; exit 2
   fi
   if ! why=$(foreign "$2" "$3"); then echo "$why" >&2; exit 1; fi ;;
+# Issue 53's collapse measure (results/siren_updates.py --median-q: the critic's median Q over the
+# buffer) on each checkpoint.pt the run in FOLDER writes while its process PID lives, and once
+# after it ends: a row each in FOLDER/median_q.csv (which collect copies), the printed line in
+# median_q.md. A checkpoint is replaced 10k steps later, so a row not taken then is lost for good;
+# the measure reads a hard link of it, which the run's next atomic write (os.replace) leaves whole.
+watch)
+  if [ $# -ne 3 ] || [ ! -d "$2" ] || ! [[ $3 =~ ^[0-9]+$ ]]; then
+    echo "campaign.sh watch: ${2:+$2 ${3:-}: }expected a run FOLDER and its process's PID" >&2
+    exit 2
+  fi
+  dir=$2 pid=$3 seen=
+  cd "$REPO"
+  probe() {  # the measure, if checkpoint.pt is new since the last one (a new inode each write)
+    local now
+    now=$(stat -c '%i %Y' "$dir/checkpoint.pt" 2> /dev/null) || return 0
+    [ "$now" != "$seen" ] || return 0
+    seen=$now
+    ln -f "$dir/checkpoint.pt" "$dir/q-probe.pt" || return 0
+    nice -n 5 python results/siren_updates.py --median-q "$dir/q-probe.pt" \
+      --append "$dir/median_q.csv" 2>&1 | tail -n 1 >> "$dir/median_q.md" || true
+    rm -f "$dir/q-probe.pt"
+  }
+  while kill -0 "$pid" 2> /dev/null; do probe; sleep 5; done
+  probe ;;
 # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
 # its marks
 collect)
