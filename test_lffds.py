@@ -1097,7 +1097,12 @@ def test_resume_alone_continues_with_the_saved_settings(tmp_path, finished_run, 
 
 @pytest.mark.slow
 def test_resume_with_the_buffer_from_an_episode_end_is_exact(tmp_path, monkeypatch):
-    a, b, first, real = tmp_path / "a", tmp_path / "b", [], lffds.save_atomic
+    """A run resumed from a checkpoint at an episode end, with another checkpoint cadence, goes on
+    as if never stopped, and a run's checkpoints do not change its training: a run checkpointing
+    at every episode end, and one resumed from its first checkpoint with --checkpoint-every 2000
+    (results/campaign.sh's cadence since 2026-12-25), equal a run of the default 10k cadence that
+    wrote none before its end."""
+    a, b, c, first, real = tmp_path / "a", tmp_path / "b", tmp_path / "c", [], lffds.save_atomic
 
     def save_atomic(state, path, kind):  # keeps the first checkpoint at an episode end
         real(state, path, kind)
@@ -1112,11 +1117,15 @@ def test_resume_with_the_buffer_from_an_episode_end_is_exact(tmp_path, monkeypat
     (b / "checkpoint.pt").write_bytes(first[0])
     for name in ("config.json", "evals.csv", "train.csv"):
         shutil.copy(a / name, b / name)
-    run_cli("--resume", "--out", b)
-    assert (a / "evals.csv").read_text() == (b / "evals.csv").read_text()
-    assert (a / "train.csv").read_text() == (b / "train.csv").read_text()
-    model_a, model_b = (lffds.load_file(run / "agent.pt")["model"] for run in (a, b))
-    assert all(torch.equal(model_a[k], model_b[k]) for k in model_a)
+    run_cli("--resume", "--out", b, "--checkpoint-every", "2000")
+    assert json.loads((b / "config.json").read_text())["checkpoint_every"] == 2000
+    run_cli(*MINI, "--steps", "150", "--save-buffer", "--out", c)
+    model_c = lffds.load_file(c / "agent.pt")["model"]
+    for run in (a, b):
+        assert (run / "evals.csv").read_text() == (c / "evals.csv").read_text(), run
+        assert (run / "train.csv").read_text() == (c / "train.csv").read_text(), run
+        model = lffds.load_file(run / "agent.pt")["model"]
+        assert all(torch.equal(model[k], model_c[k]) for k in model_c), run
 
 
 def test_a_mid_episode_checkpoint_joins_no_two_episodes(tmp_path, monkeypatch):
@@ -2172,6 +2181,7 @@ def test_campaign_start_measures_each_checkpoint_of_a_siren_run_and_of_no_other(
 echo "$*" >> {calls}
 if [ "$1" = lffds.py ]; then
   while [ "$1" != --out ]; do shift; done
+  printf 'step,episode\\n10037,1\\n' > "$2/train.csv"
   echo "checkpoint of $2" > "$2/checkpoint.pt"; sleep 1
 elif cmp -s "$3" "$(dirname "$3")/checkpoint.pt"; then echo "linked $3" >> {calls}
 fi
@@ -2202,6 +2212,41 @@ fi
     for run in started:
         assert (campaign / run / "checkpoint.pt").is_file()
         assert not (campaign / run / "q-probe.pt").exists()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_campaign_watch_measures_the_first_checkpoint_past_each_10k(tmp_path):
+    """Runs checkpoint every 2k steps since 2026-12-25, and issue 53's runs were measured on their
+    10k checkpoints: `campaign.sh watch` measures the first checkpoint past each multiple of 10k
+    (its step the last train.csv row when it appears) and no other, the step-0 checkpoint not at
+    all. Each look here is the one after the run's end (a PID that has ended); the stub measure
+    appends the checkpoint's step to median_q.csv as siren_updates.py --append does."""
+    bin_dir, run = tmp_path / "bin", tmp_path / "run"
+    bin_dir.mkdir(), run.mkdir()
+    (bin_dir / "python").write_text(
+        '#!/bin/sh\n[ -f "$5" ] || echo step,median_q,max_q,alpha > "$5"\n'
+        'echo "$(cat "$3"),0.5,1,0.01" >> "$5"\n')
+    (bin_dir / "python").chmod(0o755)
+    ended = subprocess.Popen(["true"])
+    ended.wait()
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    (run / "train.csv").write_text("step,episode\n")
+    for step in (0, 2100, 4150, 9990, 10200, 12300, 19800, 20050, 21000, 30990, 100000):
+        if step:
+            with open(run / "train.csv", "a") as f:
+                f.write(f"{step},1\n")
+        (run / "new.pt").write_text(str(step))
+        os.replace(run / "new.pt", run / "checkpoint.pt")  # a new inode, as the run writes it
+        proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "watch", str(run),
+                               str(ended.pid)], env=env, capture_output=True, text=True,
+                              timeout=60)
+        assert proc.returncode == 0, proc.stderr
+    rows = (run / "median_q.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == [10200, 20050, 30990, 100000]
+    assert not (run / "q-probe.pt").exists()
+    proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "watch", str(run)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")

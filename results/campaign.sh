@@ -2,7 +2,7 @@
 # The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then
 # on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
 # then Flat and Positional+DS on Highway; each run 100k steps, checkpointed (with its replay
-# buffer) every 10k and evaluated every 10k (Highway: 20k); then issue 53's four 50k SIREN+DS runs
+# buffer; every 10k until 2026-12-25, every 2k since) and evaluated every 10k (Highway: 20k); then issue 53's four 50k SIREN+DS runs
 # on Parking (results/parking-50k); then issue 55's 200k LFF-DS and DS runs on Parking and Country
 # Road (results/<task>-200k), alternating with SIREN+DS on the three tasks; then issue 54's CNN.
 #
@@ -14,9 +14,9 @@
 #                                      # results/<task>-<steps>k/ (then commit them)
 #   bash results/campaign.sh command RUN  # RUN's commit, evaluation interval, steps, options
 #   bash results/campaign.sh check RUN FOLDER  # whether FOLDER holds a whole run of RUN as queued
-#   bash results/campaign.sh watch FOLDER PID  # issue 53's collapse measure on each checkpoint
-#                                      # the run in FOLDER (process PID) writes; `start` runs it
-#                                      # beside each SIREN+DS run
+#   bash results/campaign.sh watch FOLDER PID  # issue 53's collapse measure on the checkpoints
+#                                      # the run in FOLDER (process PID) writes, one per 10k;
+#                                      # `start` runs it beside each SIREN+DS run
 #
 # Each run runs from its group's commit (COMMIT below, recorded in its config.json), checked out as
 # a git worktree outside the repository ($CAMPAIGN/code-COMMIT), so that work on main cannot change
@@ -30,6 +30,15 @@ shopt -s inherit_errexit  # set -e also inside $(...)
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
+# steps between a run's checkpoints, each at an episode end, new or resumed: a machine that goes
+# away loses at most this much of each run. The cadence does not change training (nor does a
+# resume from an episode end with another cadence: test_resume_with_the_buffer_from_an_episode_end_
+# is_exact; the same measured at 8033e5c, 36c2038 and ca74016 on 2026-12-25); the runs started at
+# 10k, 5 % of a session's two cores lost at its end.
+CHECKPOINT_EVERY=2000
+# issue 53's collapse measure (watch): on the first checkpoint past each multiple of this, as the
+# runs of the 10k cadence were measured
+MEASURE_EVERY=10000
 # runs at once, one core each (PARALLEL=1 leaves a core to other work)
 PARALLEL=${PARALLEL:-2}
 case $PARALLEL in
@@ -201,17 +210,18 @@ start)
     run=$0; every=$2; steps=$3; dir='"$CAMPAIGN"'/$run; mkdir -p "$dir"
     cd '"$CAMPAIGN"'/code-$1; shift 3; options=$*
     set -- $(echo "$run" | tr - " ")
-    # a SIREN+DS run: its watcher measures each checkpoint before the next one replaces it ($$ is
+    # a SIREN+DS run: its watcher measures its checkpoints before the next replaces them ($$ is
     # this shell, which exec makes the run)
     if [ "$2" = siren ]; then
       bash '"$REPO"'/results/campaign.sh watch "$dir" $$ >> "$dir/watch.txt" 2>&1 < /dev/null &
     fi
     if [ -f "$dir/checkpoint.pt" ]; then
-      exec python lffds.py --resume --out "$dir" --threads 1 >> "$dir/log.txt" 2>&1
+      exec python lffds.py --resume --out "$dir" --threads 1 \
+        --checkpoint-every '"$CHECKPOINT_EVERY"' >> "$dir/log.txt" 2>&1
     fi
     exec python lffds.py --env "$1" --extractor "$2" --seed "${3#s}" --steps "$steps" $options \
-      --eval-every "$every" --checkpoint-every 10000 --save-buffer --threads 1 --out "$dir" \
-      >> "$dir/log.txt" 2>&1'
+      --eval-every "$every" --checkpoint-every '"$CHECKPOINT_EVERY"' --save-buffer --threads 1 \
+      --out "$dir" >> "$dir/log.txt" 2>&1'
   ;;
 status)
   for run in "${RUNS[@]}"; do printf '%-26s %s\n' "$run" "$(state "$run")"; done ;;
@@ -234,10 +244,12 @@ check)
   fi
   if ! why=$(foreign "$2" "$3"); then echo "$why" >&2; exit 1; fi ;;
 # Issue 53's collapse measure (results/siren_updates.py --median-q: the critic's median Q over the
-# buffer) on each checkpoint.pt the run in FOLDER writes while its process PID lives, and once
-# after it ends: a row each in FOLDER/median_q.csv (which collect copies), the printed line in
-# median_q.md. A checkpoint is replaced 10k steps later, so a row not taken then is lost for good;
-# the measure reads a hard link of it, which the run's next atomic write (os.replace) leaves whole.
+# buffer) on the first checkpoint.pt past each multiple of MEASURE_EVERY steps that the run in
+# FOLDER writes, looking every 5 s while its process PID lives and once after it ends: a row each in
+# FOLDER/median_q.csv (which collect copies), the printed line in median_q.md. A checkpoint is
+# replaced by the next, so a row not taken then is lost for good; the measure reads a hard link of
+# it, which the run's next atomic write (os.replace) leaves whole. A checkpoint's step is the last
+# row of train.csv when it appears (it is written at that episode's end).
 watch)
   if [ $# -ne 3 ] || [ ! -d "$2" ] || ! [[ $3 =~ ^[0-9]+$ ]]; then
     echo "campaign.sh watch: ${2:+$2 ${3:-}: }expected a run FOLDER and its process's PID" >&2
@@ -245,11 +257,16 @@ watch)
   fi
   dir=$2 pid=$3 seen=
   cd "$REPO"
-  probe() {  # the measure, if checkpoint.pt is new since the last one (a new inode each write)
-    local now
+  probe() {  # the measure, if checkpoint.pt is new since the last look (a new inode each write)
+    local now step last
     now=$(stat -c '%i %Y' "$dir/checkpoint.pt" 2> /dev/null) || return 0
     [ "$now" != "$seen" ] || return 0
     seen=$now
+    step=$(tail -n 1 "$dir/train.csv" 2> /dev/null | cut -d, -f1) || true
+    last=$(tail -n +2 "$dir/median_q.csv" 2> /dev/null | tail -n 1 | cut -d, -f1) || true
+    [[ $step =~ ^[0-9]+$ ]] || step=0
+    [[ $last =~ ^[0-9]+$ ]] || last=0
+    [ $((step / MEASURE_EVERY)) -gt $((last / MEASURE_EVERY)) ] || return 0
     ln -f "$dir/checkpoint.pt" "$dir/q-probe.pt" || return 0
     nice -n 5 python results/siren_updates.py --median-q "$dir/q-probe.pt" \
       --append "$dir/median_q.csv" 2>&1 | tail -n 1 >> "$dir/median_q.md" || true

@@ -28,8 +28,9 @@ min_j Q_j(s, a) at a ~ pi(. | s) (4,096 of them drawn with --seed, all when fewe
 temperature alpha: issue 53's collapse criterion is a median above 100 (healthy runs: about 0.5).
 With --append, each checkpoint's row also goes to that CSV (step,median_q,max_q,alpha), the file
 `campaign.sh collect` copies beside the run's evals.csv; `campaign.sh watch`, which `start` runs
-beside each SIREN+DS run, calls it so on each checkpoint as it is written. (A run trained on a GPU
-by results/device.py saves no buffer, so it has no such rows: its evaluations alone judge it.)
+beside each SIREN+DS run, calls it so on the first checkpoint past each 10k as it is written. (A
+run trained on a GPU by results/device.py saves no buffer, so it has no such rows: its
+evaluations alone judge it.)
 
 --verdict applies issue 53's rule to the runs in the folders given (each run's evals.csv and, where
 measured, its median_q.csv): a run has collapsed when an evaluation after 20k steps fails in more
