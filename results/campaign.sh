@@ -255,7 +255,7 @@ watch)
     echo "campaign.sh watch: ${2:+$2 ${3:-}: }expected a run FOLDER and its process's PID" >&2
     exit 2
   fi
-  dir=$2 pid=$3 seen=
+  dir=$(cd "$2" && pwd) pid=$3 seen=  # absolute: the measure runs from the repository root
   cd "$REPO"
   probe() {  # the measure, if checkpoint.pt is new since the last look (a new inode each write)
     local now step last
