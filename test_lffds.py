@@ -2190,7 +2190,8 @@ fi
     for name in ("python", "git"):
         (bin_dir / name).chmod(0o755)
     campaign = tmp_path / "campaign"
-    env = {**os.environ, "CAMPAIGN": str(campaign), "PARALLEL": "2", "ONLY": "^parking-(siren|cnn)-s1$",
+    env = {**os.environ, "CAMPAIGN": str(campaign), "PARALLEL": "2",
+           "ONLY": "^parking-(siren|cnn)-s1$",
            "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
     proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "start"], env=env,
                           capture_output=True, text=True, timeout=120)
