@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The 100k-step results campaign (results/<task>-100k): LFF-DS and DS, seeds 0-3, on Parking, then
 # on Country Road; then Flat and Positional+DS on both, alternating with LFF-DS and DS on Highway;
-# then Flat and Positional+DS on Highway; each run 100k steps, checkpointed (with its replay
-# buffer; every 10k until 2026-12-25, every 2k since) and evaluated every 10k (Highway: 20k); then issue 53's four 50k SIREN+DS runs
-# on Parking (results/parking-50k); then issue 55's 200k LFF-DS and DS runs on Parking and Country
-# Road (results/<task>-200k), alternating with SIREN+DS on the three tasks; then issue 54's CNN.
+# then Flat and Positional+DS on Highway; each run 100k steps, checkpointed with its replay buffer
+# (every 10k until 2026-12-25, every 2k since) and evaluated every 10k (Highway: 20k); then issue
+# 53's four 50k SIREN+DS runs on Parking (results/parking-50k); then issue 55's 200k LFF-DS and DS
+# runs on Parking and Country Road (results/<task>-200k), alternating with SIREN+DS on the three
+# tasks; then issue 54's CNN.
 #
 #   bash results/campaign.sh start     # run or resume every unfinished run, two at a time
 #                                      # (PARALLEL=1: one; ONLY=REGEX: those whose names match),
@@ -31,10 +32,10 @@ REPO=$(cd "$(dirname "$0")/.." && pwd)
 CAMPAIGN=${CAMPAIGN:-$HOME/lffds-campaign}
 STEPS=100000
 # steps between a run's checkpoints, each at an episode end, new or resumed: a machine that goes
-# away loses at most this much of each run. The cadence does not change training (nor does a
-# resume from an episode end with another cadence: test_resume_with_the_buffer_from_an_episode_end_
-# is_exact; the same measured at 8033e5c, 36c2038 and ca74016 on 2026-12-25); the runs started at
-# 10k, 5 % of a session's two cores lost at its end.
+# away loses at most about this much of each run (at 10k, until 2026-12-25, a session's end cost
+# each run 5k steps on average). The cadence does not change training, nor does resuming from an
+# episode end with another one (the test of resuming from an episode end; measured the same at
+# 8033e5c, 36c2038 and ca74016 on 2026-12-25).
 CHECKPOINT_EVERY=2000
 # issue 53's collapse measure (watch): on the first checkpoint past each multiple of this, as the
 # runs of the 10k cadence were measured
