@@ -2216,38 +2216,46 @@ fi
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
-def test_campaign_watch_measures_the_first_checkpoint_past_each_10k(tmp_path):
+def test_campaign_watch_measures_the_first_checkpoint_past_each_10k_and_the_last(tmp_path):
     """Runs checkpoint every 2k steps since 2026-12-25, and issue 53's runs were measured on their
-    10k checkpoints: `campaign.sh watch` measures the first checkpoint past each multiple of 10k
-    (its step the last train.csv row when it appears) and no other, the step-0 checkpoint not at
-    all. Each look here is the one after the run's end (a PID that has ended); the stub measure
-    appends the checkpoint's step to median_q.csv as siren_updates.py --append does."""
+    10k checkpoints: while the run lives, `campaign.sh watch` measures the first checkpoint past
+    each multiple of 10k (its step the last train.csv row when it appears) and no other, the
+    step-0 checkpoint not at all; once the run has ended, its last checkpoint (at its last step,
+    past every episode end: the first version of watch missed Highway SIREN+DS s0's 100k). The
+    stub measure appends the checkpoint's step to median_q.csv, once, as siren_updates.py
+    --append does."""
     bin_dir, run = tmp_path / "bin", tmp_path / "run"
     bin_dir.mkdir(), run.mkdir()
     (bin_dir / "python").write_text(
         '#!/bin/sh\n[ -f "$5" ] || echo step,median_q,max_q,alpha > "$5"\n'
-        'echo "$(cat "$3"),0.5,1,0.01" >> "$5"\n')
+        'grep -q "^$(cat "$3")," "$5" || echo "$(cat "$3"),0.5,1,0.01" >> "$5"\n')
     (bin_dir / "python").chmod(0o755)
-    ended = subprocess.Popen(["true"])
-    ended.wait()
-    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    script = str(HERE / "results" / "campaign.sh")
     (run / "train.csv").write_text("step,episode\n")
-    for step in (0, 2100, 4150, 9990, 10200, 12300, 19800, 20050, 21000, 30990, 100000):
-        if step:
-            with open(run / "train.csv", "a") as f:
-                f.write(f"{step},1\n")
-        (run / "new.pt").write_text(str(step))
-        os.replace(run / "new.pt", run / "checkpoint.pt")  # a new inode, as the run writes it
-        proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "watch", str(run),
-                               str(ended.pid)], env=env, capture_output=True, text=True,
-                              timeout=60)
-        assert proc.returncode == 0, proc.stderr
+    live = subprocess.Popen(["sleep", "60"])
+    watcher = subprocess.Popen(["bash", script, "watch", str(run), str(live.pid)],
+                               env={**os.environ, "WATCH_POLL": "0.1",
+                                    "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"})
+    try:
+        for episode_end, step in ((0, 0), (2100, 2100), (9990, 9990), (10200, 10200),
+                                  (12300, 12300), (20050, 20050), (29950, 30000)):
+            if episode_end:
+                with open(run / "train.csv", "a") as f:
+                    f.write(f"{episode_end},1\n")
+            (run / "new.pt").write_text(str(step))
+            os.replace(run / "new.pt", run / "checkpoint.pt")  # a new inode, as a run writes it
+            time.sleep(0.6)  # the watcher looks
+    finally:
+        live.kill()
+        live.wait()
+    assert watcher.wait(timeout=60) == 0
     rows = (run / "median_q.csv").read_text().splitlines()[1:]
-    assert [int(r.split(",")[0]) for r in rows] == [10200, 20050, 30990, 100000]
+    assert [int(r.split(",")[0]) for r in rows] == [10200, 20050, 30000]  # 30000: the last
     assert not (run / "q-probe.pt").exists()
-    proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "watch", str(run)],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    for argv, env in (([str(run)], {}), ([str(run), "1"], {"WATCH_POLL": "soon"})):
+        proc = subprocess.run(["bash", script, "watch", *argv], capture_output=True, text=True,
+                              env={**os.environ, **env}, timeout=60)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
