@@ -2107,21 +2107,31 @@ def test_seeded_training_replays_the_campaign_commit_bit_for_bit(tmp_path):
     assert now == was
 
 
+# `git worktree add --detach DIR COMMIT` in campaign.sh start: an empty DIR (nothing added to this
+# repository)
+STUB_GIT = '#!/bin/sh\n[ "$3" = worktree ] && mkdir -p "$6"\nexit 0\n'
+
+
+def stub_path(tmp_path, **scripts):
+    """A PATH whose first folder holds the given stub executables (name: its sh script)."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name, text in scripts.items():
+        (bin_dir / name).write_text(text)
+        (bin_dir / name).chmod(0o755)
+    return f"{bin_dir}{os.pathsep}{os.environ['PATH']}"
+
+
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_campaign_start_refuses_a_python_without_the_requirements(tmp_path):
     """On a new machine without `pip install -r requirements.txt`, `campaign.sh start` would go
     through the whole queue, every run failing at its import; it refuses before making anything.
     (A stub git as well, so that a start that went on could not add worktrees to this
     repository.)"""
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    for name in ("python", "git"):
-        (bin_dir / name).write_text("#!/bin/sh\nexit 1\n")
-        (bin_dir / name).chmod(0o755)
+    path = stub_path(tmp_path, python="#!/bin/sh\nexit 1\n", git="#!/bin/sh\nexit 1\n")
     campaign = tmp_path / "campaign"
     proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "start"],
-                          env={**os.environ, "CAMPAIGN": str(campaign),
-                               "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"},
+                          env={**os.environ, "CAMPAIGN": str(campaign), "PATH": path},
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "pip install -r" in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not campaign.exists()
@@ -2134,16 +2144,11 @@ def test_campaign_start_runs_each_queued_run_once_with_its_own_options(tmp_path)
     a new one failed on them), so that those runs never ran and the next run with options came
     after the first. Each unfinished, unheld run of the queue now starts once, alone, with its
     own options (stub python and git record what would run)."""
-    bin_dir, calls = tmp_path / "bin", tmp_path / "calls.txt"
-    bin_dir.mkdir()
-    (bin_dir / "python").write_text(  # the import check passes; a run records its arguments
-        f'#!/bin/sh\n[ "$1" = -c ] && exit 0\necho "$*" >> {calls}\n')
-    (bin_dir / "git").write_text(  # `git worktree add --detach DIR COMMIT`: an empty DIR
-        '#!/bin/sh\n[ "$3" = worktree ] && mkdir -p "$6"\nexit 0\n')
-    for name in ("python", "git"):
-        (bin_dir / name).chmod(0o755)
-    env = {**os.environ, "CAMPAIGN": str(tmp_path / "campaign"), "PARALLEL": "2",
-           "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    calls = tmp_path / "calls.txt"
+    path = stub_path(  # the import check passes; a run records its arguments
+        tmp_path, python=f'#!/bin/sh\n[ "$1" = -c ] && exit 0\necho "$*" >> {calls}\n',
+        git=STUB_GIT)
+    env = {**os.environ, "CAMPAIGN": str(tmp_path / "campaign"), "PARALLEL": "2", "PATH": path}
     script = str(HERE / "results" / "campaign.sh")
     status = subprocess.run(["bash", script, "status"], env=env, capture_output=True, text=True,
                             timeout=120, check=True).stdout.splitlines()
@@ -2174,9 +2179,8 @@ def test_campaign_start_measures_each_checkpoint_of_a_siren_run_and_of_no_other(
     runs `campaign.sh watch` beside each SIREN+DS run: the run's checkpoint is measured once, from
     a hard link that holds its bytes, into the run's median_q.csv, after the run has ended too,
     and no other agent's run is measured (stub python: a run writes a checkpoint and ends)."""
-    bin_dir, calls = tmp_path / "bin", tmp_path / "calls.txt"
-    bin_dir.mkdir()
-    (bin_dir / "python").write_text(f"""#!/bin/sh
+    calls = tmp_path / "calls.txt"
+    path = stub_path(tmp_path, git=STUB_GIT, python=f"""#!/bin/sh
 [ "$1" = -c ] && exit 0
 echo "$*" >> {calls}
 if [ "$1" = lffds.py ]; then
@@ -2186,13 +2190,9 @@ if [ "$1" = lffds.py ]; then
 elif cmp -s "$3" "$(dirname "$3")/checkpoint.pt"; then echo "linked $3" >> {calls}
 fi
 """)
-    (bin_dir / "git").write_text('#!/bin/sh\n[ "$3" = worktree ] && mkdir -p "$6"\nexit 0\n')
-    for name in ("python", "git"):
-        (bin_dir / name).chmod(0o755)
     campaign = tmp_path / "campaign"
     env = {**os.environ, "CAMPAIGN": str(campaign), "PARALLEL": "2",
-           "ONLY": "^parking-(siren|cnn)-s1$",
-           "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+           "ONLY": "^parking-(siren|cnn)-s1$", "PATH": path}
     proc = subprocess.run(["bash", str(HERE / "results" / "campaign.sh"), "start"], env=env,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -2224,18 +2224,16 @@ def test_campaign_watch_measures_the_first_checkpoint_past_each_10k_and_the_last
     past every episode end: the first version of watch missed Highway SIREN+DS s0's 100k). The
     stub measure appends the checkpoint's step to median_q.csv, once, as siren_updates.py
     --append does."""
-    bin_dir, run = tmp_path / "bin", tmp_path / "run"
-    bin_dir.mkdir(), run.mkdir()
-    (bin_dir / "python").write_text(
+    run = tmp_path / "run"
+    run.mkdir()
+    path = stub_path(tmp_path, python=(
         '#!/bin/sh\n[ -f "$5" ] || echo step,median_q,max_q,alpha > "$5"\n'
-        'grep -q "^$(cat "$3")," "$5" || echo "$(cat "$3"),0.5,1,0.01" >> "$5"\n')
-    (bin_dir / "python").chmod(0o755)
+        'grep -q "^$(cat "$3")," "$5" || echo "$(cat "$3"),0.5,1,0.01" >> "$5"\n'))
     script = str(HERE / "results" / "campaign.sh")
     (run / "train.csv").write_text("step,episode\n")
     live = subprocess.Popen(["sleep", "60"])
     watcher = subprocess.Popen(["bash", script, "watch", str(run), str(live.pid)],
-                               env={**os.environ, "WATCH_POLL": "0.1",
-                                    "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"})
+                               env={**os.environ, "WATCH_POLL": "0.1", "PATH": path})
     try:
         for episode_end, step in ((0, 0), (2100, 2100), (9990, 9990), (10200, 10200),
                                   (12300, 12300), (20050, 20050), (29950, 30000)):

@@ -246,12 +246,13 @@ check)
   if ! why=$(foreign "$2" "$3"); then echo "$why" >&2; exit 1; fi ;;
 # Issue 53's collapse measure (results/siren_updates.py --median-q: the critic's median Q over the
 # buffer) on the first checkpoint.pt past each multiple of MEASURE_EVERY steps that the run in
-# FOLDER writes, looking every WATCH_POLL seconds (default 5) while its process PID lives, and on its last checkpoint once the
-# process has ended (the run's last step, past every episode end in train.csv): a row each in
-# FOLDER/median_q.csv (which collect copies), the printed line in median_q.md. A checkpoint is
-# replaced by the next, so a row not taken then is lost for good; the measure reads a hard link of
-# it, which the run's next atomic write (os.replace) leaves whole. A checkpoint's step is the last
-# row of train.csv when it appears (it is written at that episode's end).
+# FOLDER writes, looking every WATCH_POLL seconds (default 5) while its process PID lives, and on
+# its last checkpoint once the process has ended (the run's last step, past every episode end in
+# train.csv): a row each in FOLDER/median_q.csv (which collect copies), the printed line in
+# median_q.md. A checkpoint is replaced by the next, so a row not taken then is lost for good; the
+# measure reads a hard link of it, which the run's next atomic write (os.replace) leaves whole.
+# While the run lives, a checkpoint's step is the last row of train.csv when it appears (it is
+# written at that episode's end).
 watch)
   if [ $# -ne 3 ] || [ ! -d "$2" ] || ! [[ $3 =~ ^[0-9]+$ ]]; then
     echo "campaign.sh watch: ${2:+$2 ${3:-}: }expected a run FOLDER and its process's PID" >&2
@@ -264,24 +265,29 @@ watch)
   fi
   dir=$(cd "$2" && pwd) pid=$3 seen=  # absolute: the measure runs from the repository root
   cd "$REPO"
-  probe() {  # the measure, if checkpoint.pt is new since the last look (a new inode each write);
-    # with "last", of the checkpoint there is (a step measured before is not appended again)
-    local now step last
-    now=$(stat -c '%i %Y' "$dir/checkpoint.pt" 2> /dev/null) || return 0
-    [ "$now" != "$seen" ] || [ "${1:-}" = last ] || return 0
-    seen=$now
-    step=$(tail -n 1 "$dir/train.csv" 2> /dev/null | cut -d, -f1) || true
-    last=$(tail -n +2 "$dir/median_q.csv" 2> /dev/null | tail -n 1 | cut -d, -f1) || true
-    [[ $step =~ ^[0-9]+$ ]] || step=0
-    [[ $last =~ ^[0-9]+$ ]] || last=0
-    [ $((step / MEASURE_EVERY)) -gt $((last / MEASURE_EVERY)) ] || [ "${1:-}" = last ] || return 0
+  # the measure of checkpoint.pt: while the run lives, if it is new since the last look (a new
+  # inode each write) and the first past a multiple of MEASURE_EVERY; with "ended", whichever is
+  # there (a step measured before is not appended again)
+  probe() {
+    local now step measured
+    [ -f "$dir/checkpoint.pt" ] || return 0
+    if [ "${1:-}" != ended ]; then
+      now=$(stat -c '%i %Y' "$dir/checkpoint.pt" 2> /dev/null) || return 0
+      [ "$now" != "$seen" ] || return 0
+      seen=$now
+      step=$(tail -n 1 "$dir/train.csv" 2> /dev/null | cut -d, -f1) || true
+      measured=$(tail -n +2 "$dir/median_q.csv" 2> /dev/null | tail -n 1 | cut -d, -f1) || true
+      [[ $step =~ ^[0-9]+$ ]] || step=0
+      [[ $measured =~ ^[0-9]+$ ]] || measured=0
+      [ $((step / MEASURE_EVERY)) -gt $((measured / MEASURE_EVERY)) ] || return 0
+    fi
     ln -f "$dir/checkpoint.pt" "$dir/q-probe.pt" || return 0
     nice -n 5 python results/siren_updates.py --median-q "$dir/q-probe.pt" \
       --append "$dir/median_q.csv" 2>&1 | tail -n 1 >> "$dir/median_q.md" || true
     rm -f "$dir/q-probe.pt"
   }
   while kill -0 "$pid" 2> /dev/null; do probe; sleep "$poll"; done
-  probe last ;;
+  probe ended ;;
 # the small files (no checkpoint, no buffer), and in each task's README.md the runs' states between
 # its marks
 collect)
