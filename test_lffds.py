@@ -1869,20 +1869,27 @@ def test_eval_takes_the_device_option(finished_run):
 def test_sigint_every_few_ms_exits_130_with_no_traceback_and_no_lock_left(tmp_path, start):
     """SIGINT every 2-5 ms from the moment the run folder appears (its setup, then the unwinding),
     or from the first train.csv row (the stop, the checkpoint, the shutdown): exit 130, no
-    traceback, no atexit noise, no lock left."""
+    traceback, no atexit noise, no lock left. Three runs at once, each stormed on its own once it
+    is ready (three in a row took 14 s, mostly interpreter start-ups)."""
     rng = np.random.default_rng(0)
-    for attempt in range(3):
-        out = tmp_path / f"run{attempt}"
-        proc = subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000",
-                                 "--eval-every", "100000", "--out", str(out)],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        deadline = time.time() + 120
-        while proc.poll() is None and time.time() < deadline and not (
-                out.is_dir() if start == "folder" else len(csv_lines(out / "train.csv")) > 1):
-            time.sleep(0.001)
-        while proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            time.sleep(rng.uniform(0.002, 0.005))
+    outs = [tmp_path / f"run{attempt}" for attempt in range(3)]
+    procs = [subprocess.Popen([sys.executable, lffds.__file__, *MINI, "--steps", "100000",
+                               "--eval-every", "100000", "--out", str(out)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for out in outs]
+
+    def ready(out):
+        return out.is_dir() if start == "folder" else len(csv_lines(out / "train.csv")) > 1
+
+    deadline, stormed = time.time() + 120, set()
+    while any(proc.poll() is None for proc in procs):
+        for i, (proc, out) in enumerate(zip(procs, outs)):
+            if i not in stormed and (ready(out) or time.time() > deadline):
+                stormed.add(i)
+            if i in stormed and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        time.sleep(rng.uniform(0.002, 0.005) if stormed else 0.001)
+    for proc, out in zip(procs, outs):
         err = proc.stderr.read()
         assert (proc.returncode == 130 and "Traceback" not in err
                 and "Exception ignored" not in err), err
@@ -2093,8 +2100,9 @@ def test_seeded_training_replays_the_campaign_commit_bit_for_bit(tmp_path):
         if shown.returncode:
             pytest.skip(f"commit {CAMPAIGN_COMMIT} is not in this clone's history")
         (old / name).write_bytes(shown.stdout)
-    cases = [("parking", "lffds"), ("countryroad", "ds"), ("highway", "flat"),
-             ("parking", "siren"), ("countryroad", "positional"), ("highway", "cnn")]
+    # every extractor once, every env at least once; Highway, whose steps cost the most, once
+    cases = [("parking", "lffds"), ("countryroad", "ds"), ("parking", "flat"),
+             ("countryroad", "siren"), ("parking", "positional"), ("highway", "cnn")]
     runs = [subprocess.Popen([sys.executable, "-c", REPLAY_SCRIPT % (cases,)], cwd=code,
                              env={**os.environ, "PYTHONPATH": str(code)}, text=True,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
