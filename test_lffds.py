@@ -55,9 +55,20 @@ torch.set_num_threads(1)  # the suite runs beside other work on 2 cores
 
 
 def results_files():
-    """{path: (size, mtime ns)} of every file and folder under results/."""
-    return {str(p.relative_to(HERE)): (s.st_size, s.st_mtime_ns)
-            for p in (HERE / "results").rglob("*") for s in [p.lstat()]}
+    """{path: (size, mtime ns)} of every file and folder under results/ (os.scandir: twice a test,
+    pathlib's rglob cost the suite about 4 s)."""
+    files, cut = {}, len(str(HERE)) + 1
+
+    def walk(folder):
+        with os.scandir(folder) as entries:
+            for entry in entries:
+                s = entry.stat(follow_symlinks=False)
+                files[entry.path[cut:]] = (s.st_size, s.st_mtime_ns)
+                if entry.is_dir(follow_symlinks=False):
+                    walk(entry.path)
+
+    walk(HERE / "results")
+    return files
 
 
 @pytest.fixture(autouse=True)
